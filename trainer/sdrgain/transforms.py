@@ -35,6 +35,7 @@ class PartParams:
     span: float  # normalization: observed extent maps to 1/span of [0, 1]
     min_observed: int
     min_extent_px: float
+    rotate: bool = True  # False only for the "without rotation" ablation
 
     @property
     def n(self) -> int:
@@ -45,7 +46,7 @@ class PartParams:
         return 2 * len(self.indices)
 
 
-def default_parts(span_head: float = 3.0, span_body: float = 3.0, min_obs_head: int = 2,
+def default_parts(span_head: float = 6.0, span_body: float = 6.0, min_obs_head: int = 2,
                   min_obs_body: int = 3, min_extent_px: float = 1.0) -> dict[str, PartParams]:
     return {
         "head": PartParams("head", layouts.HEAD, layouts.HEAD_ANCHORS, span_head, min_obs_head,
@@ -147,14 +148,15 @@ def forward(xy: np.ndarray, obs: np.ndarray, p: PartParams, mode: str = "observe
     """
     xy = np.asarray(xy, dtype=np.float64)
     obs = np.asarray(obs, dtype=bool)
+    if not p.rotate:
+        obs_for_angle = np.zeros_like(obs)  # "missing anchors": theta 0, centre 0
+    else:
+        obs_for_angle = obs if mode == "observed" else np.ones_like(obs)
+    theta, centre = rotation(xy, obs_for_angle, p.anchors)
+    rxy = rotate(xy, theta, centre)
     if mode == "observed":
-        theta, centre = rotation(xy, obs, p.anchors)
-        rxy = rotate(xy, theta, centre)
         origin, scale, status = observed_stats(rxy, obs, p)
     elif mode == "paper":
-        all_obs = np.ones_like(obs)
-        theta, centre = rotation(xy, all_obs, p.anchors)
-        rxy = rotate(xy, theta, centre)
         origin, scale = full_pose_stats(rxy)
         status = np.where(obs.all(axis=1), COMPLETE, OK)
     else:
@@ -165,6 +167,13 @@ def forward(xy: np.ndarray, obs: np.ndarray, p: PartParams, mode: str = "observe
     normalized = reduce(norm) * mask
     frame = Frame(theta, centre, origin, scale, status)
     return normalized, mask, frame, rotated
+
+
+def normalize_with(xy: np.ndarray, frame: Frame) -> np.ndarray:
+    """Every keypoint of the part (hidden ones too) in the frame's normalized space: the truth
+    that training and evaluation compare against."""
+    rxy = rotate(np.asarray(xy, dtype=np.float64), frame.theta, frame.centre)
+    return reduce((rxy - frame.origin[:, None, :]) / frame.scale[:, None, :])
 
 
 def inverse(values: np.ndarray, frame: Frame) -> np.ndarray:

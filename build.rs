@@ -1,0 +1,16 @@
+//! Generates the gRPC code for `proto/sdrgain/v1/sdrgain.proto` with the vendored `protoc`
+//! (no system protoc needed), plus the descriptor set that server reflection serves.
+
+use std::{env, path::PathBuf};
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let protoc = protoc_bin_vendored::protoc_bin_path()?;
+    let out = PathBuf::from(env::var("OUT_DIR")?);
+    let mut config = tonic_prost_build::Config::new();
+    config.protoc_executable(protoc);
+    tonic_prost_build::configure()
+        .file_descriptor_set_path(out.join("sdrgain_descriptor.bin"))
+        .compile_with_config(config, &["proto/sdrgain/v1/sdrgain.proto"], &["proto"])?;
+    println!("cargo:rerun-if-changed=proto");
+    Ok(())
+}

@@ -1,0 +1,209 @@
+//! Command line and environment configuration. Every flag has an `SDR_GAIN_*` environment
+//! fallback; the doc comments below are the `--help` text.
+
+use std::{net::SocketAddr, path::PathBuf, time::Duration};
+
+use clap::{Args, Parser, Subcommand, ValueEnum};
+
+use crate::{batcher::BatcherConfig, core::CoreConfig, model::ModelOptions, model::Provider};
+
+/// SDR-GAIN pose completion: fills in the occluded keypoints of pedestrian poses, served over
+/// HTTP/JSON and gRPC from batched ONNX Runtime inference.
+#[derive(Debug, Parser)]
+#[command(name = "sdr-gain", version, args_conflicts_with_subcommands = true)]
+pub struct Cli {
+    /// What to do (default: serve).
+    #[command(subcommand)]
+    pub command: Option<Command>,
+    /// Server options when no subcommand is given.
+    #[command(flatten)]
+    pub serve: ServeArgs,
+}
+
+impl Cli {
+    /// The command, with `serve` as the default.
+    pub fn command(self) -> Command {
+        self.command.unwrap_or(Command::Serve(self.serve))
+    }
+}
+
+/// Subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run the HTTP and gRPC server (the default).
+    Serve(ServeArgs),
+    /// Complete a request offline, without a server: reads the same JSON as POST /v1/complete
+    /// from a file (or stdin) and prints the response JSON.
+    Complete(CompleteArgs),
+    /// Check a running server's readiness (GET /readyz on the local HTTP port); exit 0 when
+    /// ready, 1 otherwise. Meant for container HEALTHCHECKs.
+    Health(HealthArgs),
+}
+
+/// Log output format.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum LogFormat {
+    /// Human-readable lines.
+    Text,
+    /// One JSON object per line.
+    Json,
+}
+
+/// Model and inference options (shared by `serve` and `complete`).
+#[derive(Debug, Clone, Args)]
+pub struct ModelArgs {
+    /// Model directory (manifest.json plus the ONNX files).
+    #[arg(long, env = "SDR_GAIN_MODEL_DIR", default_value = "models/sdr-gain-coco")]
+    pub model_dir: PathBuf,
+
+    /// Execution provider. cuda fails at start-up where it cannot load (no silent fallback).
+    #[arg(long, env = "SDR_GAIN_PROVIDER", value_enum, default_value_t = Provider::Cpu)]
+    pub provider: Provider,
+
+    /// ONNX Runtime shared library. Unset: ORT_DYLIB_PATH, then
+    /// ./.venv/lib/python3*/site-packages/onnxruntime/capi/libonnxruntime.so.*, then next to
+    /// the executable, then /usr/local/lib and /usr/lib.
+    #[arg(long, env = "SDR_GAIN_ORT_LIBRARY")]
+    pub ort_library: Option<PathBuf>,
+
+    /// ONNX Runtime intra-op threads per session.
+    #[arg(long, env = "SDR_GAIN_INTRA_OP_THREADS", default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..))]
+    pub intra_op_threads: u16,
+
+    /// Inference threads, each with its own sessions.
+    #[arg(long, env = "SDR_GAIN_INFERENCE_THREADS", default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..))]
+    pub inference_threads: u16,
+
+    /// Most poses per batch (rows per session run).
+    #[arg(long, env = "SDR_GAIN_MAX_BATCH", default_value_t = 512, value_parser = clap::value_parser!(u32).range(1..=65536))]
+    pub max_batch: u32,
+
+    /// Microseconds an inference thread waits for more work to fill a batch (0: run at once).
+    #[arg(long, env = "SDR_GAIN_MAX_WAIT_US", default_value_t = 0)]
+    pub max_wait_us: u64,
+
+    /// Most poses admitted and not yet answered; beyond it requests get 429 /
+    /// RESOURCE_EXHAUSTED at once.
+    #[arg(long, env = "SDR_GAIN_QUEUE_CAPACITY", default_value_t = 8192, value_parser = clap::value_parser!(u32).range(1..))]
+    pub queue_capacity: u32,
+
+    /// Most poses in one request (or one stream frame).
+    #[arg(long, env = "SDR_GAIN_MAX_POSES_PER_REQUEST", default_value_t = 1024, value_parser = clap::value_parser!(u32).range(1..))]
+    pub max_poses_per_request: u32,
+
+    /// Log format.
+    #[arg(long, env = "SDR_GAIN_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
+
+    /// Log filter (tracing EnvFilter syntax, e.g. `info` or `sdr_gain=debug`).
+    #[arg(long, env = "SDR_GAIN_LOG", default_value = "info")]
+    pub log: String,
+}
+
+impl ModelArgs {
+    /// How to load the model.
+    pub fn model_options(&self) -> ModelOptions {
+        ModelOptions {
+            dir: self.model_dir.clone(),
+            provider: self.provider,
+            ort_library: self.ort_library.clone(),
+            intra_op_threads: usize::from(self.intra_op_threads),
+        }
+    }
+
+    /// Core (batching and limits) settings.
+    pub fn core_config(&self) -> CoreConfig {
+        CoreConfig {
+            batcher: BatcherConfig {
+                max_batch: self.max_batch as usize,
+                max_wait: Duration::from_micros(self.max_wait_us),
+                queue_capacity: self.queue_capacity as usize,
+                threads: usize::from(self.inference_threads),
+            },
+            max_poses_per_request: self.max_poses_per_request as usize,
+        }
+    }
+}
+
+/// `serve` options.
+#[derive(Debug, Clone, Args)]
+pub struct ServeArgs {
+    /// Model and inference options.
+    #[command(flatten)]
+    pub model: ModelArgs,
+
+    /// HTTP listen address (JSON API, health, metrics).
+    #[arg(long, env = "SDR_GAIN_HTTP_ADDR", default_value = "0.0.0.0:8080")]
+    pub http_addr: SocketAddr,
+
+    /// gRPC listen address.
+    #[arg(long, env = "SDR_GAIN_GRPC_ADDR", default_value = "0.0.0.0:50051")]
+    pub grpc_addr: SocketAddr,
+
+    /// Separate listen address for GET /metrics (it is always on the HTTP port as well).
+    #[arg(long, env = "SDR_GAIN_METRICS_ADDR")]
+    pub metrics_addr: Option<SocketAddr>,
+
+    /// Largest accepted request body in bytes (HTTP 413 beyond; gRPC messages likewise).
+    #[arg(long, env = "SDR_GAIN_MAX_BODY_BYTES", default_value_t = 4 * 1024 * 1024)]
+    pub max_body_bytes: usize,
+
+    /// Milliseconds to finish admitted work after SIGTERM/SIGINT before exiting anyway.
+    #[arg(long, env = "SDR_GAIN_DRAIN_TIMEOUT_MS", default_value_t = 10_000)]
+    pub drain_timeout_ms: u64,
+}
+
+/// `complete` options.
+#[derive(Debug, Clone, Args)]
+pub struct CompleteArgs {
+    /// Model and inference options.
+    #[command(flatten)]
+    pub model: ModelArgs,
+
+    /// Request JSON file; `-` or absent reads stdin.
+    pub input: Option<PathBuf>,
+
+    /// Pretty-print the response.
+    #[arg(long)]
+    pub pretty: bool,
+}
+
+/// `health` options.
+#[derive(Debug, Clone, Args)]
+pub struct HealthArgs {
+    /// The server's HTTP address; an unspecified IP (0.0.0.0 or ::) means this host.
+    #[arg(long, env = "SDR_GAIN_HTTP_ADDR", default_value = "0.0.0.0:8080")]
+    pub http_addr: SocketAddr,
+
+    /// Give up after this many milliseconds.
+    #[arg(long, env = "SDR_GAIN_HEALTH_TIMEOUT_MS", default_value_t = 2000)]
+    pub timeout_ms: u64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+
+    #[test]
+    fn cli_is_consistent() {
+        Cli::command().debug_assert();
+    }
+
+    #[test]
+    fn serve_is_the_default() {
+        let cli = Cli::try_parse_from(["sdr-gain", "--http-addr", "127.0.0.1:1"]).unwrap();
+        match cli.command() {
+            Command::Serve(s) => {
+                assert_eq!(s.http_addr.port(), 1);
+                assert_eq!(s.model.max_batch, 512);
+                assert_eq!(s.model.model_dir, PathBuf::from("models/sdr-gain-coco"));
+            }
+            other => panic!("{other:?}"),
+        }
+        let cli = Cli::try_parse_from(["sdr-gain", "complete", "x.json", "--max-batch", "8"]).unwrap();
+        assert!(matches!(cli.command(), Command::Complete(c) if c.model.max_batch == 8));
+        assert!(Cli::try_parse_from(["sdr-gain", "--max-batch", "0"]).is_err());
+        assert!(Cli::try_parse_from(["sdr-gain", "--provider", "tpu"]).is_err());
+    }
+}

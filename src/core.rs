@@ -1,0 +1,768 @@
+//! The inference core shared by every front end (HTTP, gRPC, CLI): validate → preprocess →
+//! batch → postprocess. Cloning is cheap (one `Arc`).
+//!
+//! Parts whose status is not `imputed` never reach the model; a request with nothing to
+//! impute never reaches the batcher at all.
+
+use std::{
+    sync::{
+        Arc,
+        atomic::{AtomicBool, AtomicUsize, Ordering},
+    },
+    time::{Duration, Instant},
+};
+
+use serde::{
+    Deserialize, Deserializer, Serialize, Serializer,
+    de::{self, SeqAccess, Visitor},
+    ser::SerializeMap,
+};
+use tokio::sync::{Notify, oneshot};
+
+use crate::{
+    batcher::{Batcher, BatcherConfig, PartRows, Reply},
+    error::{Error, StartupError},
+    layout::{self, CanonicalPose, Keypoint, Layout, MAX_COORDINATE, OP18_LEN},
+    metrics::{Metrics, Stage, Tally},
+    model::Model,
+    transforms::{self, Frame, PartSpec, Status},
+};
+
+/// `POST /v1/complete` request body (also the CLI's input and the gRPC request's meaning).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CompleteRequest {
+    /// Layout of the poses in and out (default openpose18).
+    #[serde(default)]
+    pub layout: Layout,
+    /// A keypoint with `c <= min_confidence` is missing (default 0).
+    #[serde(default)]
+    pub min_confidence: f64,
+    /// The poses of one frame.
+    pub poses: Vec<Pose>,
+}
+
+/// One pose of a request.
+#[derive(Debug, Clone, Deserialize)]
+pub struct Pose {
+    /// `[x, y, c]` or null per keypoint of the layout.
+    #[serde(deserialize_with = "deserialize_keypoints")]
+    pub keypoints: Vec<Keypoint>,
+}
+
+/// `POST /v1/complete` response body.
+#[derive(Debug, Clone, Serialize)]
+pub struct CompleteResponse {
+    /// `<name>@<version>` of the model that answered.
+    pub model: Arc<str>,
+    /// Layout of the keypoints (the request's).
+    pub layout: Layout,
+    /// One completed pose per request pose, in order.
+    pub poses: Vec<CompletedPose>,
+}
+
+/// One completed pose.
+#[derive(Debug, Clone, Serialize)]
+pub struct CompletedPose {
+    /// Every keypoint: observed ones exactly as sent, imputed ones `[x, y, c sent]`, the rest
+    /// as sent (null stays null).
+    pub keypoints: Vec<Keypoint>,
+    /// Per keypoint: filled in by the model.
+    pub imputed: Vec<bool>,
+    /// Per part (manifest order), what happened to it; serialized as an object by name.
+    pub parts: Parts,
+}
+
+/// Part outcomes of one pose, serialized as `{"head": {"status": ...}, "body": {...}}`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Parts(pub Vec<(&'static str, Status)>);
+
+impl Serialize for Parts {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        #[derive(Serialize)]
+        struct PartOut {
+            status: Status,
+        }
+        let mut map = s.serialize_map(Some(self.0.len()))?;
+        for (name, status) in &self.0 {
+            map.serialize_entry(name, &PartOut { status: *status })?;
+        }
+        map.end()
+    }
+}
+
+/// Deserializes `[[x, y, c] | null, ...]` with messages that say what a keypoint must be.
+fn deserialize_keypoints<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<Keypoint>, D::Error> {
+    struct KeypointsVisitor;
+    impl<'de> Visitor<'de> for KeypointsVisitor {
+        type Value = Vec<Keypoint>;
+        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+            f.write_str("an array of keypoints, each [x, y, c] or null")
+        }
+        fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Self::Value, A::Error> {
+            let mut out = Vec::with_capacity(seq.size_hint().unwrap_or(18).min(64));
+            while let Some(KeypointIn(k)) = seq.next_element()? {
+                out.push(k);
+            }
+            Ok(out)
+        }
+    }
+    d.deserialize_seq(KeypointsVisitor)
+}
+
+/// One keypoint on the wire: `[x, y, c]` or null.
+struct KeypointIn(Keypoint);
+
+impl<'de> Deserialize<'de> for KeypointIn {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct KpVisitor;
+        impl<'de> Visitor<'de> for KpVisitor {
+            type Value = KeypointIn;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a keypoint [x, y, c] (three numbers) or null")
+            }
+            fn visit_unit<E: de::Error>(self) -> Result<KeypointIn, E> {
+                Ok(KeypointIn(None))
+            }
+            fn visit_none<E: de::Error>(self) -> Result<KeypointIn, E> {
+                Ok(KeypointIn(None))
+            }
+            fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<KeypointIn, A::Error> {
+                let mut v = [0.0f64; 3];
+                for (i, slot) in v.iter_mut().enumerate() {
+                    *slot = seq.next_element()?.ok_or_else(|| {
+                        de::Error::custom(format!(
+                            "a keypoint must be [x, y, c] (three numbers) or null, got {i} numbers"
+                        ))
+                    })?;
+                }
+                if seq.next_element::<de::IgnoredAny>()?.is_some() {
+                    return Err(de::Error::custom(
+                        "a keypoint must be [x, y, c] (three numbers) or null, got more than 3",
+                    ));
+                }
+                Ok(KeypointIn(Some(v)))
+            }
+        }
+        d.deserialize_any(KpVisitor)
+    }
+}
+
+/// Request limits enforced by the core.
+#[derive(Clone, Debug)]
+pub struct CoreConfig {
+    /// Batching.
+    pub batcher: BatcherConfig,
+    /// Most poses in one request.
+    pub max_poses_per_request: usize,
+}
+
+impl Default for CoreConfig {
+    fn default() -> Self {
+        CoreConfig {
+            batcher: BatcherConfig::default(),
+            max_poses_per_request: 1024,
+        }
+    }
+}
+
+/// What `/v1/models` reports about the model.
+#[derive(Debug, Clone, Serialize)]
+pub struct ModelInfo {
+    /// `<name>@<version>`.
+    pub id: Arc<str>,
+    /// Model name.
+    pub name: String,
+    /// Model version.
+    pub version: String,
+    /// Creation time from the manifest.
+    pub created: Option<String>,
+    /// The model's own layout.
+    pub layout: Layout,
+    /// Layouts accepted in requests.
+    pub layouts: Vec<Layout>,
+    /// Execution provider in use.
+    pub provider: &'static str,
+    /// ONNX Runtime library in use.
+    pub ort_library: String,
+    /// The parts and their settings.
+    pub parts: Vec<PartInfo>,
+    /// Batching settings.
+    pub batching: BatchingInfo,
+    /// Most poses in one request.
+    pub max_poses_per_request: usize,
+}
+
+/// One part in [`ModelInfo`].
+#[derive(Debug, Clone, Serialize)]
+pub struct PartInfo {
+    /// Part name.
+    pub name: &'static str,
+    /// Keypoint names in vector order.
+    pub keypoints: Vec<&'static str>,
+    /// Normalization span.
+    pub span: f64,
+    /// Minimum observed keypoints.
+    pub min_observed: usize,
+    /// Minimum observed extent in pixels.
+    pub min_extent_px: f64,
+}
+
+/// Batching settings in [`ModelInfo`].
+#[derive(Debug, Clone, Serialize)]
+pub struct BatchingInfo {
+    /// Most poses per batch.
+    pub max_batch: usize,
+    /// Wait for fuller batches, in microseconds.
+    pub max_wait_us: u64,
+    /// Most poses admitted and not yet answered.
+    pub queue_capacity: usize,
+    /// Inference threads.
+    pub inference_threads: usize,
+}
+
+/// Shared state behind [`Core`].
+struct Inner {
+    /// Model id answered in responses.
+    model_id: Arc<str>,
+    /// Reported by /v1/models.
+    info: ModelInfo,
+    /// Part constants, manifest order.
+    specs: Vec<PartSpec>,
+    /// Part names, manifest order.
+    names: Vec<&'static str>,
+    /// Queue and inference threads.
+    batcher: Batcher,
+    /// Metrics.
+    metrics: Metrics,
+    /// Most poses per request.
+    max_poses: usize,
+    /// Set when draining: new work is refused.
+    draining: AtomicBool,
+    /// Requests inside `complete`.
+    in_flight: AtomicUsize,
+    /// Notified when `in_flight` drops to 0.
+    idle: Notify,
+    /// Becomes true when draining begins (streams end on it).
+    drain_tx: tokio::sync::watch::Sender<bool>,
+}
+
+/// The inference core. Cheap to clone; every clone is the same core.
+#[derive(Clone)]
+pub struct Core {
+    inner: Arc<Inner>,
+}
+
+impl std::fmt::Debug for Core {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Core")
+            .field("model", &self.inner.model_id)
+            .finish_non_exhaustive()
+    }
+}
+
+/// Counts a request in flight for as long as it lives (also when its future is dropped).
+struct InFlight<'a>(&'a Inner);
+
+impl Drop for InFlight<'_> {
+    fn drop(&mut self) {
+        self.0.metrics.in_flight.dec();
+        if self.0.in_flight.fetch_sub(1, Ordering::AcqRel) == 1 {
+            self.0.idle.notify_waiters();
+        }
+    }
+}
+
+/// A preprocessed request, waiting for its model outputs.
+struct Prepared {
+    /// Canonical pose per request pose.
+    canonical: Vec<CanonicalPose>,
+    /// Frame per (pose, part), pose-major.
+    frames: Vec<Frame>,
+    /// Row in the part's batch per (pose, part), `u32::MAX` when the model is not run.
+    rows: Vec<u32>,
+    /// Rows per part for the batcher.
+    parts: Vec<PartRows>,
+    /// Poses with at least one row.
+    poses_to_run: usize,
+}
+
+impl Core {
+    /// Starts the batcher on `model` (sessions created and warmed up before this returns).
+    pub fn new(model: Model, config: CoreConfig, metrics: Metrics) -> Result<Core, StartupError> {
+        if config.max_poses_per_request == 0 {
+            return Err(StartupError::Config(
+                "max poses per request must be at least 1".into(),
+            ));
+        }
+        if config.max_poses_per_request > config.batcher.queue_capacity {
+            return Err(StartupError::Config(format!(
+                "max poses per request ({}) exceeds the queue capacity ({}): such a request \
+                 could never be admitted",
+                config.max_poses_per_request, config.batcher.queue_capacity
+            )));
+        }
+        let specs = model.specs();
+        let names: Vec<&'static str> = specs.iter().map(|s| s.name).collect();
+        let manifest = &model.manifest;
+        let model_id: Arc<str> = manifest.model_id().into();
+        metrics.describe_model(
+            &manifest.name,
+            &manifest.version,
+            model.provider.as_str(),
+            &names,
+        );
+        let info = ModelInfo {
+            id: model_id.clone(),
+            name: manifest.name.clone(),
+            version: manifest.version.clone(),
+            created: manifest.created.clone(),
+            layout: Layout::Openpose18,
+            layouts: Layout::ALL.to_vec(),
+            provider: model.provider.as_str(),
+            ort_library: model.ort_library.display().to_string(),
+            parts: specs
+                .iter()
+                .map(|s| PartInfo {
+                    name: s.name,
+                    keypoints: s.indices.iter().map(|&i| layout::OPENPOSE18[i]).collect(),
+                    span: s.span,
+                    min_observed: s.min_observed,
+                    min_extent_px: s.min_extent_px,
+                })
+                .collect(),
+            batching: BatchingInfo {
+                max_batch: config.batcher.max_batch,
+                max_wait_us: config.batcher.max_wait.as_micros() as u64,
+                queue_capacity: config.batcher.queue_capacity,
+                inference_threads: config.batcher.threads,
+            },
+            max_poses_per_request: config.max_poses_per_request,
+        };
+        let batcher = Batcher::start(&model, config.batcher.clone(), metrics.clone())?;
+        tracing::info!(
+            model = %model_id,
+            provider = model.provider.as_str(),
+            ort_library = %model.ort_library.display(),
+            max_batch = config.batcher.max_batch,
+            max_wait_us = config.batcher.max_wait.as_micros() as u64,
+            queue_capacity = config.batcher.queue_capacity,
+            inference_threads = config.batcher.threads,
+            "model loaded and warmed up"
+        );
+        metrics.ready.set(1);
+        Ok(Core {
+            inner: Arc::new(Inner {
+                model_id,
+                info,
+                specs,
+                names,
+                batcher,
+                metrics,
+                max_poses: config.max_poses_per_request,
+                draining: AtomicBool::new(false),
+                in_flight: AtomicUsize::new(0),
+                idle: Notify::new(),
+                drain_tx: tokio::sync::watch::channel(false).0,
+            }),
+        })
+    }
+
+    /// What /v1/models reports.
+    pub fn info(&self) -> &ModelInfo {
+        &self.inner.info
+    }
+
+    /// The metrics this core records into.
+    pub fn metrics(&self) -> &Metrics {
+        &self.inner.metrics
+    }
+
+    /// Ready to take work (model loaded and warmed up, not draining).
+    pub fn is_ready(&self) -> bool {
+        !self.inner.draining.load(Ordering::Acquire)
+    }
+
+    /// Whether draining has begun.
+    pub fn is_draining(&self) -> bool {
+        self.inner.draining.load(Ordering::Acquire)
+    }
+
+    /// Starts draining: readiness goes false, new requests get [`Error::ShuttingDown`], and
+    /// what is queued runs without waiting for fuller batches.
+    pub fn begin_drain(&self) {
+        if !self.inner.draining.swap(true, Ordering::AcqRel) {
+            self.inner.metrics.ready.set(0);
+            self.inner.batcher.flush();
+            self.inner.drain_tx.send_replace(true);
+            tracing::info!(
+                in_flight = self.in_flight(),
+                "draining: refusing new work, answering admitted work"
+            );
+        }
+    }
+
+    /// A receiver that turns true when draining begins.
+    pub fn drain_signal(&self) -> tokio::sync::watch::Receiver<bool> {
+        self.inner.drain_tx.subscribe()
+    }
+
+    /// Requests being processed.
+    pub fn in_flight(&self) -> usize {
+        self.inner.in_flight.load(Ordering::Acquire)
+    }
+
+    /// Waits until no request is in flight, or `timeout`; returns whether it became idle.
+    pub async fn wait_idle(&self, timeout: Duration) -> bool {
+        let until = tokio::time::Instant::now() + timeout;
+        loop {
+            let notified = self.inner.idle.notified();
+            if self.in_flight() == 0 {
+                return true;
+            }
+            if tokio::time::timeout_at(until, notified).await.is_err() {
+                return self.in_flight() == 0;
+            }
+        }
+    }
+
+    /// Completes one frame of poses.
+    pub async fn complete(&self, req: &CompleteRequest) -> Result<CompleteResponse, Error> {
+        self.complete_with_deadline(req, None).await
+    }
+
+    /// Completes one frame of poses, giving up with [`Error::DeadlineExceeded`] at `deadline`.
+    pub async fn complete_with_deadline(
+        &self,
+        req: &CompleteRequest,
+        deadline: Option<Instant>,
+    ) -> Result<CompleteResponse, Error> {
+        let _guard = self.enter()?;
+        let (prepared, rx) = self.prepare_and_submit(req, deadline)?;
+        let outputs = match rx {
+            None => Vec::new(),
+            Some(rx) => {
+                let reply = match deadline {
+                    None => rx.await,
+                    Some(d) => tokio::time::timeout_at(d.into(), rx)
+                        .await
+                        .map_err(|_| Error::DeadlineExceeded)?,
+                };
+                Self::unwrap_reply(reply)?
+            }
+        };
+        Ok(self.postprocess(req, &prepared, &outputs))
+    }
+
+    /// Blocking variant of [`Core::complete`] for callers outside an async runtime (benchmarks,
+    /// embedding). Must not be called from inside a Tokio runtime.
+    pub fn complete_blocking(&self, req: &CompleteRequest) -> Result<CompleteResponse, Error> {
+        let _guard = self.enter()?;
+        let (prepared, rx) = self.prepare_and_submit(req, None)?;
+        let outputs = match rx {
+            None => Vec::new(),
+            Some(rx) => Self::unwrap_reply(rx.blocking_recv())?,
+        };
+        Ok(self.postprocess(req, &prepared, &outputs))
+    }
+
+    fn enter(&self) -> Result<InFlight<'_>, Error> {
+        // Counted before the draining check, so a drain that starts in between waits for us.
+        self.inner.in_flight.fetch_add(1, Ordering::AcqRel);
+        self.inner.metrics.in_flight.inc();
+        let guard = InFlight(&self.inner);
+        if self.is_draining() {
+            return Err(Error::ShuttingDown);
+        }
+        Ok(guard)
+    }
+
+    fn unwrap_reply(
+        reply: Result<Reply, oneshot::error::RecvError>,
+    ) -> Result<Vec<Vec<f32>>, Error> {
+        match reply {
+            Ok(Ok(out)) => Ok(out.parts),
+            Ok(Err(e)) => Err(e),
+            Err(_) => Err(Error::Internal(
+                "the inference thread dropped the request".into(),
+            )),
+        }
+    }
+
+    /// Validates the request and preprocesses it; submits the rows to the batcher if any part
+    /// of any pose needs the model.
+    #[allow(clippy::type_complexity)]
+    fn prepare_and_submit(
+        &self,
+        req: &CompleteRequest,
+        deadline: Option<Instant>,
+    ) -> Result<(Prepared, Option<oneshot::Receiver<Reply>>), Error> {
+        let started = Instant::now();
+        validate(req, self.inner.max_poses)?;
+        let prepared = self.preprocess(req);
+        self.inner
+            .metrics
+            .stage(Stage::Preprocess, started.elapsed());
+        if prepared.poses_to_run == 0 {
+            return Ok((prepared, None));
+        }
+        if deadline.is_some_and(|d| Instant::now() >= d) {
+            return Err(Error::DeadlineExceeded);
+        }
+        let Prepared {
+            canonical,
+            frames,
+            rows,
+            parts,
+            poses_to_run,
+        } = prepared;
+        let rx = self.inner.batcher.submit(parts, poses_to_run, deadline)?;
+        Ok((
+            Prepared {
+                canonical,
+                frames,
+                rows,
+                parts: Vec::new(),
+                poses_to_run,
+            },
+            Some(rx),
+        ))
+    }
+
+    fn preprocess(&self, req: &CompleteRequest) -> Prepared {
+        let specs = &self.inner.specs;
+        let n = req.poses.len();
+        let mut canonical = Vec::with_capacity(n);
+        let mut frames = Vec::with_capacity(n * specs.len());
+        let mut rows = Vec::with_capacity(n * specs.len());
+        let mut parts: Vec<PartRows> = specs.iter().map(|_| PartRows::default()).collect();
+        let mut poses_to_run = 0;
+        for pose in &req.poses {
+            let c = layout::to_openpose18(req.layout, &pose.keypoints, req.min_confidence);
+            let mut runs = false;
+            for (spec, part) in specs.iter().zip(parts.iter_mut()) {
+                let f = transforms::forward(&c, spec);
+                if f.frame.status == Status::Imputed {
+                    if part.values.capacity() == 0 {
+                        part.values.reserve(n * f.d);
+                        part.mask.reserve(n * f.d);
+                    }
+                    part.values
+                        .extend(f.normalized().iter().map(|&v| v as f32));
+                    part.mask.extend(f.mask().iter().map(|&v| v as f32));
+                    rows.push(part.rows as u32);
+                    part.rows += 1;
+                    runs = true;
+                } else {
+                    rows.push(u32::MAX);
+                }
+                frames.push(f.frame);
+            }
+            poses_to_run += usize::from(runs);
+            canonical.push(c);
+        }
+        Prepared {
+            canonical,
+            frames,
+            rows,
+            parts,
+            poses_to_run,
+        }
+    }
+
+    fn postprocess(
+        &self,
+        req: &CompleteRequest,
+        prepared: &Prepared,
+        outputs: &[Vec<f32>],
+    ) -> CompleteResponse {
+        let started = Instant::now();
+        let specs = &self.inner.specs;
+        let np = specs.len();
+        let mut tally = Tally::new(&self.inner.names);
+        let mut poses = Vec::with_capacity(req.poses.len());
+        let mut statuses: Vec<(Status, u64)> = Vec::with_capacity(np);
+        for (i, pose) in req.poses.iter().enumerate() {
+            let c = &prepared.canonical[i];
+            let mut completed = [[0.0f64; 2]; OP18_LEN];
+            let mut imputed = [false; OP18_LEN];
+            let mut parts = Vec::with_capacity(np);
+            statuses.clear();
+            for (p, spec) in specs.iter().enumerate() {
+                let frame = &prepared.frames[i * np + p];
+                let row = prepared.rows[i * np + p];
+                let mut filled = 0u64;
+                if row != u32::MAX
+                    && let Some(out) = outputs.get(p)
+                {
+                    let d = spec.d();
+                    let start = row as usize * d;
+                    if let Some(slice) = out.get(start..start + d) {
+                        let before = imputed.iter().filter(|f| **f).count();
+                        transforms::inverse_into(
+                            c,
+                            spec,
+                            frame,
+                            slice,
+                            &mut completed,
+                            &mut imputed,
+                        );
+                        filled = (imputed.iter().filter(|f| **f).count() - before) as u64;
+                    }
+                }
+                parts.push((spec.name, frame.status));
+                statuses.push((frame.status, filled));
+            }
+            let (keypoints, flags) =
+                layout::from_openpose18(req.layout, &pose.keypoints, &completed, &imputed);
+            tally.add_pose(statuses.iter().copied());
+            poses.push(CompletedPose {
+                keypoints,
+                imputed: flags,
+                parts: Parts(parts),
+            });
+        }
+        self.inner.metrics.tally(&tally);
+        self.inner
+            .metrics
+            .stage(Stage::Postprocess, started.elapsed());
+        CompleteResponse {
+            model: self.inner.model_id.clone(),
+            layout: req.layout,
+            poses,
+        }
+    }
+}
+
+/// Checks every rule a request must meet; the error names the field and the rule.
+pub fn validate(req: &CompleteRequest, max_poses: usize) -> Result<(), Error> {
+    if req.poses.is_empty() {
+        return Err(Error::invalid("poses", "must contain at least one pose"));
+    }
+    if req.poses.len() > max_poses {
+        return Err(Error::invalid(
+            "poses",
+            format!(
+                "at most {max_poses} poses per request, got {}",
+                req.poses.len()
+            ),
+        ));
+    }
+    let mc = req.min_confidence;
+    if !(mc.is_finite() && (0.0..=MAX_COORDINATE).contains(&mc)) {
+        return Err(Error::invalid(
+            "min_confidence",
+            format!("must be a finite number in [0, 1e6], got {mc}"),
+        ));
+    }
+    let want = req.layout.len();
+    for (i, pose) in req.poses.iter().enumerate() {
+        if pose.keypoints.len() != want {
+            return Err(Error::invalid(
+                format!("poses[{i}].keypoints"),
+                format!(
+                    "layout {} needs exactly {want} keypoints, got {}",
+                    req.layout,
+                    pose.keypoints.len()
+                ),
+            ));
+        }
+        for (j, kp) in pose.keypoints.iter().enumerate() {
+            let Some(v) = kp else { continue };
+            for (axis, (value, what)) in v.iter().zip(["x", "y", "c"]).enumerate() {
+                if !value.is_finite() {
+                    return Err(Error::invalid(
+                        format!("poses[{i}].keypoints[{j}][{axis}]"),
+                        format!("{what} must be a finite number, got {value}"),
+                    ));
+                }
+                if !(0.0..=MAX_COORDINATE).contains(value) {
+                    let unit = if axis < 2 { " pixels" } else { "" };
+                    return Err(Error::invalid(
+                        format!("poses[{i}].keypoints[{j}][{axis}]"),
+                        format!("{what} must be in [0, 1e6]{unit}, got {value}"),
+                    ));
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(json: &str) -> Result<CompleteRequest, String> {
+        let de = &mut serde_json::Deserializer::from_str(json);
+        serde_path_to_error::deserialize(de).map_err(|e| e.to_string())
+    }
+
+    fn pose18() -> String {
+        let kps: Vec<String> = (0..18).map(|i| format!("[{}, {}, 0.9]", 10 + i, 20 + i)).collect();
+        format!("{{\"keypoints\": [{}]}}", kps.join(","))
+    }
+
+    #[test]
+    fn parses_keypoints_and_nulls() {
+        let r = parse(r#"{"layout": "coco17", "min_confidence": 0.2, "poses": [{"keypoints": [[1, 2, 0.5], null]}]}"#).unwrap();
+        assert_eq!(r.layout, Layout::Coco17);
+        assert_eq!(r.poses[0].keypoints, vec![Some([1.0, 2.0, 0.5]), None]);
+        let r = parse(&format!("{{\"poses\": [{}]}}", pose18())).unwrap();
+        assert_eq!(r.layout, Layout::Openpose18);
+        assert_eq!(r.min_confidence, 0.0);
+        validate(&r, 10).unwrap();
+    }
+
+    #[test]
+    fn parse_errors_name_the_field() {
+        let e = parse(r#"{"poses": [{"keypoints": [[1, 2]]}]}"#).unwrap_err();
+        assert!(e.contains("poses[0].keypoints[0]") && e.contains("three numbers"), "{e}");
+        let e = parse(r#"{"poses": [{"keypoints": [[1, 2, 3, 4]]}]}"#).unwrap_err();
+        assert!(e.contains("more than 3"), "{e}");
+        let e = parse(r#"{"poses": [{"keypoints": [[1, "a", 3]]}]}"#).unwrap_err();
+        assert!(e.contains("poses[0].keypoints[0]"), "{e}");
+        let e = parse(r#"{"layout": "coco18", "poses": []}"#).unwrap_err();
+        assert!(e.contains("layout") && e.contains("openpose18"), "{e}");
+        let e = parse(r#"{"poses": [], "min_confidnce": 1}"#).unwrap_err();
+        assert!(e.contains("min_confidnce"), "{e}");
+        let e = parse(r#"{"poses": [{"keypoints": [[1e400, 2, 3]]}]}"#).unwrap_err();
+        assert!(e.contains("out of range"), "{e}");
+        let e = parse(r#"{"poses": [{"keypoints": 5}]}"#).unwrap_err();
+        assert!(e.contains("poses[0].keypoints"), "{e}");
+    }
+
+    #[test]
+    fn validation_rules() {
+        let ok = parse(&format!("{{\"poses\": [{}]}}", pose18())).unwrap();
+        let check = |mutate: &dyn Fn(&mut CompleteRequest), field: &str, rule: &str| {
+            let mut r = ok.clone();
+            mutate(&mut r);
+            let e = validate(&r, 4).unwrap_err();
+            let msg = e.to_string();
+            assert!(matches!(e, Error::InvalidArgument { .. }), "{msg}");
+            assert!(msg.starts_with(field), "{msg} should start with {field}");
+            assert!(msg.contains(rule), "{msg} should contain {rule}");
+        };
+        check(&|r| r.poses.clear(), "poses", "at least one");
+        check(&|r| r.poses = vec![r.poses[0].clone(); 5], "poses", "at most 4");
+        check(&|r| r.poses[0].keypoints.pop().map(|_| ()).unwrap_or(()), "poses[0].keypoints", "exactly 18");
+        check(&|r| r.layout = Layout::Body25, "poses[0].keypoints", "body25 needs exactly 25");
+        check(&|r| r.poses[0].keypoints[3] = Some([f64::NAN, 1.0, 1.0]), "poses[0].keypoints[3][0]", "finite");
+        check(&|r| r.poses[0].keypoints[3] = Some([1.0, f64::INFINITY, 1.0]), "poses[0].keypoints[3][1]", "finite");
+        check(&|r| r.poses[0].keypoints[4] = Some([-1.0, 1.0, 1.0]), "poses[0].keypoints[4][0]", "[0, 1e6] pixels");
+        check(&|r| r.poses[0].keypoints[4] = Some([1.0, 2e6, 1.0]), "poses[0].keypoints[4][1]", "[0, 1e6] pixels");
+        check(&|r| r.poses[0].keypoints[4] = Some([1.0, 1.0, -0.5]), "poses[0].keypoints[4][2]", "c must be in");
+        check(&|r| r.min_confidence = f64::NAN, "min_confidence", "finite");
+        check(&|r| r.min_confidence = -0.1, "min_confidence", "[0, 1e6]");
+    }
+
+    #[test]
+    fn parts_serialize_as_object() {
+        let p = Parts(vec![("head", Status::Imputed), ("body", Status::Degenerate)]);
+        assert_eq!(
+            serde_json::to_string(&p).unwrap(),
+            r#"{"head":{"status":"imputed"},"body":{"status":"degenerate_extent"}}"#
+        );
+    }
+}

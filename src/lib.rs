@@ -1,0 +1,29 @@
+//! sdr-gain: completes the occluded keypoints of pedestrian poses (SDR-GAIN generators),
+//! served over HTTP/JSON and gRPC from batched ONNX Runtime inference.
+//!
+//! Architecture, one behaviour per module:
+//! [`layout`] (layouts and conversions), [`transforms`] (the preprocessing contract, f64),
+//! [`manifest`] (model manifest and digests), [`model`] (ONNX Runtime sessions),
+//! [`batcher`] (bounded queue and inference threads), [`core`] (the shared inference core),
+//! [`http`] and [`grpc`] (front ends), [`metrics`], [`error`] (one mapping of errors to
+//! protocol codes), [`config`] (flags and environment), [`server`] (run and drain).
+
+#![warn(missing_docs)]
+
+pub mod batcher;
+pub mod config;
+pub mod core;
+pub mod error;
+pub mod grpc;
+pub mod http;
+pub mod layout;
+pub mod manifest;
+pub mod metrics;
+pub mod model;
+pub mod server;
+pub mod transforms;
+
+pub use crate::core::{CompleteRequest, CompleteResponse, Core, CoreConfig};
+pub use crate::error::{Error, StartupError};
+pub use crate::metrics::Metrics;
+pub use crate::model::{Model, ModelOptions, Provider};

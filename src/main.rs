@@ -1,0 +1,173 @@
+//! The `sdr-gain` binary: `serve` (default), `complete` (offline) and `health`.
+
+use std::{
+    io::{Read, Write},
+    net::{IpAddr, Ipv4Addr, Ipv6Addr, SocketAddr, TcpStream},
+    process::ExitCode,
+    time::Duration,
+};
+
+use clap::Parser;
+use sdr_gain::{
+    CompleteRequest, Core, Metrics, Model, StartupError,
+    config::{Cli, Command, CompleteArgs, HealthArgs, LogFormat, ModelArgs, ServeArgs},
+    http::parse_json,
+    server::{self, Listeners, ServerOptions},
+};
+use tracing_subscriber::EnvFilter;
+
+fn main() -> ExitCode {
+    match Cli::parse().command() {
+        Command::Serve(args) => {
+            init_logging(&args.model);
+            report(serve(args))
+        }
+        Command::Complete(args) => {
+            init_logging(&args.model);
+            report(complete(args))
+        }
+        Command::Health(args) => health(&args),
+    }
+}
+
+/// Logs to stderr (stdout is the `complete` command's output).
+fn init_logging(args: &ModelArgs) {
+    let filter = EnvFilter::try_new(&args.log).unwrap_or_else(|_| EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    match args.log_format {
+        LogFormat::Text => builder.init(),
+        LogFormat::Json => builder.json().flatten_event(true).init(),
+    }
+}
+
+fn report(result: Result<(), StartupError>) -> ExitCode {
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!(error = %e, "cannot continue");
+            eprintln!("sdr-gain: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime, StartupError> {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .map_err(|source| StartupError::Io {
+            context: "cannot start the async runtime".into(),
+            source,
+        })
+}
+
+fn load(args: &ModelArgs, metrics: Metrics) -> Result<Core, StartupError> {
+    let model = Model::load(&args.model_options())?;
+    tracing::info!(
+        model = %model.manifest.model_id(),
+        provider = %model.provider,
+        ort_library = %model.ort_library.display(),
+        ort_build = %model.ort_build_info,
+        "model validated"
+    );
+    Core::new(model, args.core_config(), metrics)
+}
+
+fn serve(args: ServeArgs) -> Result<(), StartupError> {
+    let rt = runtime()?;
+    rt.block_on(async {
+        let listeners = Listeners::bind(args.http_addr, args.grpc_addr, args.metrics_addr).await?;
+        let core = load(&args.model, Metrics::new())?;
+        let options = ServerOptions {
+            max_body_bytes: args.max_body_bytes,
+            drain_timeout: Duration::from_millis(args.drain_timeout_ms),
+        };
+        server::run(core, listeners, options, server::shutdown_signal()).await
+    })
+}
+
+fn complete(args: CompleteArgs) -> Result<(), StartupError> {
+    let input = match args.input.as_deref() {
+        None => read_stdin()?,
+        Some(p) if p.as_os_str() == "-" => read_stdin()?,
+        Some(p) => std::fs::read(p).map_err(|source| StartupError::Io {
+            context: format!("cannot read {}", p.display()),
+            source,
+        })?,
+    };
+    let req: CompleteRequest = parse_json(&input).map_err(|e| bad_input(&e))?;
+    let rt = runtime()?;
+    let response = rt.block_on(async {
+        let core = load(&args.model, Metrics::new())?;
+        core.complete(&req).await.map_err(|e| bad_input(&e))
+    })?;
+    let text = if args.pretty {
+        serde_json::to_string_pretty(&response)
+    } else {
+        serde_json::to_string(&response)
+    }
+    .map_err(|e| StartupError::Config(format!("cannot encode the response: {e}")))?;
+    let mut out = std::io::stdout().lock();
+    writeln!(out, "{text}").map_err(|source| StartupError::Io {
+        context: "cannot write the response".into(),
+        source,
+    })
+}
+
+fn bad_input(e: &sdr_gain::Error) -> StartupError {
+    StartupError::Config(format!("request rejected ({}): {e}", e.code()))
+}
+
+fn read_stdin() -> Result<Vec<u8>, StartupError> {
+    let mut buf = Vec::new();
+    std::io::stdin()
+        .read_to_end(&mut buf)
+        .map_err(|source| StartupError::Io {
+            context: "cannot read stdin".into(),
+            source,
+        })?;
+    Ok(buf)
+}
+
+/// GET /readyz over a plain TCP connection (no HTTP client library needed).
+fn health(args: &HealthArgs) -> ExitCode {
+    let mut addr = args.http_addr;
+    if addr.ip().is_unspecified() {
+        let local: IpAddr = if addr.is_ipv4() {
+            Ipv4Addr::LOCALHOST.into()
+        } else {
+            Ipv6Addr::LOCALHOST.into()
+        };
+        addr = SocketAddr::new(local, addr.port());
+    }
+    let timeout = Duration::from_millis(args.timeout_ms.max(1));
+    let check = || -> std::io::Result<String> {
+        let mut s = TcpStream::connect_timeout(&addr, timeout)?;
+        s.set_read_timeout(Some(timeout))?;
+        s.set_write_timeout(Some(timeout))?;
+        write!(
+            s,
+            "GET /readyz HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
+        )?;
+        let mut response = String::new();
+        s.read_to_string(&mut response)?;
+        Ok(response)
+    };
+    match check() {
+        Ok(response) if response.starts_with("HTTP/1.1 200") => {
+            println!("ready");
+            ExitCode::SUCCESS
+        }
+        Ok(response) => {
+            let status = response.lines().next().unwrap_or("no response");
+            eprintln!("not ready: {status}");
+            ExitCode::FAILURE
+        }
+        Err(e) => {
+            eprintln!("not ready: cannot reach http://{addr}/readyz: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,428 @@
+//! The model manifest (`models/<name>/manifest.json`, CONTRACT section 7): parsing,
+//! validation against the contract, and the sha256 check of the ONNX files.
+
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+use sha2::{Digest, Sha256};
+
+use crate::{
+    error::StartupError,
+    layout::OPENPOSE18,
+    transforms::{PartSpec, contract_parts},
+};
+
+/// The only manifest schema this server reads.
+pub const SCHEMA_VERSION: u64 = 1;
+
+/// The manifest as written by the trainer (unknown fields are ignored: training, data and
+/// evaluation are free-form).
+#[derive(Debug, Clone, Deserialize)]
+pub struct RawManifest {
+    /// Must be [`SCHEMA_VERSION`].
+    pub schema_version: u64,
+    /// Name, version and creation time.
+    pub model: ModelId,
+    /// The layout the model works in; must be "openpose18".
+    pub layout: String,
+    /// Keypoint names in model order (optional; checked when present).
+    #[serde(default)]
+    pub keypoints: Option<Vec<String>>,
+    /// Normalization settings.
+    pub normalization: Normalization,
+    /// One entry per part.
+    pub parts: Vec<RawPart>,
+}
+
+/// Model identity.
+#[derive(Debug, Clone, Deserialize)]
+pub struct ModelId {
+    /// Model name, e.g. "sdr-gain-coco".
+    pub name: String,
+    /// Model version, e.g. "1.0.0".
+    pub version: String,
+    /// ISO-8601 creation time.
+    #[serde(default)]
+    pub created: Option<String>,
+}
+
+/// Normalization settings.
+#[derive(Debug, Clone, Deserialize)]
+pub struct Normalization {
+    /// Must be "observed" (the served mode).
+    pub mode: String,
+    /// Fill value the graph uses at missing entries (informational here).
+    #[serde(default)]
+    pub fill: Option<f64>,
+}
+
+/// One part as written in the manifest.
+#[derive(Debug, Clone, Deserialize)]
+pub struct RawPart {
+    /// "head" or "body".
+    pub name: String,
+    /// OpenPose-18 indices in vector order.
+    pub indices: Vec<usize>,
+    /// OpenPose-18 indices of the rotation anchors (centre, other).
+    pub anchors: [usize; 2],
+    /// Normalization span.
+    pub span: f64,
+    /// Minimum observed keypoints.
+    pub min_observed: usize,
+    /// Minimum observed extent in pixels.
+    pub min_extent_px: f64,
+    /// ONNX file name, relative to the model directory.
+    pub file: String,
+    /// Hex sha256 of the ONNX file.
+    pub sha256: String,
+    /// Declared input tensors.
+    pub inputs: Vec<TensorDecl>,
+    /// Declared output tensors.
+    pub outputs: Vec<TensorDecl>,
+}
+
+/// A declared tensor: name, dtype and shape (`null` = dynamic).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub struct TensorDecl {
+    /// Tensor name.
+    pub name: String,
+    /// Element type, "float32".
+    pub dtype: String,
+    /// Shape; `None` for a dynamic axis.
+    pub shape: Vec<Option<i64>>,
+}
+
+/// A validated part: its contract constants and its ONNX file.
+#[derive(Debug, Clone)]
+pub struct Part {
+    /// Contract constants used by the transforms.
+    pub spec: PartSpec,
+    /// Absolute or model-dir-relative path of the ONNX file.
+    pub path: PathBuf,
+    /// Expected sha256 (lowercase hex).
+    pub sha256: String,
+}
+
+/// A validated manifest.
+#[derive(Debug, Clone)]
+pub struct Manifest {
+    /// Where it was read from.
+    pub path: PathBuf,
+    /// Model name.
+    pub name: String,
+    /// Model version.
+    pub version: String,
+    /// Creation time, if given.
+    pub created: Option<String>,
+    /// Parts in manifest order (head and body, each exactly once).
+    pub parts: Vec<Part>,
+}
+
+impl Manifest {
+    /// `<name>@<version>`, as answered in every response.
+    pub fn model_id(&self) -> String {
+        format!("{}@{}", self.name, self.version)
+    }
+
+    /// Reads and validates `dir/manifest.json` (not the ONNX digests: see [`verify_file`]).
+    pub fn load(dir: &Path) -> Result<Manifest, StartupError> {
+        let path = dir.join("manifest.json");
+        let fail = |reason: String| StartupError::Manifest {
+            path: path.clone(),
+            reason,
+        };
+        let text = std::fs::read_to_string(&path).map_err(|e| {
+            fail(format!(
+                "cannot read it ({e}); is --model-dir / SDR_GAIN_MODEL_DIR right? \
+                 The shipped model is models/sdr-gain-coco"
+            ))
+        })?;
+        let raw: RawManifest =
+            serde_json::from_str(&text).map_err(|e| fail(format!("not a valid manifest: {e}")))?;
+        Manifest::validate(raw, dir, &path)
+    }
+
+    /// Checks a parsed manifest against the contract.
+    pub fn validate(raw: RawManifest, dir: &Path, path: &Path) -> Result<Manifest, StartupError> {
+        let fail = |reason: String| StartupError::Manifest {
+            path: path.to_path_buf(),
+            reason,
+        };
+        if raw.schema_version != SCHEMA_VERSION {
+            return Err(fail(format!(
+                "schema_version {} is not supported (this server reads {SCHEMA_VERSION})",
+                raw.schema_version
+            )));
+        }
+        if raw.layout != "openpose18" {
+            return Err(fail(format!(
+                "layout must be \"openpose18\", got {:?}",
+                raw.layout
+            )));
+        }
+        if let Some(names) = &raw.keypoints
+            && names.iter().map(String::as_str).ne(OPENPOSE18.iter().copied())
+        {
+            return Err(fail(format!(
+                "keypoints must be the OpenPose-18 names in order, got {names:?}"
+            )));
+        }
+        if raw.normalization.mode != "observed" {
+            return Err(fail(format!(
+                "normalization.mode must be \"observed\" (the served mode), got {:?}",
+                raw.normalization.mode
+            )));
+        }
+        if raw.model.name.is_empty() || raw.model.version.is_empty() {
+            return Err(fail("model.name and model.version must not be empty".into()));
+        }
+        let contract = contract_parts();
+        if raw.parts.len() != contract.len() {
+            return Err(fail(format!(
+                "parts must be exactly head and body, got {} parts",
+                raw.parts.len()
+            )));
+        }
+        let mut parts = Vec::with_capacity(raw.parts.len());
+        for (i, rp) in raw.parts.iter().enumerate() {
+            let at = format!("parts[{i}] ({:?})", rp.name);
+            let expected = contract
+                .iter()
+                .find(|c| c.name == rp.name)
+                .ok_or_else(|| fail(format!("{at}: unknown part; expected head or body")))?;
+            if parts.iter().any(|p: &Part| p.spec.name == expected.name) {
+                return Err(fail(format!("{at}: part listed twice")));
+            }
+            if rp.indices != expected.indices {
+                return Err(fail(format!(
+                    "{at}: indices must be {:?} (CONTRACT section 2), got {:?}",
+                    expected.indices, rp.indices
+                )));
+            }
+            let anchors = (
+                expected.indices[expected.anchors.0],
+                expected.indices[expected.anchors.1],
+            );
+            if (rp.anchors[0], rp.anchors[1]) != anchors {
+                return Err(fail(format!(
+                    "{at}: anchors must be {:?} (OpenPose-18 indices), got {:?}",
+                    [anchors.0, anchors.1],
+                    rp.anchors
+                )));
+            }
+            if !(rp.span.is_finite() && rp.span >= 1.0) {
+                return Err(fail(format!(
+                    "{at}: span must be a finite number >= 1, got {}",
+                    rp.span
+                )));
+            }
+            if rp.min_observed < 1 || rp.min_observed > expected.n() {
+                return Err(fail(format!(
+                    "{at}: min_observed must be in 1..={}, got {}",
+                    expected.n(),
+                    rp.min_observed
+                )));
+            }
+            if !(rp.min_extent_px.is_finite() && rp.min_extent_px > 0.0) {
+                return Err(fail(format!(
+                    "{at}: min_extent_px must be a finite number > 0, got {}",
+                    rp.min_extent_px
+                )));
+            }
+            let file = Path::new(&rp.file);
+            if rp.file.is_empty()
+                || file.is_absolute()
+                || file.components().count() != 1
+                || rp.file.contains("..")
+            {
+                return Err(fail(format!(
+                    "{at}: file must be a plain file name inside the model directory, got {:?}",
+                    rp.file
+                )));
+            }
+            if rp.sha256.len() != 64 || !rp.sha256.bytes().all(|b| b.is_ascii_hexdigit()) {
+                return Err(fail(format!(
+                    "{at}: sha256 must be 64 hex digits, got {:?}",
+                    rp.sha256
+                )));
+            }
+            let d = Some(expected.d() as i64);
+            let want_inputs = [
+                TensorDecl {
+                    name: "values".into(),
+                    dtype: "float32".into(),
+                    shape: vec![None, d],
+                },
+                TensorDecl {
+                    name: "mask".into(),
+                    dtype: "float32".into(),
+                    shape: vec![None, d],
+                },
+            ];
+            let want_outputs = [TensorDecl {
+                name: "imputed".into(),
+                dtype: "float32".into(),
+                shape: vec![None, d],
+            }];
+            if rp.inputs != want_inputs {
+                return Err(fail(format!(
+                    "{at}: inputs must be values and mask, float32 [null, {}] (CONTRACT section 5), got {:?}",
+                    expected.d(),
+                    rp.inputs
+                )));
+            }
+            if rp.outputs != want_outputs {
+                return Err(fail(format!(
+                    "{at}: outputs must be imputed, float32 [null, {}] (CONTRACT section 5), got {:?}",
+                    expected.d(),
+                    rp.outputs
+                )));
+            }
+            parts.push(Part {
+                spec: PartSpec {
+                    name: expected.name,
+                    indices: expected.indices.clone(),
+                    anchors: expected.anchors,
+                    span: rp.span,
+                    min_observed: rp.min_observed,
+                    min_extent_px: rp.min_extent_px,
+                },
+                path: dir.join(&rp.file),
+                sha256: rp.sha256.to_ascii_lowercase(),
+            });
+        }
+        Ok(Manifest {
+            path: path.to_path_buf(),
+            name: raw.model.name,
+            version: raw.model.version,
+            created: raw.model.created,
+            parts,
+        })
+    }
+}
+
+/// Reads a part's ONNX file and checks its digest against the manifest; returns the bytes.
+pub fn verify_file(part: &Part) -> Result<Vec<u8>, StartupError> {
+    let bytes = std::fs::read(&part.path).map_err(|e| StartupError::ModelFile {
+        path: part.path.clone(),
+        reason: format!("cannot read it: {e}"),
+    })?;
+    let digest = hex::encode(Sha256::digest(&bytes));
+    if digest != part.sha256 {
+        return Err(StartupError::ModelFile {
+            path: part.path.clone(),
+            reason: format!(
+                "sha256 is {digest} but the manifest says {}: the file is corrupt or does not \
+                 belong to this manifest",
+                part.sha256
+            ),
+        });
+    }
+    Ok(bytes)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn manifest_json() -> serde_json::Value {
+        let part = |name: &str, idx: Vec<usize>, anchors: [usize; 2], d: usize| {
+            serde_json::json!({
+                "name": name, "indices": idx, "anchors": anchors, "span": 6.0,
+                "min_observed": 2, "min_extent_px": 1.0, "file": format!("{name}.onnx"),
+                "sha256": "ab".repeat(32),
+                "inputs": [{"name": "values", "dtype": "float32", "shape": [null, d]},
+                           {"name": "mask", "dtype": "float32", "shape": [null, d]}],
+                "outputs": [{"name": "imputed", "dtype": "float32", "shape": [null, d]}],
+                "network": {"hidden": 64}
+            })
+        };
+        serde_json::json!({
+            "schema_version": 1,
+            "model": {"name": "m", "version": "1.0.0", "created": "now"},
+            "layout": "openpose18",
+            "keypoints": OPENPOSE18,
+            "normalization": {"mode": "observed", "fill": 0.005},
+            "parts": [part("head", vec![0, 14, 15, 16, 17], [16, 17], 10),
+                      part("body", (1..=13).collect(), [2, 5], 26)],
+            "training": {}, "extra": 1
+        })
+    }
+
+    fn check(v: serde_json::Value) -> Result<Manifest, StartupError> {
+        let raw: RawManifest = serde_json::from_value(v).unwrap();
+        Manifest::validate(raw, Path::new("/m"), Path::new("/m/manifest.json"))
+    }
+
+    #[test]
+    fn valid_manifest() {
+        let m = check(manifest_json()).unwrap();
+        assert_eq!(m.model_id(), "m@1.0.0");
+        assert_eq!(m.parts[0].spec.name, "head");
+        assert_eq!(m.parts[0].spec.anchors, (3, 4));
+        assert_eq!(m.parts[1].spec.anchors, (1, 4));
+        assert_eq!(m.parts[1].path, Path::new("/m/body.onnx"));
+    }
+
+    fn rejects(mutate: impl Fn(&mut serde_json::Value), needle: &str) {
+        let mut v = manifest_json();
+        mutate(&mut v);
+        let err = check(v).unwrap_err().to_string();
+        assert!(err.contains(needle), "{err:?} should mention {needle:?}");
+    }
+
+    #[test]
+    fn invalid_manifests() {
+        rejects(|v| v["schema_version"] = 2.into(), "schema_version 2");
+        rejects(|v| v["layout"] = "coco17".into(), "layout");
+        rejects(|v| v["normalization"]["mode"] = "paper".into(), "observed");
+        rejects(
+            |v| v["parts"][0]["indices"] = serde_json::json!([0, 14, 15, 17, 16]),
+            "indices",
+        );
+        rejects(
+            |v| v["parts"][1]["anchors"] = serde_json::json!([5, 2]),
+            "anchors",
+        );
+        rejects(|v| v["parts"][0]["name"] = "tail".into(), "unknown part");
+        rejects(|v| v["parts"][1]["name"] = "head".into(), "twice");
+        rejects(|v| v["parts"][0]["file"] = "../x.onnx".into(), "plain file");
+        rejects(|v| v["parts"][0]["sha256"] = "xyz".into(), "sha256");
+        rejects(
+            |v| v["parts"][0]["inputs"][0]["name"] = "x".into(),
+            "inputs must be",
+        );
+        rejects(
+            |v| v["parts"][1]["outputs"][0]["shape"] = serde_json::json!([null, 10]),
+            "outputs must be",
+        );
+        rejects(|v| v["parts"][1]["min_observed"] = 0.into(), "min_observed");
+        rejects(|v| v["parts"][1]["span"] = 0.5.into(), "span");
+        rejects(
+            |v| {
+                v["parts"].as_array_mut().unwrap().pop();
+            },
+            "exactly head and body",
+        );
+    }
+
+    #[test]
+    fn digest_mismatch_is_reported() {
+        let dir = std::env::temp_dir().join(format!("sdr-gain-manifest-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("x.onnx");
+        std::fs::write(&path, b"hello").unwrap();
+        let mut part = Part {
+            spec: contract_parts()[0].clone(),
+            path: path.clone(),
+            sha256: "00".repeat(32),
+        };
+        let err = verify_file(&part).unwrap_err().to_string();
+        assert!(err.contains("corrupt"), "{err}");
+        part.sha256 = hex::encode(Sha256::digest(b"hello"));
+        assert_eq!(verify_file(&part).unwrap(), b"hello");
+        part.path = dir.join("missing.onnx");
+        assert!(verify_file(&part).unwrap_err().to_string().contains("cannot read"));
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}

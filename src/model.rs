@@ -1,0 +1,499 @@
+//! ONNX Runtime: finding and loading the shared library, the execution provider, one session
+//! per part, validation of the sessions' tensors against the manifest, and warm-up.
+
+use std::{
+    path::{Path, PathBuf},
+    sync::{Arc, Mutex, OnceLock},
+};
+
+use ort::{
+    environment::Environment,
+    session::{Session, builder::GraphOptimizationLevel},
+    value::{TensorElementType, TensorRef, ValueType},
+};
+
+use crate::{
+    error::StartupError,
+    manifest::{Manifest, verify_file},
+    transforms::PartSpec,
+};
+
+/// Execution provider.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Provider {
+    /// ONNX Runtime's CPU provider.
+    Cpu,
+    /// NVIDIA CUDA (needs the `cuda` cargo feature and the onnxruntime-gpu libraries); never
+    /// falls back to CPU silently.
+    Cuda,
+}
+
+impl Provider {
+    /// Name used in logs, metrics and /v1/models.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Provider::Cpu => "cpu",
+            Provider::Cuda => "cuda",
+        }
+    }
+}
+
+impl std::fmt::Display for Provider {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// How to load the model.
+#[derive(Clone, Debug)]
+pub struct ModelOptions {
+    /// Directory with manifest.json and the ONNX files.
+    pub dir: PathBuf,
+    /// Execution provider.
+    pub provider: Provider,
+    /// Explicit ONNX Runtime library; `None` searches (see [`locate_ort_library`]).
+    pub ort_library: Option<PathBuf>,
+    /// ONNX Runtime intra-op threads per session.
+    pub intra_op_threads: usize,
+}
+
+/// Whether `name` is the main ONNX Runtime library (`libonnxruntime.so[.VERSION]`), not one
+/// of its provider plug-ins.
+fn is_ort_library_name(name: &str) -> bool {
+    name == "libonnxruntime.so"
+        || name
+            .strip_prefix("libonnxruntime.so.")
+            .is_some_and(|v| v.chars().all(|c| c.is_ascii_digit() || c == '.'))
+}
+
+/// The ORT libraries in `dir`, best (highest version string) first.
+fn ort_libraries_in(dir: &Path) -> Vec<PathBuf> {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return Vec::new();
+    };
+    let mut found: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_str().is_some_and(is_ort_library_name))
+        .map(|e| e.path())
+        .collect();
+    found.sort();
+    found.reverse();
+    found
+}
+
+/// `<root>/.venv/lib/python3*/site-packages/onnxruntime/capi`, for every python3 found.
+fn venv_capi_dirs(root: &Path) -> Vec<PathBuf> {
+    let lib = root.join(".venv").join("lib");
+    let Ok(entries) = std::fs::read_dir(&lib) else {
+        return vec![lib.join("python3*/site-packages/onnxruntime/capi")];
+    };
+    let mut dirs: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_str().is_some_and(|n| n.starts_with("python3")))
+        .map(|e| e.path().join("site-packages/onnxruntime/capi"))
+        .collect();
+    dirs.sort();
+    dirs
+}
+
+/// Finds the ONNX Runtime shared library, in this order: `explicit` (flag or
+/// SDR_GAIN_ORT_LIBRARY), `ORT_DYLIB_PATH`, the onnxruntime wheel in `./.venv` (what
+/// `scripts/setup` installs), next to the executable, `/usr/local/lib`, `/usr/lib`.
+pub fn locate_ort_library(explicit: Option<&Path>) -> Result<PathBuf, StartupError> {
+    let mut searched = Vec::new();
+    if let Some(p) = explicit {
+        if p.is_file() {
+            return Ok(p.to_path_buf());
+        }
+        return Err(StartupError::OrtLibraryNotFound {
+            searched: vec![p.to_path_buf()],
+        });
+    }
+    if let Some(p) = std::env::var_os("ORT_DYLIB_PATH").filter(|p| !p.is_empty()) {
+        let p = PathBuf::from(p);
+        if p.is_file() {
+            return Ok(p);
+        }
+        searched.push(p);
+    }
+    let mut dirs = Vec::new();
+    if let Ok(cwd) = std::env::current_dir() {
+        dirs.extend(venv_capi_dirs(&cwd));
+    }
+    if let Some(exe_dir) = std::env::current_exe()
+        .ok()
+        .and_then(|e| e.parent().map(Path::to_path_buf))
+    {
+        dirs.push(exe_dir);
+    }
+    dirs.extend(
+        [
+            "/usr/local/lib",
+            "/usr/lib",
+            "/usr/lib/x86_64-linux-gnu",
+            "/usr/lib/aarch64-linux-gnu",
+        ]
+        .map(PathBuf::from),
+    );
+    for dir in dirs {
+        if let Some(found) = ort_libraries_in(&dir).into_iter().next() {
+            return Ok(found);
+        }
+        searched.push(dir);
+    }
+    Err(StartupError::OrtLibraryNotFound { searched })
+}
+
+/// The process-wide ONNX Runtime environment (ort loads one library per process).
+static ENVIRONMENT: OnceLock<Result<(PathBuf, Environment), String>> = OnceLock::new();
+
+/// Loads ONNX Runtime from `library` (once per process) and returns its environment and the
+/// path actually loaded (a later call with another path gets the first one).
+pub fn ort_environment(library: &Path) -> Result<(PathBuf, Environment), StartupError> {
+    let result = ENVIRONMENT.get_or_init(|| {
+        let builder = ort::init_from(library).map_err(|e| e.to_string())?;
+        let env = builder
+            .with_name("sdr-gain")
+            .with_telemetry(false)
+            .build()
+            .map_err(|e| e.to_string())?;
+        Ok((library.to_path_buf(), env))
+    });
+    match result {
+        Ok((path, env)) => {
+            if path != library {
+                tracing::warn!(
+                    loaded = %path.display(),
+                    requested = %library.display(),
+                    "ONNX Runtime is already loaded in this process; using the loaded library"
+                );
+            }
+            Ok((path.clone(), env.clone()))
+        }
+        Err(reason) => Err(StartupError::OrtLoad {
+            path: library.to_path_buf(),
+            reason: reason.clone(),
+        }),
+    }
+}
+
+/// A loaded, validated model: manifest, ONNX bytes, and the ONNX Runtime environment.
+/// Sessions are created per inference thread with [`Model::sessions`].
+pub struct Model {
+    /// The validated manifest.
+    pub manifest: Manifest,
+    /// The provider sessions run on.
+    pub provider: Provider,
+    /// The ONNX Runtime library in use.
+    pub ort_library: PathBuf,
+    /// ONNX Runtime build information string.
+    pub ort_build_info: String,
+    /// ONNX bytes per part (digest-checked), in manifest order.
+    onnx: Vec<Arc<[u8]>>,
+    /// The environment sessions are created in.
+    env: Environment,
+    /// Intra-op threads per session.
+    intra_op_threads: usize,
+    /// The session set created (and validated) while loading, handed to the first thread.
+    spare: Mutex<Option<Sessions>>,
+}
+
+impl std::fmt::Debug for Model {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Model")
+            .field("model", &self.manifest.model_id())
+            .field("provider", &self.provider)
+            .field("ort_library", &self.ort_library)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Model {
+    /// Loads the manifest and ONNX files from `opts.dir`, checks digests, loads ONNX Runtime,
+    /// creates one session per part and checks their tensors against the manifest.
+    pub fn load(opts: &ModelOptions) -> Result<Model, StartupError> {
+        let manifest = Manifest::load(&opts.dir)?;
+        let onnx = manifest
+            .parts
+            .iter()
+            .map(|p| verify_file(p).map(Arc::from))
+            .collect::<Result<Vec<Arc<[u8]>>, _>>()?;
+        let library = locate_ort_library(opts.ort_library.as_deref())?;
+        let (ort_library, env) = ort_environment(&library)?;
+        check_provider(opts.provider)?;
+        let mut model = Model {
+            manifest,
+            provider: opts.provider,
+            ort_library,
+            ort_build_info: ort::info().to_string(),
+            onnx,
+            env,
+            intra_op_threads: opts.intra_op_threads.max(1),
+            spare: Mutex::new(None),
+        };
+        let first = model.create_sessions()?;
+        model.spare = Mutex::new(Some(first));
+        Ok(model)
+    }
+
+    /// Part specs in manifest order.
+    pub fn specs(&self) -> Vec<PartSpec> {
+        self.manifest.parts.iter().map(|p| p.spec.clone()).collect()
+    }
+
+    /// A session set for one inference thread (the one made while loading, then new ones).
+    pub fn sessions(&self) -> Result<Sessions, StartupError> {
+        let spare = self
+            .spare
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
+            .take();
+        match spare {
+            Some(s) => Ok(s),
+            None => self.create_sessions(),
+        }
+    }
+
+    fn create_sessions(&self) -> Result<Sessions, StartupError> {
+        let parts = self
+            .manifest
+            .parts
+            .iter()
+            .zip(&self.onnx)
+            .map(|(part, bytes)| {
+                let fail = |reason: String| StartupError::ModelFile {
+                    path: part.path.clone(),
+                    reason,
+                };
+                let session = self
+                    .session_builder()
+                    .map_err(|e| fail(format!("cannot configure ONNX Runtime: {e}")))?
+                    .commit_from_memory(bytes)
+                    .map_err(|e| fail(format!("ONNX Runtime cannot load it: {e}")))?;
+                PartSession::new(session, &part.spec).map_err(fail)
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(Sessions { parts })
+    }
+
+    fn session_builder(&self) -> ort::Result<ort::session::builder::SessionBuilder> {
+        let builder = Session::builder(&self.env)?
+            .with_optimization_level(GraphOptimizationLevel::Level3)
+            .map_err(plain)?
+            .with_intra_threads(self.intra_op_threads)
+            .map_err(plain)?
+            .with_inter_threads(1)
+            .map_err(plain)?;
+        match self.provider {
+            Provider::Cpu => Ok(builder),
+            Provider::Cuda => cuda_builder(builder),
+        }
+    }
+}
+
+/// Drops the builder that ort hands back for error recovery.
+fn plain(e: ort::Error<ort::session::builder::SessionBuilder>) -> ort::Error {
+    e.into()
+}
+
+#[cfg(feature = "cuda")]
+fn cuda_builder(
+    builder: ort::session::builder::SessionBuilder,
+) -> ort::Result<ort::session::builder::SessionBuilder> {
+    builder
+        .with_execution_providers([ort::ep::CUDA::default().build().error_on_failure()])
+        .map_err(plain)
+}
+
+#[cfg(not(feature = "cuda"))]
+fn cuda_builder(
+    _builder: ort::session::builder::SessionBuilder,
+) -> ort::Result<ort::session::builder::SessionBuilder> {
+    Err(ort::Error::new(
+        "this binary was built without the `cuda` cargo feature",
+    ))
+}
+
+/// Refuses a provider that cannot work, before any session is made: no silent CPU fallback.
+fn check_provider(provider: Provider) -> Result<(), StartupError> {
+    match provider {
+        Provider::Cpu => Ok(()),
+        #[cfg(not(feature = "cuda"))]
+        Provider::Cuda => Err(StartupError::Provider {
+            provider: "cuda".into(),
+            reason: "this binary was built without the `cuda` cargo feature; rebuild with \
+                     `cargo build --release --features cuda` or use --provider cpu"
+                .into(),
+        }),
+        #[cfg(feature = "cuda")]
+        Provider::Cuda => {
+            use ort::ep::ExecutionProvider;
+            match ort::ep::CUDA::is_available() {
+                Ok(true) => Ok(()),
+                Ok(false) => Err(StartupError::Provider {
+                    provider: "cuda".into(),
+                    reason: "the loaded ONNX Runtime library has no CUDA provider; install the \
+                             onnxruntime-gpu==1.31.1 wheel (libonnxruntime_providers_cuda.so and \
+                             libonnxruntime_providers_shared.so beside the main library)"
+                        .into(),
+                }),
+                Err(e) => Err(StartupError::Provider {
+                    provider: "cuda".into(),
+                    reason: e.to_string(),
+                }),
+            }
+        }
+    }
+}
+
+/// One part's session, with its input order resolved.
+pub struct PartSession {
+    /// The ONNX Runtime session.
+    session: Session,
+    /// Vector length d.
+    d: usize,
+    /// Whether the session's first input is `values` (else `mask` comes first).
+    values_first: bool,
+}
+
+impl PartSession {
+    /// Checks the session's tensors against the contract (names, float32, [N, d] with dynamic N).
+    fn new(session: Session, spec: &PartSpec) -> Result<PartSession, String> {
+        let d = spec.d();
+        let describe = |ty: &ValueType| format!("{ty:?}");
+        let check = |what: &str, ty: &ValueType| -> Result<(), String> {
+            match ty {
+                ValueType::Tensor {
+                    ty: TensorElementType::Float32,
+                    shape,
+                    ..
+                } if shape.len() == 2 && shape[0] < 0 && shape[1] == d as i64 => Ok(()),
+                other => Err(format!(
+                    "tensor {what} must be float32 [N, {d}] with a dynamic batch axis \
+                     (CONTRACT section 5), the file has {}",
+                    describe(other)
+                )),
+            }
+        };
+        let inputs: Vec<&str> = session.inputs().iter().map(|o| o.name()).collect();
+        let values_first = match inputs.as_slice() {
+            ["values", "mask"] => true,
+            ["mask", "values"] => false,
+            other => {
+                return Err(format!(
+                    "inputs must be `values` and `mask` (CONTRACT section 5), the file has {other:?}"
+                ));
+            }
+        };
+        for o in session.inputs() {
+            check(o.name(), o.dtype())?;
+        }
+        let outputs: Vec<&str> = session.outputs().iter().map(|o| o.name()).collect();
+        if outputs != ["imputed"] {
+            return Err(format!(
+                "outputs must be exactly `imputed` (CONTRACT section 5), the file has {outputs:?}"
+            ));
+        }
+        check("imputed", session.outputs()[0].dtype())?;
+        Ok(PartSession {
+            session,
+            d,
+            values_first,
+        })
+    }
+
+    /// Vector length d of this part.
+    pub fn d(&self) -> usize {
+        self.d
+    }
+
+    /// Runs `rows` rows (`values`, `mask`: `rows × d`, row-major) and appends the
+    /// `rows × d` outputs to `out`.
+    pub fn run(
+        &mut self,
+        values: &[f32],
+        mask: &[f32],
+        rows: usize,
+        out: &mut Vec<f32>,
+    ) -> Result<(), String> {
+        let n = rows * self.d;
+        if values.len() != n || mask.len() != n {
+            return Err(format!(
+                "batch of {rows} rows needs {n} values, got {} values and {} mask entries",
+                values.len(),
+                mask.len()
+            ));
+        }
+        let shape = [rows, self.d];
+        let v = TensorRef::from_array_view((shape, values)).map_err(|e| e.to_string())?;
+        let m = TensorRef::from_array_view((shape, mask)).map_err(|e| e.to_string())?;
+        let inputs = if self.values_first {
+            ort::inputs![v, m]
+        } else {
+            ort::inputs![m, v]
+        };
+        let outputs = self.session.run(inputs).map_err(|e| e.to_string())?;
+        let (out_shape, data) = outputs[0]
+            .try_extract_tensor::<f32>()
+            .map_err(|e| e.to_string())?;
+        if out_shape.len() != 2 || data.len() != n {
+            return Err(format!(
+                "model returned shape {:?} for a batch of {rows} × {}",
+                &out_shape[..],
+                self.d
+            ));
+        }
+        out.extend_from_slice(data);
+        Ok(())
+    }
+}
+
+/// One inference thread's sessions, one per part in manifest order.
+pub struct Sessions {
+    /// Per part, manifest order.
+    pub parts: Vec<PartSession>,
+}
+
+impl Sessions {
+    /// Runs every part at batch 1 and at `max_batch` (allocates ORT's buffers up front) and
+    /// checks that the outputs are finite.
+    pub fn warm_up(&mut self, max_batch: usize) -> Result<(), String> {
+        for part in &mut self.parts {
+            for rows in [1, max_batch.max(1)] {
+                let n = rows * part.d();
+                let values = vec![0.5f32; n];
+                // Alternate observed / missing entries, as real inputs do.
+                let mask: Vec<f32> = (0..n).map(|i| (i % 3 == 0) as u8 as f32).collect();
+                let mut out = Vec::with_capacity(n);
+                part.run(&values, &mask, rows, &mut out)?;
+                if let Some(bad) = out.iter().find(|v| !v.is_finite()) {
+                    return Err(format!("warm-up produced a non-finite output {bad}"));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn library_names() {
+        assert!(is_ort_library_name("libonnxruntime.so"));
+        assert!(is_ort_library_name("libonnxruntime.so.1.31.1"));
+        assert!(!is_ort_library_name("libonnxruntime_providers_cuda.so"));
+        assert!(!is_ort_library_name("libonnxruntime.so.bak"));
+    }
+
+    #[test]
+    fn explicit_missing_library_is_a_clear_error() {
+        let err = locate_ort_library(Some(Path::new("/nonexistent/libonnxruntime.so")))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("scripts/setup"), "{err}");
+        assert!(err.contains("pip install onnxruntime==1.31.1"), "{err}");
+        assert!(err.contains("/nonexistent/libonnxruntime.so"), "{err}");
+    }
+}

@@ -1,0 +1,281 @@
+//! Serving: binds the listeners and runs HTTP and gRPC until a shutdown future resolves, then
+//! drains (readiness false, new work refused, admitted work answered) within a timeout.
+//! Tests pass listeners bound to port 0 and their own shutdown future (mini-redis style).
+
+use std::{
+    future::{Future, IntoFuture},
+    net::SocketAddr,
+    sync::atomic::{AtomicU64, Ordering},
+    time::{Duration, Instant},
+};
+
+use axum::serve::ListenerExt;
+use tokio::{net::TcpListener, sync::watch, task::JoinHandle};
+use tokio_stream::{StreamExt, wrappers::TcpListenerStream};
+use tonic_health::ServingStatus;
+
+use crate::{
+    core::Core,
+    error::StartupError,
+    grpc::{self, SERVICE_NAME},
+    http,
+};
+
+/// The sockets the server listens on.
+#[derive(Debug)]
+pub struct Listeners {
+    /// HTTP API (also /metrics).
+    pub http: TcpListener,
+    /// gRPC.
+    pub grpc: TcpListener,
+    /// Optional separate /metrics listener.
+    pub metrics: Option<TcpListener>,
+}
+
+impl Listeners {
+    /// Binds the three addresses (metrics optional).
+    pub async fn bind(
+        http: SocketAddr,
+        grpc: SocketAddr,
+        metrics: Option<SocketAddr>,
+    ) -> Result<Listeners, StartupError> {
+        let bind = |addr: SocketAddr, what: &'static str| async move {
+            TcpListener::bind(addr)
+                .await
+                .map_err(|source| StartupError::Io {
+                    context: format!("cannot listen for {what} on {addr}"),
+                    source,
+                })
+        };
+        Ok(Listeners {
+            http: bind(http, "HTTP").await?,
+            grpc: bind(grpc, "gRPC").await?,
+            metrics: match metrics {
+                Some(a) => Some(bind(a, "metrics").await?),
+                None => None,
+            },
+        })
+    }
+}
+
+/// Server settings that are not the core's.
+#[derive(Clone, Debug)]
+pub struct ServerOptions {
+    /// Largest request body / gRPC message in bytes.
+    pub max_body_bytes: usize,
+    /// Time allowed to finish admitted work after the shutdown signal.
+    pub drain_timeout: Duration,
+}
+
+impl Default for ServerOptions {
+    fn default() -> Self {
+        ServerOptions {
+            max_body_bytes: 4 * 1024 * 1024,
+            drain_timeout: Duration::from_secs(10),
+        }
+    }
+}
+
+/// A fresh request id: 16 hex digits, unique within the process and unlikely to repeat
+/// across restarts (seeded by the start time and pid).
+pub fn request_id() -> String {
+    static SEED: std::sync::OnceLock<u64> = std::sync::OnceLock::new();
+    static COUNTER: AtomicU64 = AtomicU64::new(0);
+    let seed = *SEED.get_or_init(|| {
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_nanos() as u64)
+            .unwrap_or(0);
+        nanos ^ (u64::from(std::process::id()) << 40)
+    });
+    let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+    // A multiplicative mix so consecutive ids do not look consecutive.
+    format!(
+        "{:016x}",
+        seed.wrapping_add(n.wrapping_mul(0x9e37_79b9_7f4a_7c15))
+    )
+}
+
+/// Waits until the watch turns true (or its sender is gone).
+async fn until_true(mut rx: watch::Receiver<bool>) {
+    let _ = rx.wait_for(|v| *v).await;
+}
+
+/// Serves HTTP and gRPC on `listeners` until `shutdown` resolves, then drains: readiness
+/// goes false (HTTP /readyz 503, gRPC health NOT_SERVING), new requests are refused with
+/// 503 / UNAVAILABLE, admitted ones are answered, and the servers stop, all within
+/// `options.drain_timeout`.
+pub async fn run(
+    core: Core,
+    listeners: Listeners,
+    options: ServerOptions,
+    shutdown: impl Future<Output = ()>,
+) -> Result<(), StartupError> {
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let http_addr = listeners.http.local_addr().ok();
+    let grpc_addr = listeners.grpc.local_addr().ok();
+
+    let app = http::router(core.clone(), options.max_body_bytes);
+    let http_listener = listeners.http.tap_io(|tcp| {
+        // Small request/response exchanges: never wait for Nagle.
+        let _ = tcp.set_nodelay(true);
+    });
+    let http_task: JoinHandle<std::io::Result<()>> = tokio::spawn(
+        axum::serve(http_listener, app)
+            .with_graceful_shutdown(until_true(stop_rx.clone()))
+            .into_future(),
+    );
+
+    let metrics_task = listeners.metrics.map(|l| {
+        let app = http::metrics_router(core.clone());
+        tokio::spawn(
+            axum::serve(l, app)
+                .with_graceful_shutdown(until_true(stop_rx.clone()))
+                .into_future(),
+        )
+    });
+
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health
+        .set_service_status(SERVICE_NAME, ServingStatus::Serving)
+        .await;
+    let reflection_v1 = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(grpc::pb::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .map_err(|e| StartupError::Config(format!("gRPC reflection: {e}")))?;
+    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(grpc::pb::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()
+        .map_err(|e| StartupError::Config(format!("gRPC reflection: {e}")))?;
+    let incoming = TcpListenerStream::new(listeners.grpc).map(|conn| {
+        if let Ok(tcp) = &conn {
+            let _ = tcp.set_nodelay(true);
+        }
+        conn
+    });
+    let grpc_service = grpc::Service::new(core.clone()).into_server(options.max_body_bytes);
+    let grpc_task = tokio::spawn(
+        tonic::transport::Server::builder()
+            .add_service(health_service)
+            .add_service(reflection_v1)
+            .add_service(reflection_v1alpha)
+            .add_service(grpc_service)
+            .serve_with_incoming_shutdown(incoming, until_true(stop_rx.clone())),
+    );
+
+    tracing::info!(
+        http = ?http_addr,
+        grpc = ?grpc_addr,
+        model = %core.info().id,
+        provider = core.info().provider,
+        "serving"
+    );
+
+    // Serve until the shutdown signal (a server that dies early is an error).
+    let mut http_task = http_task;
+    let mut grpc_task = grpc_task;
+    tokio::select! {
+        _ = shutdown => {}
+        r = &mut http_task => {
+            return Err(StartupError::Io {
+                context: "HTTP server stopped".into(),
+                source: flatten(r),
+            });
+        }
+        r = &mut grpc_task => {
+            let reason = match r {
+                Ok(Ok(())) => "stopped".to_string(),
+                Ok(Err(e)) => e.to_string(),
+                Err(e) => e.to_string(),
+            };
+            return Err(StartupError::Io {
+                context: "gRPC server stopped".into(),
+                source: std::io::Error::other(reason),
+            });
+        }
+    }
+
+    let started = Instant::now();
+    tracing::info!(
+        drain_timeout_ms = options.drain_timeout.as_millis() as u64,
+        "shutdown signal received"
+    );
+    core.begin_drain();
+    health.set_service_status("", ServingStatus::NotServing).await;
+    health
+        .set_service_status(SERVICE_NAME, ServingStatus::NotServing)
+        .await;
+    let idle = core.wait_idle(options.drain_timeout).await;
+    // Stop accepting; let connections finish what they have.
+    let _ = stop_tx.send(true);
+    let left = options.drain_timeout.saturating_sub(started.elapsed());
+    let mut tasks: Vec<JoinHandle<()>> = vec![
+        tokio::spawn(async move {
+            let _ = http_task.await;
+        }),
+        tokio::spawn(async move {
+            let _ = grpc_task.await;
+        }),
+    ];
+    if let Some(t) = metrics_task {
+        tasks.push(tokio::spawn(async move {
+            let _ = t.await;
+        }));
+    }
+    let all = async {
+        for t in &mut tasks {
+            let _ = t.await;
+        }
+    };
+    let finished = tokio::time::timeout(left.max(Duration::from_millis(50)), all)
+        .await
+        .is_ok();
+    if !(idle && finished) {
+        tracing::warn!(
+            in_flight = core.in_flight(),
+            "drain timeout reached; closing remaining connections"
+        );
+        for t in &tasks {
+            t.abort();
+        }
+    }
+    tracing::info!(
+        drained_in_ms = started.elapsed().as_millis() as u64,
+        "stopped"
+    );
+    Ok(())
+}
+
+fn flatten(r: Result<std::io::Result<()>, tokio::task::JoinError>) -> std::io::Error {
+    match r {
+        Ok(Ok(())) => std::io::Error::other("stopped unexpectedly"),
+        Ok(Err(e)) => e,
+        Err(e) => std::io::Error::other(e.to_string()),
+    }
+}
+
+/// Resolves on SIGTERM or SIGINT (Ctrl-C).
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        if tokio::signal::ctrl_c().await.is_err() {
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {}
+        _ = term => {}
+    }
+}

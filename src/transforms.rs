@@ -1,0 +1,402 @@
+//! Separation, rotation, reduction, normalization and their inverses (docs/CONTRACT.md
+//! sections 2-4 and 6), in float64, mirroring `trainer/sdrgain/transforms.py` operation by
+//! operation so that the golden fixtures agree to rounding.
+//!
+//! Everything works on one pose and one part at a time into fixed-size arrays: no allocation
+//! on the request path.
+
+use serde::Serialize;
+
+use crate::layout::{CanonicalPose, OP18_LEN};
+
+/// Largest part vector length (2 × 18 keypoints); parts are at most the whole pose.
+pub const MAX_D: usize = 2 * OP18_LEN;
+
+/// The constants of one part, from the manifest (validated against CONTRACT section 2).
+#[derive(Clone, Debug, PartialEq)]
+pub struct PartSpec {
+    /// Part name ("head" or "body").
+    pub name: &'static str,
+    /// OpenPose-18 indices, in the order of the part's vector.
+    pub indices: Vec<usize>,
+    /// Rotation anchors as positions inside `indices`: (centre, other end).
+    pub anchors: (usize, usize),
+    /// Normalization span: the observed extent maps to 1/span of [0, 1].
+    pub span: f64,
+    /// Fewer observed keypoints than this: the part is not completed.
+    pub min_observed: usize,
+    /// Observed extent (rotated pixels) below this: the part is not completed.
+    pub min_extent_px: f64,
+}
+
+impl PartSpec {
+    /// Keypoints in the part.
+    pub fn n(&self) -> usize {
+        self.indices.len()
+    }
+
+    /// Length of the part's vector, `[x_1..x_n, y_1..y_n]`.
+    pub fn d(&self) -> usize {
+        2 * self.indices.len()
+    }
+}
+
+/// What happened to a part (CONTRACT section 4).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Status {
+    /// Some keypoints missing, enough observed: the model completes it.
+    Imputed,
+    /// Nothing missing: the model is not run.
+    Complete,
+    /// Fewer than `min_observed` keypoints observed: missing ones stay missing.
+    TooFewObserved,
+    /// Observed extent below `min_extent_px`: missing ones stay missing.
+    #[serde(rename = "degenerate_extent")]
+    Degenerate,
+}
+
+impl Status {
+    /// The name used in JSON, metrics and fixtures.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Status::Imputed => "imputed",
+            Status::Complete => "complete",
+            Status::TooFewObserved => "too_few_observed",
+            Status::Degenerate => "degenerate_extent",
+        }
+    }
+
+    /// Every status, for metric pre-registration.
+    pub const ALL: [Status; 4] = [
+        Status::Imputed,
+        Status::Complete,
+        Status::TooFewObserved,
+        Status::Degenerate,
+    ];
+}
+
+/// The per-pose quantities that the inverse needs.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Frame {
+    /// Rotation angle in radians, in (−π/2, π/2]; 0 when an anchor is missing.
+    pub theta: f64,
+    /// Rotation centre (the centre anchor); (0, 0) when an anchor is missing.
+    pub centre: [f64; 2],
+    /// Normalization origin per axis, in rotated pixels.
+    pub origin: [f64; 2],
+    /// Isotropic normalization scale k (rotated pixels per unit), the same for both axes.
+    pub scale: f64,
+    /// The part's status.
+    pub status: Status,
+}
+
+/// Forward transform of one part of one pose.
+#[derive(Clone, Copy, Debug)]
+pub struct Forward {
+    /// Frame for the inverse.
+    pub frame: Frame,
+    /// `d` = 2n, the length of the vectors below.
+    pub d: usize,
+    /// Rotated, reduced vector `[x'_1..x'_n, y'_1..y'_n]`, 0 at missing entries.
+    pub rotated: [f64; MAX_D],
+    /// 1 observed, 0 missing, same layout.
+    pub mask: [f64; MAX_D],
+    /// Normalized vector, 0 at missing entries.
+    pub normalized: [f64; MAX_D],
+}
+
+impl Forward {
+    /// The meaningful part of `rotated`.
+    pub fn rotated(&self) -> &[f64] {
+        &self.rotated[..self.d]
+    }
+    /// The meaningful part of `mask`.
+    pub fn mask(&self) -> &[f64] {
+        &self.mask[..self.d]
+    }
+    /// The meaningful part of `normalized`.
+    pub fn normalized(&self) -> &[f64] {
+        &self.normalized[..self.d]
+    }
+}
+
+/// Rotation angle and centre (CONTRACT 3.1): θ = arctan(dy/dx) folded onto (−π/2, π/2], so a
+/// person seen from behind stays upright; θ = 0, centre (0, 0) without both distinct anchors.
+pub fn rotation(pose: &CanonicalPose, spec: &PartSpec) -> (f64, [f64; 2]) {
+    let r = spec.indices[spec.anchors.0];
+    let l = spec.indices[spec.anchors.1];
+    if !(pose.observed[r] && pose.observed[l]) {
+        return (0.0, [0.0, 0.0]);
+    }
+    let dx = pose.xy[l][0] - pose.xy[r][0];
+    let dy = pose.xy[l][1] - pose.xy[r][1];
+    if dx == 0.0 && dy == 0.0 {
+        return (0.0, [0.0, 0.0]);
+    }
+    let mut theta = dy.atan2(dx);
+    // The same two folds, in the same order, as the trainer.
+    if theta > std::f64::consts::FRAC_PI_2 {
+        theta -= std::f64::consts::PI;
+    }
+    if theta <= -std::f64::consts::FRAC_PI_2 {
+        theta += std::f64::consts::PI;
+    }
+    (theta, pose.xy[r])
+}
+
+/// Rotates a point by −θ about `centre`; the result is relative to the centre (CONTRACT 3.2).
+#[inline]
+pub fn rotate(p: [f64; 2], cos: f64, sin: f64, centre: [f64; 2]) -> [f64; 2] {
+    let px = p[0] - centre[0];
+    let py = p[1] - centre[1];
+    [cos * px + sin * py, -sin * px + cos * py]
+}
+
+/// Inverse of [`rotate`] (CONTRACT 6).
+#[inline]
+pub fn unrotate(r: [f64; 2], cos: f64, sin: f64, centre: [f64; 2]) -> [f64; 2] {
+    [
+        centre[0] + cos * r[0] - sin * r[1],
+        centre[1] + sin * r[0] + cos * r[1],
+    ]
+}
+
+/// Separation, rotation, reduction and observed-keypoint normalization of one part
+/// (CONTRACT sections 2-4).
+pub fn forward(pose: &CanonicalPose, spec: &PartSpec) -> Forward {
+    let n = spec.n();
+    let d = 2 * n;
+    let (theta, centre) = rotation(pose, spec);
+    let (sin, cos) = theta.sin_cos();
+    let mut rotated = [0.0; MAX_D];
+    let mut mask = [0.0; MAX_D];
+    let mut count = 0usize;
+    let (mut lo_x, mut lo_y) = (f64::INFINITY, f64::INFINITY);
+    let (mut hi_x, mut hi_y) = (f64::NEG_INFINITY, f64::NEG_INFINITY);
+    for (j, &k) in spec.indices.iter().enumerate() {
+        if !pose.observed[k] {
+            continue;
+        }
+        let [x, y] = rotate(pose.xy[k], cos, sin, centre);
+        rotated[j] = x;
+        rotated[n + j] = y;
+        mask[j] = 1.0;
+        mask[n + j] = 1.0;
+        count += 1;
+        lo_x = lo_x.min(x);
+        hi_x = hi_x.max(x);
+        lo_y = lo_y.min(y);
+        hi_y = hi_y.max(y);
+    }
+    let extent = (hi_x - lo_x).max(hi_y - lo_y);
+    // Precedence as in the trainer: too few observed, then degenerate, then complete.
+    let status = if count < spec.min_observed {
+        Status::TooFewObserved
+    } else if !(extent >= spec.min_extent_px) {
+        Status::Degenerate
+    } else if count == n {
+        Status::Complete
+    } else {
+        Status::Imputed
+    };
+    let usable = matches!(status, Status::Imputed | Status::Complete);
+    let k = if usable { spec.span * extent } else { 1.0 };
+    let mid = if usable {
+        [0.5 * (lo_x + hi_x), 0.5 * (lo_y + hi_y)]
+    } else {
+        [0.0, 0.0]
+    };
+    let origin = [mid[0] - 0.5 * k, mid[1] - 0.5 * k];
+    let mut normalized = [0.0; MAX_D];
+    for j in 0..n {
+        if mask[j] != 0.0 {
+            normalized[j] = (rotated[j] - origin[0]) / k;
+            normalized[n + j] = (rotated[n + j] - origin[1]) / k;
+        }
+    }
+    Forward {
+        frame: Frame {
+            theta,
+            centre,
+            origin,
+            scale: k,
+            status,
+        },
+        d,
+        rotated,
+        mask,
+        normalized,
+    }
+}
+
+/// Inverse and merge (CONTRACT 6) for a part with status `Imputed`: every missing keypoint of
+/// the part gets the model's position in `completed` and its flag set in `imputed`. Observed
+/// keypoints are not touched (the caller copies them from the request).
+pub fn inverse_into(
+    pose: &CanonicalPose,
+    spec: &PartSpec,
+    frame: &Frame,
+    model_output: &[f32],
+    completed: &mut [[f64; 2]; OP18_LEN],
+    imputed: &mut [bool; OP18_LEN],
+) {
+    if frame.status != Status::Imputed {
+        return;
+    }
+    let n = spec.n();
+    let (sin, cos) = frame.theta.sin_cos();
+    let k = frame.scale;
+    for (j, &idx) in spec.indices.iter().enumerate() {
+        if pose.observed[idx] {
+            continue;
+        }
+        let xr = f64::from(model_output[j]) * k + frame.origin[0];
+        let yr = f64::from(model_output[n + j]) * k + frame.origin[1];
+        completed[idx] = unrotate([xr, yr], cos, sin, frame.centre);
+        imputed[idx] = true;
+    }
+}
+
+/// Maps a normalized vector back to image pixels for every keypoint of the part (the
+/// trainer's `inverse`); used by tests for round trips.
+pub fn inverse_all(spec: &PartSpec, frame: &Frame, values: &[f64]) -> Vec<[f64; 2]> {
+    let n = spec.n();
+    let (sin, cos) = frame.theta.sin_cos();
+    (0..n)
+        .map(|j| {
+            let xr = values[j] * frame.scale + frame.origin[0];
+            let yr = values[n + j] * frame.scale + frame.origin[1];
+            unrotate([xr, yr], cos, sin, frame.centre)
+        })
+        .collect()
+}
+
+/// The contract's two parts (CONTRACT section 2) with the served defaults; the manifest must
+/// agree with these indices and anchors.
+pub fn contract_parts() -> Vec<PartSpec> {
+    vec![
+        PartSpec {
+            name: "head",
+            indices: vec![0, 14, 15, 16, 17],
+            anchors: (3, 4),
+            span: 6.0,
+            min_observed: 2,
+            min_extent_px: 1.0,
+        },
+        PartSpec {
+            name: "body",
+            indices: (1..=13).collect(),
+            anchors: (1, 4),
+            span: 6.0,
+            min_observed: 3,
+            min_extent_px: 1.0,
+        },
+    ]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pose_from(points: &[(usize, f64, f64)]) -> CanonicalPose {
+        let mut p = CanonicalPose {
+            xy: [[0.0; 2]; OP18_LEN],
+            observed: [false; OP18_LEN],
+        };
+        for &(i, x, y) in points {
+            p.xy[i] = [x, y];
+            p.observed[i] = true;
+        }
+        p
+    }
+
+    #[test]
+    fn angle_is_acute_and_back_facing_stays_upright() {
+        let head = &contract_parts()[0];
+        // l_ear to the right of r_ear, level: θ = 0.
+        let p = pose_from(&[(16, 10.0, 5.0), (17, 20.0, 5.0)]);
+        assert_eq!(rotation(&p, head), (0.0, [10.0, 5.0]));
+        // Seen from behind: l_ear to the left; atan2 gives π, folded to 0.
+        let p = pose_from(&[(16, 20.0, 5.0), (17, 10.0, 5.0)]);
+        assert_eq!(rotation(&p, head).0, 0.0);
+        // Vertical: θ = π/2 both ways.
+        let p = pose_from(&[(16, 10.0, 5.0), (17, 10.0, 9.0)]);
+        assert_eq!(rotation(&p, head).0, std::f64::consts::FRAC_PI_2);
+        let p = pose_from(&[(16, 10.0, 9.0), (17, 10.0, 5.0)]);
+        assert_eq!(rotation(&p, head).0, std::f64::consts::FRAC_PI_2);
+        // Coincident anchors or a missing one: no rotation, centre 0.
+        let p = pose_from(&[(16, 10.0, 5.0), (17, 10.0, 5.0)]);
+        assert_eq!(rotation(&p, head), (0.0, [0.0, 0.0]));
+        let p = pose_from(&[(16, 10.0, 5.0)]);
+        assert_eq!(rotation(&p, head), (0.0, [0.0, 0.0]));
+    }
+
+    #[test]
+    fn statuses() {
+        let head = &contract_parts()[0];
+        let all = pose_from(&[
+            (0, 15.0, 10.0),
+            (14, 13.0, 8.0),
+            (15, 17.0, 8.0),
+            (16, 10.0, 9.0),
+            (17, 20.0, 9.0),
+        ]);
+        assert_eq!(forward(&all, head).frame.status, Status::Complete);
+        let one = pose_from(&[(0, 15.0, 10.0)]);
+        assert_eq!(forward(&one, head).frame.status, Status::TooFewObserved);
+        let tiny = pose_from(&[(0, 15.0, 10.0), (14, 15.5, 10.5)]);
+        assert_eq!(forward(&tiny, head).frame.status, Status::Degenerate);
+        let ok = pose_from(&[(0, 15.0, 10.0), (14, 13.0, 8.0), (16, 10.0, 9.0)]);
+        let f = forward(&ok, head);
+        assert_eq!(f.frame.status, Status::Imputed);
+        // Isotropic scale span × extent, observed box centred in [0, 1].
+        assert!(f.frame.scale > 0.0);
+        let xs: Vec<f64> = (0..5)
+            .filter(|&j| f.mask[j] == 1.0)
+            .map(|j| f.normalized[j])
+            .collect();
+        let lo = xs.iter().cloned().fold(f64::INFINITY, f64::min);
+        let hi = xs.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        assert!((0.5 * (lo + hi) - 0.5).abs() < 1e-12);
+        // Missing entries are 0 in every vector.
+        assert_eq!(f.normalized[2], 0.0);
+        assert_eq!(f.rotated[2], 0.0);
+        assert_eq!(f.mask[2], 0.0);
+    }
+
+    #[test]
+    fn complete_but_degenerate_is_degenerate() {
+        // The trainer gives degenerate precedence over complete.
+        let head = &contract_parts()[0];
+        let p = pose_from(&[
+            (0, 5.0, 5.0),
+            (14, 5.0, 5.0),
+            (15, 5.0, 5.0),
+            (16, 5.0, 5.0),
+            (17, 5.0, 5.0),
+        ]);
+        assert_eq!(forward(&p, head).frame.status, Status::Degenerate);
+    }
+
+    #[test]
+    fn inverse_of_forward_recovers_observed() {
+        let body = &contract_parts()[1];
+        let p = pose_from(&[
+            (1, 100.0, 50.0),
+            (2, 80.0, 52.0),
+            (5, 121.0, 47.0),
+            (8, 90.0, 150.0),
+            (11, 110.0, 151.0),
+        ]);
+        let f = forward(&p, body);
+        assert_eq!(f.frame.status, Status::Imputed);
+        let back = inverse_all(body, &f.frame, f.normalized());
+        for (j, &idx) in body.indices.iter().enumerate() {
+            if p.observed[idx] {
+                assert!((back[j][0] - p.xy[idx][0]).abs() < 1e-9);
+                assert!((back[j][1] - p.xy[idx][1]).abs() < 1e-9);
+            }
+        }
+    }
+}

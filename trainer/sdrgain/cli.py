@@ -1,0 +1,153 @@
+"""Command line: `python -m sdrgain train|fixtures|evaluate ...` (run from trainer/)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import data as D
+from . import masks as M
+from . import transforms as T
+from .train import DEFAULT_MIX, Sampler, TrainConfig, train
+
+REPO = Path(__file__).resolve().parents[2]
+DEFAULT_DATA = REPO.parent / "shared" / "data" / "person_keypoints_train2017.json.gz"
+DEFAULT_MODEL = REPO / "models" / "sdr-gain-coco"
+DEFAULT_FIXTURES = REPO / "tests" / "fixtures" / "golden.json"
+
+# The served model's settings where they differ from the paper's defaults (see MODEL_CARD.md).
+SERVED = {"iterations": 20000, "batch_size": 512, "l1_reduction": "mean", "hidden_weight": 100.0,
+          "adversarial_weight": 0.1}
+
+
+def add_train_options(ap: argparse.ArgumentParser) -> None:
+    """One option per TrainConfig field, defaulting to the paper's value."""
+    for f in dataclasses.fields(TrainConfig):
+        if f.name in ("part", "mix"):
+            continue
+        default = f.default
+        flag = "--" + f.name.replace("_", "-")
+        if f.name == "residual":
+            ap.add_argument(flag, choices=["auto", "yes", "no"], default="auto",
+                            help="residual sum of layers 4 and 8 (auto: head no, body yes)")
+        else:
+            ap.add_argument(flag, type=type(default), default=default, help=f"default {default!r}")
+    ap.add_argument("--mix", default=",".join(f"{k}={v}" for k, v in DEFAULT_MIX.items()),
+                    help="mask mixture weights for --mask mixture, e.g. keypoint=0.4,real=0.4,legs=0.1,arm=0.1")
+    ap.add_argument("--served", action="store_true",
+                    help=f"use the shipped model's settings: {SERVED}")
+
+
+def config_from(args, part: str) -> TrainConfig:
+    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
+              if f.name not in ("part", "mix", "residual")}
+    if args.served:
+        values.update(SERVED)
+    residual = {"auto": None, "yes": True, "no": False}[args.residual]
+    mix = {k: float(v) for k, v in (kv.split("=") for kv in args.mix.split(","))}
+    return TrainConfig(part=part, mix=mix, residual=residual, **values)
+
+
+def load_split(path: Path, seed: int):
+    poses = D.load_coco(path)
+    train_idx, test_idx = D.split(poses, seed)
+    return poses, train_idx, test_idx
+
+
+def cmd_train(args) -> int:
+    from . import export as E
+    from . import fixtures as FX
+
+    t0 = time.time()
+    poses, tr, te = load_split(args.data, args.split_seed)
+    train_set, test_set = poses.subset(tr), poses.subset(te)
+    patterns = M.real_patterns(train_set.obs)
+    parts = T.default_parts()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    records, fill = {}, None
+    for name, p in parts.items():
+        cfg = config_from(args, name)
+        pool = train_set.subset(train_set.complete(p.indices))
+        print(f"{name}: {len(pool)} training persons with the part fully labelled", file=sys.stderr)
+        served, record = train(Sampler(pool.xy, p, cfg, patterns), cfg, progress=not args.quiet)
+        path = out / f"{name}.onnx"
+        E.export_onnx(served, p.d, path)
+        diff = E.parity(served, path, p.d)
+        if diff > 1e-5:
+            raise SystemExit(f"{path}: onnxruntime and PyTorch differ by {diff:.2e} (> 1e-5)")
+        record["onnx_parity_max_abs"] = diff
+        record["final"] = record["history"][-1]
+        (out / f"train-{name}.json").write_text(json.dumps(record, indent=2) + "\n")
+        del record["history"]
+        records[name], fill = record, served.fill
+        print(f"{name}: trained in {record['seconds']:.0f} s, ORT parity {diff:.1e}", file=sys.stderr)
+    data_info = {"source": Path(args.data).name, "sha256": D.sha256(args.data),
+                 "persons": len(poses), "split": D.split_record(poses, tr, te, args.split_seed),
+                 "selection": "per part: training persons with every keypoint of the part labelled",
+                 "licence": "COCO annotations, CC BY 4.0, the COCO Consortium"}
+    E.write_manifest(out, args.name, args.version, parts, records, data_info, fill)
+    n = FX.write(out, Path(args.fixtures), test_set.xy, test_set.obs, M.real_patterns(test_set.obs),
+                 n=args.fixture_cases)
+    print(f"wrote {out}/manifest.json, {n} fixture cases to {args.fixtures} in {time.time() - t0:.0f} s",
+          file=sys.stderr)
+    return 0
+
+
+def cmd_fixtures(args) -> int:
+    from . import fixtures as FX
+
+    poses, _, te = load_split(args.data, args.split_seed)
+    test_set = poses.subset(te)
+    n = FX.write(Path(args.model), Path(args.fixtures), test_set.xy, test_set.obs,
+                 M.real_patterns(test_set.obs), n=args.fixture_cases)
+    print(f"wrote {n} cases to {args.fixtures}", file=sys.stderr)
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from . import evaluate as EV
+
+    return EV.main(args)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="sdrgain", description=__doc__)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+
+    def common(p):
+        p.add_argument("--data", type=Path, default=DEFAULT_DATA, help="COCO person_keypoints JSON (.json or .json.gz)")
+        p.add_argument("--split-seed", type=int, default=0, help="seed of the 8:2 person split")
+        p.add_argument("--fixtures", type=Path, default=DEFAULT_FIXTURES, help="golden fixture file to write")
+        p.add_argument("--fixture-cases", type=int, default=300)
+
+    t = sub.add_parser("train", help="train both generators, export ONNX + manifest + fixtures")
+    common(t)
+    t.add_argument("--out", type=Path, default=DEFAULT_MODEL, help="model directory to write")
+    t.add_argument("--name", default="sdr-gain-coco")
+    t.add_argument("--version", default="1.0.0")
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_train_options(t)
+    t.set_defaults(func=cmd_train)
+
+    f = sub.add_parser("fixtures", help="rewrite the golden fixtures from an exported model")
+    common(f)
+    f.add_argument("--model", type=Path, default=DEFAULT_MODEL)
+    f.set_defaults(func=cmd_fixtures)
+
+    e = sub.add_parser("evaluate", help="the paper's comparison table and ablations on our split")
+    e.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    e.add_argument("--split-seed", type=int, default=0)
+    e.add_argument("--model", type=Path, default=DEFAULT_MODEL)
+    e.add_argument("--out", type=Path, default=DEFAULT_MODEL, help="where evaluation.md/json go")
+    e.add_argument("--quick", action="store_true", help="small sizes (for tests)")
+    e.set_defaults(func=cmd_evaluate)
+
+    args = ap.parse_args(argv)
+    return args.func(args)

@@ -1,0 +1,119 @@
+"""ONNX export of the served generators and the manifest the server reads (CONTRACT.md 5, 7)."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+
+from . import layouts
+from . import transforms as T
+from .data import sha256
+from .model import Served
+
+OPSET = 17
+INPUTS = ("values", "mask")
+OUTPUT = "imputed"
+SCHEMA_VERSION = 1
+
+
+def export_onnx(served: Served, d: int, path: Path) -> None:
+    """One self-contained file with a dynamic batch axis."""
+    served = served.eval()
+    example = (torch.rand(4, d), (torch.rand(4, d) > 0.3).float())
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
+        torch.onnx.export(
+            served, example, str(path), input_names=list(INPUTS), output_names=[OUTPUT],
+            dynamic_axes={n: {0: "N"} for n in (*INPUTS, OUTPUT)}, opset_version=OPSET,
+            dynamo=False,
+        )
+    model = onnx.load(str(path))
+    onnx.checker.check_model(model)
+    if any(t.data_location == onnx.TensorProto.EXTERNAL for t in model.graph.initializer):
+        raise RuntimeError(f"{path}: has external data; the server needs a single file")
+
+
+def session(path: Path) -> ort.InferenceSession:
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    opts.inter_op_num_threads = 1
+    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+
+def ort_runner(path: Path):
+    sess = session(path)
+
+    def run(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        return sess.run([OUTPUT], {"values": values, "mask": mask})[0]
+
+    return run
+
+
+def parity(served: Served, path: Path, d: int, n: int = 2048, seed: int = 0) -> float:
+    """Largest |onnxruntime - PyTorch| over random inputs; the caller checks it against 1e-5."""
+    rng = np.random.default_rng(seed)
+    values = rng.random((n, d)).astype(np.float32)
+    mask = (rng.random((n, d)) > 0.3).astype(np.float32)
+    with torch.no_grad():
+        want = served(torch.from_numpy(values), torch.from_numpy(mask)).numpy()
+    got = ort_runner(path)(values, mask)
+    return float(np.abs(got - want).max())
+
+
+def tensor_spec(d: int) -> dict:
+    spec = lambda name: {"name": name, "dtype": "float32", "shape": [None, d]}  # noqa: E731
+    return {"inputs": [spec(n) for n in INPUTS], "outputs": [spec(OUTPUT)]}
+
+
+def part_entry(p: T.PartParams, file: Path, train_record: dict) -> dict:
+    cfg = train_record["config"]
+    return {
+        "name": p.name,
+        "indices": list(p.indices),
+        "anchors": [p.indices[p.anchors[0]], p.indices[p.anchors[1]]],
+        "span": p.span,
+        "min_observed": p.min_observed,
+        "min_extent_px": p.min_extent_px,
+        "file": file.name,
+        "sha256": sha256(file),
+        **tensor_spec(p.d),
+        "network": {"hidden": cfg["hidden"], "layers": cfg["layers"], "residual": cfg["residual"]},
+        "column_scale": train_record["column_scale"],
+    }
+
+
+def write_manifest(out_dir: Path, name: str, version: str, parts: dict[str, T.PartParams],
+                   records: dict[str, dict], data_info: dict, fill: float,
+                   evaluation: dict | None = None) -> dict:
+    manifest = {
+        "schema_version": SCHEMA_VERSION,
+        "model": {"name": name, "version": version,
+                  "created": _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()},
+        "layout": "openpose18",
+        "keypoints": list(layouts.OPENPOSE18),
+        "normalization": {"mode": "observed", "fill": fill},
+        "parts": [part_entry(p, out_dir / f"{p.name}.onnx", records[p.name]) for p in parts.values()],
+        "training": {n: {k: v for k, v in r.items() if k != "column_scale"} for n, r in records.items()},
+        "data": data_info,
+        "evaluation": evaluation or {},
+    }
+    (out_dir / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    return manifest
+
+
+def load_parts(manifest: dict) -> dict[str, T.PartParams]:
+    """PartParams from a manifest (the inverse of part_entry's contract fields)."""
+    out = {}
+    for e in manifest["parts"]:
+        idx = tuple(e["indices"])
+        out[e["name"]] = T.PartParams(e["name"], idx, (idx.index(e["anchors"][0]), idx.index(e["anchors"][1])),
+                                      float(e["span"]), int(e["min_observed"]), float(e["min_extent_px"]))
+    return out

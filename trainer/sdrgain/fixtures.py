@@ -1,0 +1,88 @@
+"""Golden fixtures for the Rust server: real test poses, their masks, every intermediate vector,
+the ONNX model's raw output and the completed pose, all through `pipeline.complete` (the code
+path that training and evaluation use) with onnxruntime as the runner."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from . import masks as M
+from . import pipeline as PL
+from . import transforms as T
+from .export import load_parts, ort_runner
+
+TOLERANCE = {"intermediate": 1e-5, "pixels": 1e-3}
+
+
+def _floats(a) -> list:
+    return [float(v) for v in np.asarray(a).ravel()]
+
+
+def build_cases(xy: np.ndarray, labelled: np.ndarray, patterns: np.ndarray, n: int, seed: int = 0):
+    """(xy, observed) for n cases: complete and incomplete real poses under every mask kind,
+    plus edge cases (missing anchors, too few observed, degenerate extent, nothing missing)."""
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(xy), size=n, replace=len(xy) < n)
+    xy, labelled = xy[pick].copy(), labelled[pick].copy()
+    kinds = list(M.KINDS)
+    obs = labelled.copy()
+    for i in range(n):
+        kind = kinds[i % len(kinds)]
+        obs[i] &= M.make(kind, rng, 1, 0.3, patterns)[0]
+    # edge cases at fixed positions
+    obs[0] = labelled[0]  # as labelled
+    obs[1, [16, 17, 2, 5]] = False  # both anchor pairs missing: no rotation
+    obs[2, [0, 14, 15, 16]] = False  # head: one observed keypoint -> too_few_observed
+    obs[2, 17] = True
+    obs[3, :] = True  # nothing missing
+    xy[4, [0, 14, 15]] = xy[4, 16]  # head: observed points coincide -> degenerate_extent
+    obs[4, [0, 14, 15, 16]] = True
+    obs[4, 17] = False
+    return xy, obs
+
+
+def write(model_dir: Path, out: Path, xy: np.ndarray, labelled: np.ndarray, patterns: np.ndarray,
+          n: int = 300, seed: int = 0) -> int:
+    manifest_path = model_dir / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    parts = load_parts(manifest)
+    runners = {p["name"]: ort_runner(model_dir / p["file"]) for p in manifest["parts"]}
+    cxy, cobs = build_cases(xy, labelled, patterns, n, seed)
+    result = PL.complete(cxy, cobs, runners, parts)
+    cases = []
+    for i in range(n):
+        kps = []
+        for j in range(18):
+            if cobs[i, j]:
+                kps.append([float(cxy[i, j, 0]), float(cxy[i, j, 1]), 1.0])
+            elif j % 2:
+                kps.append(None)  # both spellings of "missing" are exercised
+            else:
+                kps.append([0.0, 0.0, 0.0])
+        case_parts = {}
+        for name, r in result.parts.items():
+            status = int(r.frame.status[i])
+            case_parts[name] = {
+                "status": T.STATUS_NAMES[status],
+                "theta": float(r.frame.theta[i]),
+                "centre": _floats(r.frame.centre[i]),
+                "origin": _floats(r.frame.origin[i]),
+                "scale": _floats(r.frame.scale[i]),
+                "rotated": _floats(r.rotated[i]),
+                "mask": _floats(r.mask[i]),
+                "normalized": _floats(r.normalized[i]),
+                "model_output": _floats(r.output[i]) if status == T.OK else None,
+            }
+        completed = [[float(result.xy[i, j, 0]), float(result.xy[i, j, 1])] if result.observed[i, j] else None
+                     for j in range(18)]
+        cases.append({"id": i, "layout": "openpose18", "min_confidence": 0.0, "keypoints": kps,
+                      "parts": case_parts, "completed": completed,
+                      "imputed": [bool(v) for v in result.imputed[i]]})
+    doc = {"manifest": str(manifest_path), "model": f"{manifest['model']['name']}@{manifest['model']['version']}",
+           "tolerance": TOLERANCE, "cases": cases}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(doc) + "\n")
+    return len(cases)

@@ -1,0 +1,62 @@
+"""The whole completion of OpenPose-18 poses, as the server runs it (CONTRACT.md sections 2-6).
+
+A *runner* maps (values float32 [N, d], mask float32 [N, d]) -> float32 [N, d]; it is a PyTorch
+generator in evaluation and an onnxruntime session for the fixtures, so both go through the
+same code.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from . import transforms as T
+
+Runner = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclass
+class PartResult:
+    frame: T.Frame
+    rotated: np.ndarray  # [N, d]
+    mask: np.ndarray  # [N, d]
+    normalized: np.ndarray  # [N, d]
+    output: np.ndarray | None  # [N, d] model output (float32), rows where status != OK are NaN
+
+
+@dataclass
+class Completion:
+    xy: np.ndarray  # [N, 18, 2] completed pose (0 where still missing)
+    imputed: np.ndarray  # [N, 18] bool
+    observed: np.ndarray  # [N, 18] bool after completion
+    parts: dict[str, PartResult]
+
+
+def complete(xy: np.ndarray, obs: np.ndarray, runners: dict[str, Runner],
+             parts: dict[str, T.PartParams], mode: str = "observed") -> Completion:
+    xy = np.asarray(xy, dtype=np.float64)
+    obs = np.asarray(obs, dtype=bool)
+    out_xy = np.where(obs[..., None], xy, 0.0)
+    imputed = np.zeros(obs.shape, dtype=bool)
+    results = {}
+    for name, p in parts.items():
+        cols = list(p.indices)
+        pxy, pobs = xy[:, cols], obs[:, cols]
+        normalized, mask, frame, rotated = T.forward(pxy, pobs, p, mode)
+        rows = np.flatnonzero(frame.status == T.OK)
+        output = None
+        if len(rows):
+            raw = runners[name](normalized[rows].astype(np.float32), mask[rows].astype(np.float32))
+            output = np.full(normalized.shape, np.nan, dtype=np.float32)
+            output[rows] = raw
+            sub = T.Frame(frame.theta[rows], frame.centre[rows], frame.origin[rows],
+                          frame.scale[rows], frame.status[rows])
+            back = T.inverse(raw.astype(np.float64), sub)
+            merged, filled, _ = T.merge(pxy[rows], pobs[rows], back, sub.status)
+            at = np.ix_(rows, cols)
+            out_xy[at] = np.where(filled[..., None], merged, out_xy[at])
+            imputed[at] = filled
+        results[name] = PartResult(frame, rotated, mask, normalized, output)
+    return Completion(out_xy, imputed, obs | imputed, results)
