@@ -22,8 +22,10 @@ DEFAULT_MODEL = REPO / "models" / "sdr-gain-coco"
 DEFAULT_FIXTURES = REPO / "tests" / "fixtures" / "golden.json"
 
 # The served model's settings where they differ from the paper's defaults (see MODEL_CARD.md).
-SERVED = {"iterations": 20000, "batch_size": 512, "l1_reduction": "mean", "hidden_weight": 100.0,
-          "adversarial_weight": 0.1}
+SERVED = {"iterations": 40000, "batch_size": 512, "l1_reduction": "mean", "hidden_weight": 100.0,
+          "adversarial_weight": 0.1, "lr_final": 0.05,
+          "mix": {"keypoint": 0.7, "real": 0.2, "legs": 0.05, "arm": 0.05}}
+SERVED_HIDDEN = {"head": 32, "body": 48}
 
 
 def add_train_options(ap: argparse.ArgumentParser) -> None:
@@ -33,25 +35,32 @@ def add_train_options(ap: argparse.ArgumentParser) -> None:
             continue
         default = f.default
         flag = "--" + f.name.replace("_", "-")
-        if f.name == "residual":
+        if isinstance(default, bool):
+            ap.add_argument(flag, type=lambda v: v.lower() in ("1", "true", "yes"), default=default,
+                            help=f"default {default!r}")
+        elif f.name == "residual":
             ap.add_argument(flag, choices=["auto", "yes", "no"], default="auto",
                             help="residual sum of layers 4 and 8 (auto: head no, body yes)")
         else:
             ap.add_argument(flag, type=type(default), default=default, help=f"default {default!r}")
     ap.add_argument("--mix", default=",".join(f"{k}={v}" for k, v in DEFAULT_MIX.items()),
                     help="mask mixture weights for --mask mixture, e.g. keypoint=0.4,real=0.4,legs=0.1,arm=0.1")
+    for part in ("head", "body"):
+        ap.add_argument(f"--hidden-{part}", type=int, default=0, help=f"hidden width of the {part} (0: --hidden)")
     ap.add_argument("--served", action="store_true",
-                    help=f"use the shipped model's settings: {SERVED}")
+                    help=f"use the shipped model's settings: {SERVED}, hidden {SERVED_HIDDEN}")
 
 
 def config_from(args, part: str) -> TrainConfig:
     values = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
               if f.name not in ("part", "mix", "residual")}
+    values["mix"] = {k: float(v) for k, v in (kv.split("=") for kv in args.mix.split(","))}
+    if getattr(args, f"hidden_{part}"):
+        values["hidden"] = getattr(args, f"hidden_{part}")
     if args.served:
-        values.update(SERVED)
+        values.update(SERVED, hidden=SERVED_HIDDEN[part])
     residual = {"auto": None, "yes": True, "no": False}[args.residual]
-    mix = {k: float(v) for k, v in (kv.split("=") for kv in args.mix.split(","))}
-    return TrainConfig(part=part, mix=mix, residual=residual, **values)
+    return TrainConfig(part=part, residual=residual, **values)
 
 
 def load_split(path: Path, seed: int):

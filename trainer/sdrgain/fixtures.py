@@ -81,7 +81,7 @@ def write(model_dir: Path, out: Path, xy: np.ndarray, labelled: np.ndarray, patt
         cases.append({"id": i, "layout": "openpose18", "min_confidence": 0.0, "keypoints": kps,
                       "parts": case_parts, "completed": completed,
                       "imputed": [bool(v) for v in result.imputed[i]]})
-    doc = {"manifest": str(manifest_path), "model": f"{manifest['model']['name']}@{manifest['model']['version']}",
+    doc = {"manifest": f"models/{model_dir.name}/manifest.json", "model": f"{manifest['model']['name']}@{manifest['model']['version']}",
            "tolerance": TOLERANCE, "cases": cases}
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(doc) + "\n")

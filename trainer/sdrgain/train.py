@@ -44,8 +44,10 @@ class TrainConfig:
     residual: bool | None = None  # None: the paper's choice (head no, body yes)
     optimizer: str = "adam"  # "adam" (GAIN's code) or "sgd" (the paper's text)
     lr: float = 1e-3
+    lr_final: float = 1.0  # cosine decay of the learning rate to lr * lr_final (1 = constant, GAIN)
     noise: float = 0.01  # missing entries get U(0, noise) in training; fill = noise / 2 served
     scale_quantile: float = 0.01  # per-entry range that ColumnScale maps onto [0, 1]
+    scale_shared: bool = False  # one width for every entry, so the loss weighs entries as pixels do
     seed: int = 0
     threads: int = 1
 
@@ -143,8 +145,12 @@ def train(sampler: Sampler, cfg: TrainConfig, progress: bool = True, log_every: 
         opt_g, opt_d = torch.optim.SGD(G.parameters(), lr=cfg.lr), torch.optim.SGD(D.parameters(), lr=cfg.lr)
     else:
         raise ValueError(f"unknown optimizer {cfg.optimizer!r}")
+    schedules = []
+    if cfg.lr_final != 1.0:
+        decay = lambda step: cfg.lr_final + (1 - cfg.lr_final) * 0.5 * (1 + np.cos(np.pi * step / cfg.iterations))  # noqa: E731
+        schedules = [torch.optim.lr_scheduler.LambdaLR(o, decay) for o in (opt_g, opt_d)]
     gen = torch.Generator().manual_seed(cfg.seed)
-    scale = column_scale(sampler, cfg.scale_quantile)
+    scale = column_scale(sampler, cfg.scale_quantile, cfg.scale_shared)
     history = []
     bar = tqdm(range(cfg.iterations), desc=f"train {cfg.part}", disable=not progress, mininterval=1.0)
     t0 = time.time()
@@ -178,6 +184,8 @@ def train(sampler: Sampler, cfg: TrainConfig, progress: bool = True, log_every: 
         opt_g.zero_grad()
         loss_g.backward()
         opt_g.step()
+        for sched in schedules:
+            sched.step()
 
         if step % log_every == 0 or step == cfg.iterations - 1:
             with torch.no_grad():
@@ -193,13 +201,16 @@ def train(sampler: Sampler, cfg: TrainConfig, progress: bool = True, log_every: 
     return served, record
 
 
-def column_scale(sampler: Sampler, q: float) -> ColumnScale:
+def column_scale(sampler: Sampler, q: float, shared: bool = False) -> ColumnScale:
     """Per-entry [q, 1 - q] quantile range of the training truth (hidden entries too), widened by
     the same width on each side: outliers beyond it are rare, and a plain min-max would squeeze
     the bulk into a sliver of [0, 1]."""
     sampler._refill()
     x = sampler.buf[0].astype(np.float64)
     lo, hi = np.quantile(x, q, axis=0), np.quantile(x, 1 - q, axis=0)
+    if shared:
+        mid, half = 0.5 * (lo + hi), 0.5 * np.max(hi - lo)
+        lo, hi = mid - half, mid + half
     pad = np.maximum(hi - lo, 1e-6) * (0.5 if q > 0 else 0.05)
     return ColumnScale(lo - pad, hi + pad)
 

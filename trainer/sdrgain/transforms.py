@@ -133,9 +133,16 @@ def observed_stats(rxy: np.ndarray, obs: np.ndarray, p: PartParams):
     return origin, scale, status
 
 
-def full_pose_stats(rxy: np.ndarray, eps: float = 1e-6):
-    """The paper's protocol: per-axis min-max over the whole (complete) pose. Leaks hidden values."""
+def full_pose_stats(rxy: np.ndarray, eps: float = 1e-6, joint: bool = False):
+    """The paper's protocol: per-axis min-max over the whole (complete) pose. Leaks hidden values.
+
+    joint=True (the "without DR" ablation only): one min and one max over x and y together, the
+    same origin and scale for both axes.
+    """
     lo, hi = rxy.min(axis=1), rxy.max(axis=1)
+    if joint:
+        lo = np.repeat(lo.min(axis=1, keepdims=True), 2, axis=1)
+        hi = np.repeat(hi.max(axis=1, keepdims=True), 2, axis=1)
     return lo, np.maximum(hi - lo, eps)
 
 
@@ -143,7 +150,8 @@ def forward(xy: np.ndarray, obs: np.ndarray, p: PartParams, mode: str = "observe
     """Pose part -> (normalized vector [N, d], mask [N, d], Frame, intermediates).
 
     mode "observed" is the served pipeline; "paper" rotates about the true anchors and
-    normalizes with the complete pose (requires every keypoint, leaks; evaluation only).
+    normalizes with the complete pose (requires every keypoint, leaks; evaluation only);
+    "paper-joint" is "paper" with one min-max over x and y together (the "without DR" ablation).
     Missing entries of the normalized vector are 0.
     """
     xy = np.asarray(xy, dtype=np.float64)
@@ -156,8 +164,8 @@ def forward(xy: np.ndarray, obs: np.ndarray, p: PartParams, mode: str = "observe
     rxy = rotate(xy, theta, centre)
     if mode == "observed":
         origin, scale, status = observed_stats(rxy, obs, p)
-    elif mode == "paper":
-        origin, scale = full_pose_stats(rxy)
+    elif mode in ("paper", "paper-joint"):
+        origin, scale = full_pose_stats(rxy, joint=mode == "paper-joint")
         status = np.where(obs.all(axis=1), COMPLETE, OK)
     else:
         raise ValueError(f"unknown normalization mode {mode!r}")

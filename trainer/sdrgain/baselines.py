@@ -1,0 +1,240 @@
+"""Baseline imputers of the paper's comparison, as pipeline runners.
+
+Each baseline is fitted on the training rows of one part, in the same normalized space the
+generator of that part sees, and is then called like a generator (pipeline.Runner):
+(values float32 [N, d], mask float32 [N, d]) -> float32 [N, d]. Entries with mask == 0 are
+missing (their values are ignored); the pipeline only reads the output at those entries.
+
+- `MeanImputer`: per-entry mean of the training rows: the floor.
+- `KNN`: scikit-learn `KNNImputer` over complete training rows (donors).
+- `MissForest`: scikit-learn `IterativeImputer` with a `RandomForestRegressor`, fitted on the
+  incomplete training rows (the MissForest procedure, made inductive so that it can serve).
+- `PyPOTSImputer`: Transformer, Reformer, Pyraformer and Crossformer of PyPOTS. PyPOTS wants
+  [N, steps, features]: a part's vector [x_1..x_n, y_1..y_n] is a series of d steps of one
+  feature (Reformer needs steps divisible by 2 * bucket_size, PyPOTS needs steps > 1). Trained
+  the PyPOTS way (ORT on observed entries + MIT on 20 % artificially hidden ones).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import time
+
+import numpy as np
+import torch
+
+PYPOTS_MODELS = ("Transformer", "Reformer", "Pyraformer", "Crossformer")
+
+
+def with_nan(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """float64 copy of values with NaN where mask == 0."""
+    return np.where(np.asarray(mask) > 0, np.asarray(values, dtype=np.float64), np.nan)
+
+
+def keep_observed(pred: np.ndarray, values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """float32 output: observed entries as given, missing ones from pred."""
+    return np.where(np.asarray(mask) > 0, values, pred).astype(np.float32)
+
+
+class Baseline:
+    """fit(X [N, d] float, NaN = missing) once; then call it like a runner."""
+
+    name = "baseline"
+
+    def __init__(self):
+        self.fit_seconds = 0.0
+        self.info: dict = {}
+
+    def fit(self, X: np.ndarray, truth: np.ndarray | None = None) -> "Baseline":
+        """X: training rows, NaN where hidden; truth: the same rows complete, for the models that
+        can learn from the true values of hidden entries (None: X alone)."""
+        t0 = time.perf_counter()
+        self._fit(np.asarray(X, dtype=np.float64), None if truth is None else np.asarray(truth, dtype=np.float64))
+        self.fit_seconds = time.perf_counter() - t0
+        return self
+
+    def _fit(self, X: np.ndarray, truth: np.ndarray | None) -> None:
+        raise NotImplementedError
+
+    def impute(self, X: np.ndarray) -> np.ndarray:
+        """X [N, d] with NaN -> [N, d] without NaN."""
+        raise NotImplementedError
+
+    def __call__(self, values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        return keep_observed(self.impute(with_nan(values, mask)), values, mask)
+
+
+class MeanImputer(Baseline):
+    name = "Mean"
+
+    def _fit(self, X, truth):
+        self.mean = np.nanmean(X if truth is None else truth, axis=0)
+        self.info = {"rows": int(len(X))}
+
+    def impute(self, X):
+        return np.where(np.isnan(X), self.mean[None, :], X)
+
+
+class KNN(Baseline):
+    """KNNImputer; fit it on complete rows: every donor then has every entry."""
+
+    name = "k-NN"
+
+    def __init__(self, n_neighbors: int = 10, weights: str = "distance"):
+        super().__init__()
+        from sklearn.impute import KNNImputer
+
+        self.model = KNNImputer(n_neighbors=n_neighbors, weights=weights)
+        self.info = {"n_neighbors": n_neighbors, "weights": weights}
+
+    def _fit(self, X, truth):
+        donors = X if truth is None else truth
+        self.model.fit(donors)
+        self.info["donors"] = int(len(donors))
+
+    def impute(self, X):
+        out = self.model.transform(X)
+        # a row with nothing observed has no neighbours: the imputer leaves the column mean
+        return out
+
+
+class MissForest(Baseline):
+    """Iterative imputation with random forests (Stekhoven & Buehlmann's MissForest), sklearn's
+    IterativeImputer(RandomForestRegressor); fit on incomplete rows."""
+
+    name = "MissForest"
+
+    def __init__(self, n_estimators: int = 20, max_depth: int | None = 12, max_iter: int = 5,
+                 seed: int = 0, min_samples_leaf: int = 2):
+        super().__init__()
+        from sklearn.ensemble import RandomForestRegressor
+        from sklearn.experimental import enable_iterative_imputer  # noqa: F401
+        from sklearn.impute import IterativeImputer
+
+        forest = RandomForestRegressor(n_estimators=n_estimators, max_depth=max_depth,
+                                       min_samples_leaf=min_samples_leaf, n_jobs=1, random_state=seed)
+        self.model = IterativeImputer(estimator=forest, max_iter=max_iter, tol=1e-4,
+                                      initial_strategy="mean", random_state=seed)
+        self.info = {"n_estimators": n_estimators, "max_depth": max_depth, "max_iter": max_iter,
+                     "min_samples_leaf": min_samples_leaf}
+
+    def _fit(self, X, truth):
+        import warnings
+
+        from sklearn.exceptions import ConvergenceWarning
+
+        if truth is not None:  # the complete rows teach the forests where hidden entries lie
+            X = np.concatenate([truth, X])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            self.model.fit(X)
+        self.info.update(rows=int(len(X)), iterations_run=int(self.model.n_iter_))
+
+    def impute(self, X):
+        return self.model.transform(X)
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """PyPOTS prints a banner on import; its sibling package reads sys.stdout.encoding."""
+    with open(os.devnull, "w", encoding="utf-8") as devnull, contextlib.redirect_stdout(devnull):
+        yield
+
+
+def import_pypots():
+    with _quiet_stdout():
+        import pypots  # noqa: F401
+        from pypots import imputation
+    for name in ("pypots", "ai4ts"):
+        logging.getLogger(name).setLevel(logging.ERROR)
+    try:
+        from pypots.utils.logging import logger
+    except Exception:  # pragma: no cover - the logger moved between versions
+        return imputation
+    # verbose=False resets PyPOTS' level to "warning"; its only warning here is that nothing is saved
+    if not any(isinstance(f, _DropSavingNotice) for f in logger.filters):
+        logger.addFilter(_DropSavingNotice())
+    return imputation
+
+
+class _DropSavingNotice(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "saving_path" not in record.getMessage()
+
+
+def pypots_version() -> str:
+    with _quiet_stdout():
+        import pypots
+    return getattr(pypots, "__version__", "?")
+
+
+def pypots_config(kind: str, d: int, d_model: int = 64, n_layers: int = 2, n_heads: int = 4,
+                  d_ffn: int = 128) -> dict:
+    """Architecture of each PyPOTS model for a series of d steps of one feature."""
+    if d < 2 or d % 2:
+        raise ValueError(f"PyPOTS needs an even number of steps > 1, got {d}")
+    base = dict(n_steps=d, n_features=1, n_layers=n_layers, d_model=d_model, n_heads=n_heads, d_ffn=d_ffn)
+    if kind == "Transformer":
+        return {**base, "d_k": d_model // n_heads, "d_v": d_model // n_heads}
+    if kind == "Reformer":
+        # LSH attention: steps must be a multiple of 2 * bucket_size; d = 2n, so bucket = n
+        return {**base, "bucket_size": d // 2, "n_hashes": 2, "causal": False}
+    if kind == "Pyraformer":
+        return {**base, "window_size": [2, 2], "inner_size": 3}
+    if kind == "Crossformer":
+        # PyPOTS' Crossformer embeds the series into d_model channels of d/seg_len segments each:
+        # its cost grows with d_model squared, so it gets half the width; segments = x and y halves
+        half = max(d_model // 2, 8)
+        return {**base, "d_model": half, "n_heads": max(n_heads // 2, 1), "d_ffn": max(d_ffn // 2, 16),
+                "factor": 5, "seg_len": d // 2, "win_size": 2}
+    raise ValueError(f"unknown PyPOTS model {kind!r}")
+
+
+class PyPOTSImputer(Baseline):
+    def __init__(self, kind: str, d: int, epochs: int = 5, batch_size: int = 128, seed: int = 0,
+                 threads: int = 1, lr: float = 1e-3, **arch):
+        super().__init__()
+        self.kind, self.d, self.seed, self.threads = kind, d, seed, threads
+        self.name = kind
+        self.cfg = pypots_config(kind, d, **arch)
+        self.train_args = {"epochs": epochs, "batch_size": batch_size, "lr": lr}
+        self.info = {"model": kind, "pypots": pypots_version(), **self.cfg, **self.train_args,
+                     "layout": f"[N, {d} steps, 1 feature]"}
+        self.model = None
+
+    def _build(self):
+        imputation = import_pypots()
+        from pypots.optim import Adam
+
+        cls = getattr(imputation, self.kind)
+        return cls(**self.cfg, batch_size=self.train_args["batch_size"], epochs=self.train_args["epochs"],
+                   patience=None, optimizer=Adam(lr=self.train_args["lr"]), device="cpu",
+                   saving_path=None, model_saving_strategy=None, verbose=False)
+
+    def _fit(self, X, truth):
+        torch.set_num_threads(self.threads)
+        np.random.seed(self.seed)
+        torch.manual_seed(self.seed)
+        self.model = self._build()
+        series = {"X": X.astype(np.float32)[:, :, None]}
+        with _quiet_stdout():
+            if truth is None:  # PyPOTS' own recipe: ORT on observed + MIT on 20 % re-hidden entries
+                self.model.fit(series)
+            else:  # the same loop, with the true values of the hidden entries as the MIT target
+                from pypots.imputation.saits.data import DatasetForSAITS
+                from torch.utils.data import DataLoader
+
+                series["X_ori"] = truth.astype(np.float32)[:, :, None]
+                loader = DataLoader(DatasetForSAITS(series, return_X_ori=True, return_y=False),
+                                    batch_size=self.train_args["batch_size"], shuffle=True, num_workers=0)
+                self.model._train_model(loader, None)
+                self.model.model.load_state_dict(self.model.best_model_dict)
+        self.info.update(rows=int(len(X)), target="true hidden entries" if truth is not None else "PyPOTS MIT")
+
+    def impute(self, X):
+        torch.set_num_threads(self.threads)
+        with _quiet_stdout():
+            out = self.model.predict({"X": X.astype(np.float32)[:, :, None]})["imputation"]
+        return np.asarray(out, dtype=np.float64).reshape(len(X), self.d)
