@@ -11,7 +11,7 @@ use std::{
     panic::AssertUnwindSafe,
     sync::{
         Arc, Mutex,
-        atomic::{AtomicBool, AtomicUsize, Ordering},
+        atomic::{AtomicUsize, Ordering},
         mpsc,
     },
     thread::JoinHandle,
@@ -104,23 +104,13 @@ struct Job {
     _permit: Permit,
 }
 
-/// A message to the inference threads.
-enum Msg {
-    /// Work.
-    Job(Job),
-    /// Stop waiting for more work (sent when draining).
-    Wake,
-}
-
 /// Handle to the queue and its inference threads. Dropping it stops the threads once the
 /// queue is empty.
 pub struct Batcher {
-    /// Queue sender (`None` once shut down).
-    tx: Mutex<Option<mpsc::Sender<Msg>>>,
+    /// Queue sender (`None` once shut down); `Sender` is `Sync`, so no lock.
+    tx: Option<mpsc::Sender<Job>>,
     /// Poses admitted and not yet answered.
     admitted: Arc<AtomicUsize>,
-    /// Set when draining: no more waiting for fuller batches.
-    draining: Arc<AtomicBool>,
     /// Settings.
     config: BatcherConfig,
     /// Metrics.
@@ -150,9 +140,8 @@ impl Batcher {
                 "max batch, inference threads and queue capacity must be at least 1".into(),
             ));
         }
-        let (tx, rx) = mpsc::channel::<Msg>();
+        let (tx, rx) = mpsc::channel::<Job>();
         let rx = Arc::new(Mutex::new(rx));
-        let draining = Arc::new(AtomicBool::new(false));
         let names: Vec<&'static str> = model.manifest.parts.iter().map(|p| p.spec.name).collect();
         let mut threads = Vec::with_capacity(config.threads);
         for i in 0..config.threads {
@@ -168,7 +157,6 @@ impl Batcher {
                 sessions,
                 config: config.clone(),
                 metrics: metrics.clone(),
-                draining: draining.clone(),
                 names: names.clone(),
             };
             let handle = std::thread::Builder::new()
@@ -181,9 +169,8 @@ impl Batcher {
             threads.push(handle);
         }
         Ok(Batcher {
-            tx: Mutex::new(Some(tx)),
+            tx: Some(tx),
             admitted: Arc::new(AtomicUsize::new(0)),
-            draining,
             config,
             metrics,
             threads,
@@ -239,33 +226,20 @@ impl Batcher {
             deadline,
             _permit: permit,
         };
-        let guard = self.tx.lock().unwrap_or_else(|p| p.into_inner());
-        match guard.as_ref() {
+        match self.tx.as_ref() {
             Some(tx) => tx
-                .send(Msg::Job(job))
+                .send(job)
                 .map_err(|_| Error::Internal("inference threads have stopped".into()))?,
             None => return Err(Error::ShuttingDown),
         }
         Ok(rx)
-    }
-
-    /// Stops waiting for fuller batches: everything queued runs at once (used when draining).
-    pub fn flush(&self) {
-        self.draining.store(true, Ordering::Release);
-        let guard = self.tx.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some(tx) = guard.as_ref() {
-            for _ in 0..self.threads.len() {
-                // A send error means the threads are gone: nothing to wake.
-                let _ = tx.send(Msg::Wake);
-            }
-        }
     }
 }
 
 impl Drop for Batcher {
     fn drop(&mut self) {
         // Closing the queue lets each thread finish what is queued and exit.
-        self.tx.lock().unwrap_or_else(|p| p.into_inner()).take();
+        self.tx.take();
         for t in self.threads.drain(..) {
             let _ = t.join();
         }
@@ -275,15 +249,13 @@ impl Drop for Batcher {
 /// One inference thread.
 struct Worker {
     /// Shared queue; whoever holds the lock is gathering a batch.
-    rx: Arc<Mutex<mpsc::Receiver<Msg>>>,
+    rx: Arc<Mutex<mpsc::Receiver<Job>>>,
     /// This thread's sessions.
     sessions: Sessions,
     /// Settings.
     config: BatcherConfig,
     /// Metrics.
     metrics: Metrics,
-    /// Draining flag (no waiting for fuller batches).
-    draining: Arc<AtomicBool>,
     /// Part names, manifest order (batch size metric).
     names: Vec<&'static str>,
 }
@@ -348,6 +320,12 @@ impl Worker {
         Some(job)
     }
 
+    /// The next job (blocking); `None` when the queue is closed. No polling: on a shared
+    /// 2-core machine a spinning thread starves the very callers it waits for.
+    fn next_job(&self, rx: &mpsc::Receiver<Job>) -> Option<Job> {
+        rx.recv().ok()
+    }
+
     /// Takes the first job (blocking), then more until `max_batch` poses, the wait window
     /// ends, or the queue is empty.
     fn gather(&self, carry: &mut Option<Job>, batch: &mut Vec<Job>) -> Gathered {
@@ -355,14 +333,13 @@ impl Worker {
         let first = match carry.take() {
             Some(job) => job,
             None => loop {
-                match rx.recv() {
-                    Ok(Msg::Job(job)) => {
+                match self.next_job(&rx) {
+                    Some(job) => {
                         if let Some(job) = self.live(job) {
                             break job;
                         }
                     }
-                    Ok(Msg::Wake) => {}
-                    Err(_) => return Gathered::Closed,
+                    None => return Gathered::Closed,
                 }
             },
         };
@@ -370,9 +347,8 @@ impl Worker {
         batch.push(first);
         let window_end = Instant::now() + self.config.max_wait;
         while poses < self.config.max_batch {
-            let waiting = !self.config.max_wait.is_zero() && !self.draining.load(Ordering::Acquire);
             let now = Instant::now();
-            let msg = if waiting && now < window_end {
+            let job = if now < window_end {
                 match rx.recv_timeout(window_end - now) {
                     Ok(m) => m,
                     Err(_) => break,
@@ -383,7 +359,6 @@ impl Worker {
                     Err(_) => break,
                 }
             };
-            let Msg::Job(job) = msg else { continue };
             let Some(job) = self.live(job) else { continue };
             if poses + job.poses > self.config.max_batch {
                 *carry = Some(job);
@@ -391,6 +366,12 @@ impl Worker {
             }
             poses += job.poses;
             batch.push(job);
+        }
+        if !self.config.max_wait.is_zero() {
+            // Callers may have gone away during the wait window.
+            let before = batch.len();
+            batch.retain(|j| !j.reply.is_closed());
+            self.metrics.cancelled.inc_by((before - batch.len()) as u64);
         }
         Gathered::Batch
     }

@@ -22,7 +22,7 @@ pub struct Cli {
 
 impl Cli {
     /// The command, with `serve` as the default.
-    pub fn command(self) -> Command {
+    pub fn into_command(self) -> Command {
         self.command.unwrap_or(Command::Serve(self.serve))
     }
 }
@@ -53,7 +53,11 @@ pub enum LogFormat {
 #[derive(Debug, Clone, Args)]
 pub struct ModelArgs {
     /// Model directory (manifest.json plus the ONNX files).
-    #[arg(long, env = "SDR_GAIN_MODEL_DIR", default_value = "models/sdr-gain-coco")]
+    #[arg(
+        long,
+        env = "SDR_GAIN_MODEL_DIR",
+        default_value = "models/sdr-gain-coco"
+    )]
     pub model_dir: PathBuf,
 
     /// Execution provider. cuda fails at start-up where it cannot load (no silent fallback).
@@ -78,8 +82,9 @@ pub struct ModelArgs {
     #[arg(long, env = "SDR_GAIN_MAX_BATCH", default_value_t = 512, value_parser = clap::value_parser!(u32).range(1..=65536))]
     pub max_batch: u32,
 
-    /// Microseconds an inference thread waits for more work to fill a batch (0: run at once).
-    #[arg(long, env = "SDR_GAIN_MAX_WAIT_US", default_value_t = 0)]
+    /// Microseconds an inference thread waits for more work to fill a batch (0: run at once;
+    /// at most 1 s).
+    #[arg(long, env = "SDR_GAIN_MAX_WAIT_US", default_value_t = 0, value_parser = clap::value_parser!(u64).range(0..=1_000_000))]
     pub max_wait_us: u64,
 
     /// Most poses admitted and not yet answered; beyond it requests get 429 /
@@ -187,13 +192,13 @@ mod tests {
 
     #[test]
     fn cli_is_consistent() {
-        Cli::command().debug_assert();
+        <Cli as CommandFactory>::command().debug_assert();
     }
 
     #[test]
     fn serve_is_the_default() {
         let cli = Cli::try_parse_from(["sdr-gain", "--http-addr", "127.0.0.1:1"]).unwrap();
-        match cli.command() {
+        match cli.into_command() {
             Command::Serve(s) => {
                 assert_eq!(s.http_addr.port(), 1);
                 assert_eq!(s.model.max_batch, 512);
@@ -201,8 +206,9 @@ mod tests {
             }
             other => panic!("{other:?}"),
         }
-        let cli = Cli::try_parse_from(["sdr-gain", "complete", "x.json", "--max-batch", "8"]).unwrap();
-        assert!(matches!(cli.command(), Command::Complete(c) if c.model.max_batch == 8));
+        let cli =
+            Cli::try_parse_from(["sdr-gain", "complete", "x.json", "--max-batch", "8"]).unwrap();
+        assert!(matches!(cli.into_command(), Command::Complete(c) if c.model.max_batch == 8));
         assert!(Cli::try_parse_from(["sdr-gain", "--max-batch", "0"]).is_err());
         assert!(Cli::try_parse_from(["sdr-gain", "--provider", "tpu"]).is_err());
     }

@@ -388,12 +388,11 @@ impl Core {
         self.inner.draining.load(Ordering::Acquire)
     }
 
-    /// Starts draining: readiness goes false, new requests get [`Error::ShuttingDown`], and
-    /// what is queued runs without waiting for fuller batches.
+    /// Starts draining: readiness goes false and new requests get [`Error::ShuttingDown`];
+    /// admitted requests are answered as usual.
     pub fn begin_drain(&self) {
         if !self.inner.draining.swap(true, Ordering::AcqRel) {
             self.inner.metrics.ready.set(0);
-            self.inner.batcher.flush();
             self.inner.drain_tx.send_replace(true);
             tracing::info!(
                 in_flight = self.in_flight(),
@@ -547,8 +546,7 @@ impl Core {
                         part.values.reserve(n * f.d);
                         part.mask.reserve(n * f.d);
                     }
-                    part.values
-                        .extend(f.normalized().iter().map(|&v| v as f32));
+                    part.values.extend(f.normalized().iter().map(|&v| v as f32));
                     part.mask.extend(f.mask().iter().map(|&v| v as f32));
                     rows.push(part.rows as u32);
                     part.rows += 1;
@@ -699,7 +697,9 @@ mod tests {
     }
 
     fn pose18() -> String {
-        let kps: Vec<String> = (0..18).map(|i| format!("[{}, {}, 0.9]", 10 + i, 20 + i)).collect();
+        let kps: Vec<String> = (0..18)
+            .map(|i| format!("[{}, {}, 0.9]", 10 + i, 20 + i))
+            .collect();
         format!("{{\"keypoints\": [{}]}}", kps.join(","))
     }
 
@@ -717,7 +717,10 @@ mod tests {
     #[test]
     fn parse_errors_name_the_field() {
         let e = parse(r#"{"poses": [{"keypoints": [[1, 2]]}]}"#).unwrap_err();
-        assert!(e.contains("poses[0].keypoints[0]") && e.contains("three numbers"), "{e}");
+        assert!(
+            e.contains("poses[0].keypoints[0]") && e.contains("three numbers"),
+            "{e}"
+        );
         let e = parse(r#"{"poses": [{"keypoints": [[1, 2, 3, 4]]}]}"#).unwrap_err();
         assert!(e.contains("more than 3"), "{e}");
         let e = parse(r#"{"poses": [{"keypoints": [[1, "a", 3]]}]}"#).unwrap_err();
@@ -745,21 +748,56 @@ mod tests {
             assert!(msg.contains(rule), "{msg} should contain {rule}");
         };
         check(&|r| r.poses.clear(), "poses", "at least one");
-        check(&|r| r.poses = vec![r.poses[0].clone(); 5], "poses", "at most 4");
-        check(&|r| r.poses[0].keypoints.pop().map(|_| ()).unwrap_or(()), "poses[0].keypoints", "exactly 18");
-        check(&|r| r.layout = Layout::Body25, "poses[0].keypoints", "body25 needs exactly 25");
-        check(&|r| r.poses[0].keypoints[3] = Some([f64::NAN, 1.0, 1.0]), "poses[0].keypoints[3][0]", "finite");
-        check(&|r| r.poses[0].keypoints[3] = Some([1.0, f64::INFINITY, 1.0]), "poses[0].keypoints[3][1]", "finite");
-        check(&|r| r.poses[0].keypoints[4] = Some([-1.0, 1.0, 1.0]), "poses[0].keypoints[4][0]", "[0, 1e6] pixels");
-        check(&|r| r.poses[0].keypoints[4] = Some([1.0, 2e6, 1.0]), "poses[0].keypoints[4][1]", "[0, 1e6] pixels");
-        check(&|r| r.poses[0].keypoints[4] = Some([1.0, 1.0, -0.5]), "poses[0].keypoints[4][2]", "c must be in");
+        check(
+            &|r| r.poses = vec![r.poses[0].clone(); 5],
+            "poses",
+            "at most 4",
+        );
+        check(
+            &|r| r.poses[0].keypoints.pop().map(|_| ()).unwrap_or(()),
+            "poses[0].keypoints",
+            "exactly 18",
+        );
+        check(
+            &|r| r.layout = Layout::Body25,
+            "poses[0].keypoints",
+            "body25 needs exactly 25",
+        );
+        check(
+            &|r| r.poses[0].keypoints[3] = Some([f64::NAN, 1.0, 1.0]),
+            "poses[0].keypoints[3][0]",
+            "finite",
+        );
+        check(
+            &|r| r.poses[0].keypoints[3] = Some([1.0, f64::INFINITY, 1.0]),
+            "poses[0].keypoints[3][1]",
+            "finite",
+        );
+        check(
+            &|r| r.poses[0].keypoints[4] = Some([-1.0, 1.0, 1.0]),
+            "poses[0].keypoints[4][0]",
+            "[0, 1e6] pixels",
+        );
+        check(
+            &|r| r.poses[0].keypoints[4] = Some([1.0, 2e6, 1.0]),
+            "poses[0].keypoints[4][1]",
+            "[0, 1e6] pixels",
+        );
+        check(
+            &|r| r.poses[0].keypoints[4] = Some([1.0, 1.0, -0.5]),
+            "poses[0].keypoints[4][2]",
+            "c must be in",
+        );
         check(&|r| r.min_confidence = f64::NAN, "min_confidence", "finite");
         check(&|r| r.min_confidence = -0.1, "min_confidence", "[0, 1e6]");
     }
 
     #[test]
     fn parts_serialize_as_object() {
-        let p = Parts(vec![("head", Status::Imputed), ("body", Status::Degenerate)]);
+        let p = Parts(vec![
+            ("head", Status::Imputed),
+            ("body", Status::Degenerate),
+        ]);
         assert_eq!(
             serde_json::to_string(&p).unwrap(),
             r#"{"head":{"status":"imputed"},"body":{"status":"degenerate_extent"}}"#

@@ -27,7 +27,8 @@ pub mod pb {
     tonic::include_proto!("sdrgain.v1");
 
     /// Encoded descriptor set of `sdrgain.v1`, for server reflection.
-    pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("sdrgain_descriptor");
+    pub const FILE_DESCRIPTOR_SET: &[u8] =
+        tonic::include_file_descriptor_set!("sdrgain_descriptor");
 }
 
 use pb::pose_completion_server::{PoseCompletion, PoseCompletionServer};
@@ -153,8 +154,9 @@ pub fn to_pb(resp: core::CompleteResponse) -> pb::CompleteResponse {
     }
 }
 
-/// Deadline from the `grpc-timeout` header, answered a little early (1 ms, or a tenth of a
-/// short timeout) so the caller gets DEADLINE_EXCEEDED from us before its own timer fires.
+/// Deadline from the `grpc-timeout` header, answered a little early (5 ms, or a tenth of a
+/// short timeout; timers have millisecond resolution) so the caller gets DEADLINE_EXCEEDED
+/// from us before its own timer fires.
 fn deadline_of<T>(req: &Request<T>) -> Option<Instant> {
     let raw = req.metadata().get("grpc-timeout")?.to_str().ok()?;
     let (digits, unit) = raw.split_at(raw.len().checked_sub(1)?);
@@ -168,7 +170,7 @@ fn deadline_of<T>(req: &Request<T>) -> Option<Instant> {
         "n" => Duration::from_nanos(n),
         _ => return None,
     };
-    let margin = (timeout / 10).min(Duration::from_millis(1));
+    let margin = (timeout / 10).min(Duration::from_millis(5));
     Instant::now().checked_add(timeout.saturating_sub(margin))
 }
 
@@ -319,9 +321,9 @@ impl PoseCompletion for Service {
                             break;
                         }
                     };
-                    let result = task
-                        .await
-                        .unwrap_or_else(|e| Err(Error::Internal(format!("frame task failed: {e}"))));
+                    let result = task.await.unwrap_or_else(|e| {
+                        Err(Error::Internal(format!("frame task failed: {e}")))
+                    });
                     let result = match result {
                         Ok(resp) => {
                             metrics.record(started.elapsed(), "ok");
@@ -365,7 +367,7 @@ mod tests {
             .insert("grpc-timeout", "100m".parse().unwrap());
         let d = deadline_of(&req).unwrap();
         let left = d - Instant::now();
-        assert!(left <= Duration::from_millis(99) && left > Duration::from_millis(90));
+        assert!(left <= Duration::from_millis(95) && left > Duration::from_millis(85));
         req.metadata_mut()
             .insert("grpc-timeout", "bogus".parse().unwrap());
         assert!(deadline_of(&req).is_none());

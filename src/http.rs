@@ -163,8 +163,8 @@ fn check_json_content_type(headers: &HeaderMap) -> Result<(), Error> {
         .map_err(|_| Error::UnsupportedMediaType("a non-ASCII value".into()))?;
     let mut parts = text.split(';').map(str::trim);
     let mime = parts.next().unwrap_or("").to_ascii_lowercase();
-    let json_type = mime == "application/json"
-        || (mime.starts_with("application/") && mime.ends_with("+json"));
+    let json_type =
+        mime == "application/json" || (mime.starts_with("application/") && mime.ends_with("+json"));
     let charset_ok = parts.all(|p| match p.split_once('=') {
         Some((k, v)) if k.trim().eq_ignore_ascii_case("charset") => {
             v.trim().trim_matches('"').eq_ignore_ascii_case("utf-8")
@@ -197,7 +197,11 @@ pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, Error> {
     let value: T = serde_path_to_error::deserialize(&mut *de).map_err(|e| {
         let path = e.path().to_string();
         let inner = e.into_inner();
-        let field = if path == "." { "body".to_string() } else { path };
+        let field = if path == "." {
+            "body".to_string()
+        } else {
+            path
+        };
         match inner.classify() {
             serde_json::error::Category::Data => Error::invalid(field, inner.to_string()),
             _ => Error::InvalidJson(format!("{field}: {inner}")),
@@ -354,7 +358,10 @@ pub async fn complete_openpose(
             }
         }
         if let Some(p) = person.as_object_mut() {
-            p.insert("pose_keypoints_2d_imputed".into(), Value::from(done.imputed));
+            p.insert(
+                "pose_keypoints_2d_imputed".into(),
+                Value::from(done.imputed),
+            );
         }
     }
     Ok(())
@@ -407,7 +414,10 @@ async fn readyz(State(state): State<AppState>) -> Response {
 
 async fn metrics(State(state): State<AppState>) -> Response {
     (
-        [(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")],
+        [(
+            header::CONTENT_TYPE,
+            "text/plain; version=0.0.4; charset=utf-8",
+        )],
         state.core.metrics().render(),
     )
         .into_response()
@@ -428,7 +438,11 @@ async fn index(State(state): State<AppState>) -> Response {
 }
 
 async fn not_found(req: Request) -> Response {
-    fail(Error::NotFound(format!("{} {}", req.method(), req.uri().path())))
+    fail(Error::NotFound(format!(
+        "{} {}",
+        req.method(),
+        req.uri().path()
+    )))
 }
 
 async fn method_not_allowed(req: Request) -> Response {
@@ -478,14 +492,17 @@ mod tests {
         let e = parse_json::<CompleteRequest>(b"{\"layout\": \"xyz\", \"poses\": []}").unwrap_err();
         assert_eq!(e.http_status(), StatusCode::UNPROCESSABLE_ENTITY, "{e}");
         assert!(e.to_string().starts_with("layout:"), "{e}");
-        let e = parse_json::<CompleteRequest>(b"[1]").unwrap_err();
+        let e = parse_json::<CompleteRequest>(b"\"text\"").unwrap_err();
         assert_eq!(e.http_status(), StatusCode::UNPROCESSABLE_ENTITY, "{e}");
         assert!(e.to_string().starts_with("body:"), "{e}");
     }
 
     #[test]
     fn openpose_field_names() {
-        assert_eq!(openpose_field("poses[2].keypoints"), "people[2].pose_keypoints_2d");
+        assert_eq!(
+            openpose_field("poses[2].keypoints"),
+            "people[2].pose_keypoints_2d"
+        );
         assert_eq!(
             openpose_field("poses[1].keypoints[4][1]"),
             "people[1].pose_keypoints_2d[13]"

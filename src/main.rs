@@ -1,7 +1,7 @@
 //! The `sdr-gain` binary: `serve` (default), `complete` (offline) and `health`.
 
 use std::{
-    io::{Read, Write},
+    io::{IsTerminal, Read, Write},
     net::{IpAddr, Ipv4Addr, Ipv6Addr, SocketAddr, TcpStream},
     process::ExitCode,
     time::Duration,
@@ -17,7 +17,7 @@ use sdr_gain::{
 use tracing_subscriber::EnvFilter;
 
 fn main() -> ExitCode {
-    match Cli::parse().command() {
+    match Cli::parse().into_command() {
         Command::Serve(args) => {
             init_logging(&args.model);
             report(serve(args))
@@ -35,6 +35,7 @@ fn init_logging(args: &ModelArgs) {
     let filter = EnvFilter::try_new(&args.log).unwrap_or_else(|_| EnvFilter::new("info"));
     let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
+        .with_ansi(std::io::stderr().is_terminal())
         .with_writer(std::io::stderr);
     match args.log_format {
         LogFormat::Text => builder.init(),

@@ -161,7 +161,10 @@ impl Manifest {
             )));
         }
         if let Some(names) = &raw.keypoints
-            && names.iter().map(String::as_str).ne(OPENPOSE18.iter().copied())
+            && names
+                .iter()
+                .map(String::as_str)
+                .ne(OPENPOSE18.iter().copied())
         {
             return Err(fail(format!(
                 "keypoints must be the OpenPose-18 names in order, got {names:?}"
@@ -174,7 +177,9 @@ impl Manifest {
             )));
         }
         if raw.model.name.is_empty() || raw.model.version.is_empty() {
-            return Err(fail("model.name and model.version must not be empty".into()));
+            return Err(fail(
+                "model.name and model.version must not be empty".into(),
+            ));
         }
         let contract = contract_parts();
         if raw.parts.len() != contract.len() {
@@ -422,7 +427,12 @@ mod tests {
         part.sha256 = hex::encode(Sha256::digest(b"hello"));
         assert_eq!(verify_file(&part).unwrap(), b"hello");
         part.path = dir.join("missing.onnx");
-        assert!(verify_file(&part).unwrap_err().to_string().contains("cannot read"));
+        assert!(
+            verify_file(&part)
+                .unwrap_err()
+                .to_string()
+                .contains("cannot read")
+        );
         std::fs::remove_dir_all(&dir).ok();
     }
 }

@@ -11,20 +11,13 @@ use prometheus::{
 
 use crate::transforms::Status;
 
-/// Latency buckets in seconds: 1-2-5 steps from 1 µs to 1 s (the targets are µs).
+/// Latency buckets in seconds: 1-2-5 steps from 1 µs to 1 s (the targets are µs). Written
+/// out so the `le` labels print exactly.
 pub fn latency_buckets() -> Vec<f64> {
-    let mut buckets = Vec::new();
-    let mut decade = 1e-6;
-    while decade < 1.5 {
-        for m in [1.0, 2.0, 5.0] {
-            let b = m * decade;
-            if b <= 1.0 + 1e-12 {
-                buckets.push(b);
-            }
-        }
-        decade *= 10.0;
-    }
-    buckets
+    vec![
+        0.000001, 0.000002, 0.000005, 0.00001, 0.00002, 0.00005, 0.0001, 0.0002, 0.0005, 0.001,
+        0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0,
+    ]
 }
 
 /// Batch size buckets (rows per session run): powers of two up to 4096.
@@ -195,7 +188,10 @@ impl Metrics {
         );
         let ready = reg(
             &registry,
-            gauge("ready", "1 when ready to serve, 0 while starting or draining."),
+            gauge(
+                "ready",
+                "1 when ready to serve, 0 while starting or draining.",
+            ),
         );
         let info = reg(
             &registry,

@@ -89,7 +89,11 @@ fn venv_capi_dirs(root: &Path) -> Vec<PathBuf> {
     };
     let mut dirs: Vec<PathBuf> = entries
         .filter_map(|e| e.ok())
-        .filter(|e| e.file_name().to_str().is_some_and(|n| n.starts_with("python3")))
+        .filter(|e| {
+            e.file_name()
+                .to_str()
+                .is_some_and(|n| n.starts_with("python3"))
+        })
         .map(|e| e.path().join("site-packages/onnxruntime/capi"))
         .collect();
     dirs.sort();

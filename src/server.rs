@@ -203,7 +203,9 @@ pub async fn run(
         "shutdown signal received"
     );
     core.begin_drain();
-    health.set_service_status("", ServingStatus::NotServing).await;
+    health
+        .set_service_status("", ServingStatus::NotServing)
+        .await;
     health
         .set_service_status(SERVICE_NAME, ServingStatus::NotServing)
         .await;

@@ -191,6 +191,8 @@ pub fn forward(pose: &CanonicalPose, spec: &PartSpec) -> Forward {
     }
     let extent = (hi_x - lo_x).max(hi_y - lo_y);
     // Precedence as in the trainer: too few observed, then degenerate, then complete.
+    // `!(extent >= min)` as in the trainer's `~(extent >= min)`: a NaN extent is degenerate.
+    #[allow(clippy::neg_cmp_op_on_partial_ord)]
     let status = if count < spec.min_observed {
         Status::TooFewObserved
     } else if !(extent >= spec.min_extent_px) {
@@ -251,8 +253,13 @@ pub fn inverse_into(
         if pose.observed[idx] {
             continue;
         }
-        let xr = f64::from(model_output[j]) * k + frame.origin[0];
-        let yr = f64::from(model_output[n + j]) * k + frame.origin[1];
+        let (ox, oy) = (model_output[j], model_output[n + j]);
+        if !(ox.is_finite() && oy.is_finite()) {
+            // Not a value the model can honestly stand behind: leave the keypoint missing.
+            continue;
+        }
+        let xr = f64::from(ox) * k + frame.origin[0];
+        let yr = f64::from(oy) * k + frame.origin[1];
         completed[idx] = unrotate([xr, yr], cos, sin, frame.centre);
         imputed[idx] = true;
     }

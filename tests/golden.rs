@@ -1,0 +1,297 @@
+//! Golden parity with the trainer: every intermediate of the contract (rotation, reduction,
+//! normalization) within 1e-5, the real ONNX Runtime output within 1e-5 of the trainer's,
+//! and the served pipeline's final keypoints within 1e-3 px.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use sdr_gain::{
+    CompleteRequest, Core, CoreConfig, Metrics,
+    core::Pose,
+    layout::{self, Keypoint, Layout},
+    transforms,
+};
+use serde::Deserialize;
+
+#[derive(Deserialize)]
+struct Golden {
+    manifest: String,
+    tolerance: Tolerance,
+    cases: Vec<Case>,
+}
+
+#[derive(Deserialize)]
+struct Tolerance {
+    intermediate: f64,
+    pixels: f64,
+}
+
+#[derive(Deserialize)]
+struct Case {
+    id: i64,
+    layout: Layout,
+    min_confidence: f64,
+    keypoints: Vec<Keypoint>,
+    parts: std::collections::HashMap<String, PartCase>,
+    completed: Vec<Option<[f64; 2]>>,
+    imputed: Vec<bool>,
+}
+
+#[derive(Deserialize)]
+struct PartCase {
+    status: String,
+    theta: f64,
+    centre: [f64; 2],
+    origin: [f64; 2],
+    scale: [f64; 2],
+    rotated: Vec<f64>,
+    mask: Vec<f64>,
+    normalized: Vec<f64>,
+    model_output: Option<Vec<f64>>,
+}
+
+fn fixture_path() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/golden.json")
+}
+
+/// The model directory the fixtures were written for: the manifest path is taken relative to
+/// the crate root (an absolute path from the trainer's machine is re-rooted at `models/`).
+fn model_dir_of(manifest: &str) -> PathBuf {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let p = Path::new(manifest);
+    let manifest_path = if p.is_relative() {
+        root.join(p)
+    } else if p.exists() {
+        p.to_path_buf()
+    } else {
+        let s = manifest.replace('\\', "/");
+        match s.rfind("models/") {
+            Some(i) => root.join(&s[i..]),
+            None => p.to_path_buf(),
+        }
+    };
+    manifest_path
+        .parent()
+        .map(Path::to_path_buf)
+        .unwrap_or_else(common::model_dir)
+}
+
+fn load() -> Option<Golden> {
+    let path = fixture_path();
+    if !path.exists() {
+        eprintln!(
+            "\n!!!!!!!! SKIPPED: golden fixtures {} are missing; the trainer writes them \
+             (python -m sdrgain ...). This test proves parity with the trainer. !!!!!!!!\n",
+            path.display()
+        );
+        return None;
+    }
+    let text = std::fs::read_to_string(&path).expect("read golden.json");
+    Some(serde_json::from_str(&text).expect("golden.json parses"))
+}
+
+fn close(a: f64, b: f64, tol: f64) -> bool {
+    (a - b).abs() <= tol
+}
+
+fn assert_vec(what: &str, got: &[f64], want: &[f64], tol: f64) {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        assert!(
+            close(*g, *w, tol),
+            "{what}[{i}]: got {g}, want {w} (tol {tol})"
+        );
+    }
+}
+
+#[test]
+fn intermediates_and_model_outputs_match_the_trainer() {
+    let Some(golden) = load() else { return };
+    assert!(!golden.cases.is_empty(), "fixtures have no cases");
+    let dir = model_dir_of(&golden.manifest);
+    let model = sdr_gain::Model::load(&sdr_gain::ModelOptions {
+        dir: dir.clone(),
+        provider: sdr_gain::Provider::Cpu,
+        ort_library: None,
+        intra_op_threads: 1,
+    })
+    .unwrap_or_else(|e| panic!("model {}: {e}", dir.display()));
+    let specs = model.specs();
+    let mut sessions = model.sessions().expect("sessions");
+    let tol = golden.tolerance.intermediate;
+    let mut checked_outputs = 0;
+    for case in &golden.cases {
+        let ctx = |part: &str, what: &str| format!("case {} {part} {what}", case.id);
+        assert_eq!(case.keypoints.len(), case.layout.len(), "case {}", case.id);
+        let pose = layout::to_openpose18(case.layout, &case.keypoints, case.min_confidence);
+        for (p, spec) in specs.iter().enumerate() {
+            let want = case
+                .parts
+                .get(spec.name)
+                .unwrap_or_else(|| panic!("case {} has no part {}", case.id, spec.name));
+            let f = transforms::forward(&pose, spec);
+            assert_eq!(
+                f.frame.status.as_str(),
+                want.status,
+                "{}",
+                ctx(spec.name, "status")
+            );
+            assert!(
+                close(f.frame.theta, want.theta, tol),
+                "{}: {} vs {}",
+                ctx(spec.name, "theta"),
+                f.frame.theta,
+                want.theta
+            );
+            assert_vec(
+                &ctx(spec.name, "centre"),
+                &f.frame.centre,
+                &want.centre,
+                tol,
+            );
+            assert_vec(
+                &ctx(spec.name, "origin"),
+                &f.frame.origin,
+                &want.origin,
+                tol,
+            );
+            assert_vec(
+                &ctx(spec.name, "scale"),
+                &[f.frame.scale, f.frame.scale],
+                &want.scale,
+                tol,
+            );
+            assert_vec(&ctx(spec.name, "rotated"), f.rotated(), &want.rotated, tol);
+            assert_vec(&ctx(spec.name, "mask"), f.mask(), &want.mask, 0.0);
+            assert_vec(
+                &ctx(spec.name, "normalized"),
+                f.normalized(),
+                &want.normalized,
+                tol,
+            );
+            match &want.model_output {
+                None => assert_ne!(
+                    f.frame.status,
+                    transforms::Status::Imputed,
+                    "{}: the trainer did not run the model",
+                    ctx(spec.name, "model_output")
+                ),
+                Some(expected) => {
+                    let values: Vec<f32> = f.normalized().iter().map(|&v| v as f32).collect();
+                    let mask: Vec<f32> = f.mask().iter().map(|&v| v as f32).collect();
+                    let mut out = Vec::new();
+                    sessions.parts[p]
+                        .run(&values, &mask, 1, &mut out)
+                        .expect("ORT run");
+                    let got: Vec<f64> = out.iter().map(|&v| f64::from(v)).collect();
+                    assert_vec(&ctx(spec.name, "model_output"), &got, expected, tol);
+                    checked_outputs += 1;
+                }
+            }
+        }
+    }
+    assert!(checked_outputs > 0, "no case ran the model");
+    eprintln!(
+        "golden: {} cases, {checked_outputs} model outputs checked against ONNX Runtime",
+        golden.cases.len()
+    );
+}
+
+#[test]
+fn served_pipeline_matches_the_trainer() {
+    let Some(golden) = load() else { return };
+    let dir = model_dir_of(&golden.manifest);
+    let model = sdr_gain::Model::load(&sdr_gain::ModelOptions {
+        dir,
+        provider: sdr_gain::Provider::Cpu,
+        ort_library: None,
+        intra_op_threads: 1,
+    })
+    .expect("model");
+    let core = Core::new(model, CoreConfig::default(), Metrics::new()).expect("core");
+    let tol = golden.tolerance.pixels;
+    // One request per case (its own layout and threshold), then all of one kind as a batch.
+    for case in &golden.cases {
+        let req = CompleteRequest {
+            layout: case.layout,
+            min_confidence: case.min_confidence,
+            poses: vec![Pose {
+                keypoints: case.keypoints.clone(),
+            }],
+        };
+        let resp = core.complete_blocking(&req).expect("complete");
+        check_case(case, &resp.poses[0], tol);
+    }
+    let batchable: Vec<&Case> = golden
+        .cases
+        .iter()
+        .filter(|c| c.layout == Layout::Openpose18 && c.min_confidence == 0.0)
+        .collect();
+    let req = CompleteRequest {
+        layout: Layout::Openpose18,
+        min_confidence: 0.0,
+        poses: batchable
+            .iter()
+            .map(|c| Pose {
+                keypoints: c.keypoints.clone(),
+            })
+            .collect(),
+    };
+    let resp = core.complete_blocking(&req).expect("complete batch");
+    for (case, pose) in batchable.iter().zip(&resp.poses) {
+        check_case(case, pose, tol);
+    }
+}
+
+fn check_case(case: &Case, pose: &sdr_gain::core::CompletedPose, tol: f64) {
+    assert_eq!(
+        pose.imputed, case.imputed,
+        "case {}: imputed flags",
+        case.id
+    );
+    for (j, (got, want)) in pose.keypoints.iter().zip(&case.completed).enumerate() {
+        let sent = case.keypoints[j];
+        let observed = layout::is_observed(&sent, case.min_confidence);
+        match want {
+            None => assert_eq!(
+                *got, sent,
+                "case {} keypoint {j}: not completed, must come back as sent",
+                case.id
+            ),
+            Some([x, y]) if observed => {
+                // Observed: bit for bit as sent.
+                assert_eq!(
+                    *got, sent,
+                    "case {} keypoint {j}: observed must be unchanged",
+                    case.id
+                );
+                assert_eq!(
+                    got.map(|k| [k[0], k[1]]),
+                    Some([*x, *y]),
+                    "case {} keypoint {j}",
+                    case.id
+                );
+            }
+            Some([x, y]) => {
+                let Some([gx, gy, gc]) = got else {
+                    panic!(
+                        "case {} keypoint {j}: expected a completed keypoint",
+                        case.id
+                    )
+                };
+                assert!(
+                    close(*gx, *x, tol) && close(*gy, *y, tol),
+                    "case {} keypoint {j}: got ({gx}, {gy}), want ({x}, {y}) within {tol} px",
+                    case.id
+                );
+                assert_eq!(
+                    *gc,
+                    sent.map_or(0.0, |k| k[2]),
+                    "case {} keypoint {j}: confidence",
+                    case.id
+                );
+            }
+        }
+    }
+}

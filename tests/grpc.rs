@@ -1,0 +1,390 @@
+//! The real server (in-process, port 0, real model) over real gRPC: unary, streaming,
+//! errors, limits, deadlines, health, reflection and shutdown.
+
+mod common;
+
+use std::time::{Duration, Instant};
+
+use common::{PERSON18, TestConfig, holding, person18_missing, start};
+use sdr_gain::grpc::pb::{
+    CompleteRequest, CompleteStreamRequest, Keypoint, Layout, PartStatus, Pose,
+    complete_stream_response::Result as FrameResult, pose_completion_client::PoseCompletionClient,
+};
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Code, Request, transport::Channel};
+use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
+
+async fn client(addr: std::net::SocketAddr) -> PoseCompletionClient<Channel> {
+    PoseCompletionClient::connect(format!("http://{addr}"))
+        .await
+        .expect("connect")
+}
+
+/// PERSON18 with `missing` sent as OpenPose does (0, 0, 0).
+fn pose(missing: &[usize]) -> Pose {
+    Pose {
+        keypoints: person18_missing(missing)
+            .into_iter()
+            .map(|k| {
+                let [x, y, c] = k.unwrap_or([0.0; 3]);
+                Keypoint { x, y, c }
+            })
+            .collect(),
+    }
+}
+
+fn request(poses: Vec<Pose>) -> CompleteRequest {
+    CompleteRequest {
+        layout: Layout::Openpose18 as i32,
+        min_confidence: 0.0,
+        poses,
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn unary_complete() {
+    let server = start(TestConfig::default()).await;
+    let mut c = client(server.grpc).await;
+    let mut req = Request::new(request(vec![pose(&[4, 10]), pose(&[])]));
+    req.metadata_mut()
+        .insert("x-request-id", "grpc-test-1".parse().unwrap());
+    let resp = c.complete(req).await.expect("ok").into_inner();
+    assert_eq!(resp.model, server.core.info().id.as_ref());
+    assert_eq!(resp.layout, Layout::Openpose18 as i32);
+    assert_eq!(resp.poses.len(), 2);
+    let p = &resp.poses[0];
+    assert_eq!(p.keypoints.len(), 18);
+    for (j, k) in p.keypoints.iter().enumerate() {
+        if j == 4 || j == 10 {
+            assert!(p.imputed[j]);
+            assert_eq!(k.c, 0.0);
+        } else {
+            assert!(!p.imputed[j]);
+            assert_eq!(
+                [k.x, k.y, k.c],
+                PERSON18[j],
+                "observed keypoint {j} unchanged"
+            );
+        }
+    }
+    let statuses: Vec<(String, i32)> = p.parts.iter().map(|x| (x.name.clone(), x.status)).collect();
+    assert_eq!(
+        statuses,
+        vec![
+            ("head".to_string(), PartStatus::Complete as i32),
+            ("body".to_string(), PartStatus::Imputed as i32)
+        ]
+    );
+    assert!(resp.poses[1].imputed.iter().all(|b| !b));
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn invalid_arguments_name_the_field() {
+    let cfg = TestConfig {
+        max_poses: 3,
+        ..TestConfig::default()
+    };
+    let server = start(cfg).await;
+    let mut c = client(server.grpc).await;
+    let mut short = pose(&[]);
+    short.keypoints.pop();
+    let mut nan = pose(&[]);
+    nan.keypoints[2].x = f64::NAN;
+    let mut inf = pose(&[]);
+    inf.keypoints[2].y = f64::INFINITY;
+    let mut negative = pose(&[]);
+    negative.keypoints[7].x = -1.0;
+    let cases = vec![
+        (
+            request(vec![short]),
+            "poses[0].keypoints: layout openpose18 needs exactly 18 keypoints, got 17",
+        ),
+        (
+            request(vec![nan]),
+            "poses[0].keypoints[2][0]: x must be a finite number, got NaN",
+        ),
+        (
+            request(vec![inf]),
+            "poses[0].keypoints[2][1]: y must be a finite number, got inf",
+        ),
+        (
+            request(vec![negative]),
+            "poses[0].keypoints[7][0]: x must be in [0, 1e6] pixels",
+        ),
+        (request(vec![]), "poses: must contain at least one pose"),
+        (
+            request(vec![pose(&[]); 4]),
+            "poses: at most 3 poses per request, got 4",
+        ),
+        (
+            CompleteRequest {
+                layout: 7,
+                ..request(vec![pose(&[])])
+            },
+            "layout: unknown layout value 7",
+        ),
+        (
+            CompleteRequest {
+                layout: Layout::Body25 as i32,
+                ..request(vec![pose(&[])])
+            },
+            "layout body25 needs exactly 25 keypoints",
+        ),
+        (
+            CompleteRequest {
+                min_confidence: f64::NAN,
+                ..request(vec![pose(&[])])
+            },
+            "min_confidence: must be a finite number",
+        ),
+    ];
+    for (req, needle) in cases {
+        let status = c.complete(req).await.expect_err("rejected");
+        assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+        assert!(
+            status.message().contains(needle),
+            "{:?} should contain {needle:?}",
+            status.message()
+        );
+    }
+    // Still serving.
+    c.complete(request(vec![pose(&[3])])).await.expect("ok");
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stream_answers_every_frame_in_order() {
+    let server = start(TestConfig::default()).await;
+    let mut c = client(server.grpc).await;
+    let frames: Vec<CompleteStreamRequest> = (0..40u64)
+        .map(|i| {
+            let request = if i % 7 == 3 {
+                // A bad frame: the answer carries the error and the stream goes on.
+                let mut bad = pose(&[]);
+                bad.keypoints.truncate(5);
+                Some(request(vec![bad]))
+            } else if i == 11 {
+                None
+            } else {
+                Some(request(vec![
+                    pose(&[(i % 18) as usize]);
+                    1 + (i % 3) as usize
+                ]))
+            };
+            CompleteStreamRequest {
+                frame_id: 1000 + i,
+                request,
+            }
+        })
+        .collect();
+    let mut answers = c
+        .complete_stream(tokio_stream::iter(frames.clone()))
+        .await
+        .expect("stream")
+        .into_inner();
+    let mut got = Vec::new();
+    while let Some(a) = answers.message().await.expect("message") {
+        got.push(a);
+    }
+    assert_eq!(got.len(), frames.len(), "one answer per frame");
+    for (a, f) in got.iter().zip(&frames) {
+        assert_eq!(a.frame_id, f.frame_id, "in order");
+        let i = f.frame_id - 1000;
+        match a.result.as_ref().expect("result") {
+            FrameResult::Response(r) => {
+                assert!(i % 7 != 3 && i != 11, "frame {i} should have failed");
+                assert_eq!(r.poses.len(), 1 + (i % 3) as usize);
+                let j = (i % 18) as usize;
+                assert!(r.poses[0].imputed[j], "frame {i}: keypoint {j} imputed");
+            }
+            FrameResult::Error(e) => {
+                assert!(i % 7 == 3 || i == 11, "frame {i} failed: {e:?}");
+                assert_eq!(e.code, Code::InvalidArgument as i32);
+                assert_eq!(e.reason, "invalid_argument");
+                assert!(
+                    e.message.starts_with("poses[0].keypoints") || e.message.starts_with("request"),
+                    "{}",
+                    e.message
+                );
+            }
+        }
+    }
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn health_and_reflection() {
+    let mut server = start(holding(Duration::from_millis(800), 64)).await;
+    let channel = Channel::from_shared(format!("http://{}", server.grpc))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut health = HealthClient::new(channel.clone());
+    for service in ["", sdr_gain::grpc::SERVICE_NAME] {
+        let r = health
+            .check(HealthCheckRequest {
+                service: service.into(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(r.status, 1, "{service:?} SERVING");
+    }
+
+    use tonic_reflection::pb::v1::{
+        ServerReflectionRequest, server_reflection_client::ServerReflectionClient,
+        server_reflection_request::MessageRequest, server_reflection_response::MessageResponse,
+    };
+    let mut reflection = ServerReflectionClient::new(channel.clone());
+    let req = ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(MessageRequest::ListServices(String::new())),
+    };
+    let mut resp = reflection
+        .server_reflection_info(tokio_stream::iter(vec![req]))
+        .await
+        .unwrap()
+        .into_inner();
+    let msg = resp.message().await.unwrap().unwrap();
+    let Some(MessageResponse::ListServicesResponse(list)) = msg.message_response else {
+        panic!("unexpected {msg:?}")
+    };
+    let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+    assert!(
+        names.contains(&"sdrgain.v1.PoseCompletion".to_string()),
+        "{names:?}"
+    );
+    assert!(
+        names.contains(&"grpc.health.v1.Health".to_string()),
+        "{names:?}"
+    );
+
+    // While draining (work held in flight), health turns NOT_SERVING.
+    let mut c = PoseCompletionClient::new(channel.clone());
+    let held = tokio::spawn(async move { c.complete(request(vec![pose(&[3])])).await });
+    tokio::time::sleep(Duration::from_millis(150)).await;
+    server.begin_shutdown();
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let r = health
+        .check(HealthCheckRequest {
+            service: String::new(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(r.status, 2, "NOT_SERVING while draining");
+    let mut c2 = PoseCompletionClient::new(channel);
+    let refused = c2
+        .complete(request(vec![pose(&[3])]))
+        .await
+        .expect_err("refused");
+    assert_eq!(refused.code(), Code::Unavailable, "{refused:?}");
+    held.await.unwrap().expect("admitted work answered");
+    drop(health);
+    drop(c2);
+    tokio::time::timeout(Duration::from_secs(8), server.task.take().unwrap())
+        .await
+        .expect("stops")
+        .unwrap()
+        .unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn overload_is_resource_exhausted_and_deadlines_are_deadline_exceeded() {
+    let server = start(holding(Duration::from_millis(700), 1)).await;
+    let mut c1 = client(server.grpc).await;
+    let mut c2 = client(server.grpc).await;
+    let first = tokio::spawn(async move { c1.complete(request(vec![pose(&[3])])).await });
+    tokio::time::sleep(Duration::from_millis(150)).await;
+    let t = Instant::now();
+    let e = c2
+        .complete(request(vec![pose(&[3])]))
+        .await
+        .expect_err("overloaded");
+    assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
+    assert!(t.elapsed() < Duration::from_millis(300));
+    first.await.unwrap().expect("admitted request answered");
+
+    // Held for 700 ms, but the caller allows 150 ms.
+    let mut req = Request::new(request(vec![pose(&[3])]));
+    req.set_timeout(Duration::from_millis(150));
+    let t = Instant::now();
+    let e = c2.complete(req).await.expect_err("deadline");
+    assert_eq!(e.code(), Code::DeadlineExceeded, "{e:?}");
+    assert!(t.elapsed() < Duration::from_millis(500));
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_answers_in_flight_frames_then_ends_the_stream() {
+    let mut server = start(holding(Duration::from_millis(600), 64)).await;
+    let mut c = client(server.grpc).await;
+    let (tx, rx) = mpsc::channel(8);
+    let mut answers = c
+        .complete_stream(ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    for i in 0..2u64 {
+        tx.send(CompleteStreamRequest {
+            frame_id: i,
+            request: Some(request(vec![pose(&[3])])),
+        })
+        .await
+        .unwrap();
+    }
+    tokio::time::sleep(Duration::from_millis(150)).await;
+    server.begin_shutdown();
+    for i in 0..2u64 {
+        let a = answers.message().await.expect("answer").expect("frame");
+        assert_eq!(a.frame_id, i);
+        assert!(matches!(a.result, Some(FrameResult::Response(_))), "{a:?}");
+    }
+    let end = answers.message().await.expect_err("stream ends");
+    assert_eq!(end.code(), Code::Unavailable, "{end:?}");
+    drop(tx);
+    tokio::time::timeout(Duration::from_secs(8), server.task.take().unwrap())
+        .await
+        .expect("stops")
+        .unwrap()
+        .unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn layouts_over_grpc() {
+    let server = start(TestConfig::default()).await;
+    let mut c = client(server.grpc).await;
+    let body25 = Pose {
+        keypoints: (0..25)
+            .map(|i| Keypoint {
+                x: 100.0 + 7.0 * i as f64,
+                y: 200.0 + 13.0 * i as f64,
+                c: if i == 10 || i == 8 { 0.0 } else { 0.8 },
+            })
+            .collect(),
+    };
+    let resp = c
+        .complete(CompleteRequest {
+            layout: Layout::Body25 as i32,
+            min_confidence: 0.0,
+            poses: vec![body25.clone()],
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(resp.layout, Layout::Body25 as i32);
+    let p = &resp.poses[0];
+    assert_eq!(p.keypoints.len(), 25);
+    assert!(
+        p.imputed[10] && !p.imputed[8],
+        "r_knee completed, mid_hip never"
+    );
+    assert_eq!(p.keypoints[8], body25.keypoints[8]);
+    for j in 19..25 {
+        assert_eq!(p.keypoints[j], body25.keypoints[j]);
+    }
+    server.stop().await.unwrap();
+}

@@ -1,0 +1,711 @@
+//! The real server (in-process, port 0, real model, real ONNX Runtime) over real HTTP.
+
+mod common;
+
+use std::time::{Duration, Instant};
+
+use common::{PERSON18, TestConfig, holding, person18_missing, pose_json, start};
+use reqwest::{Client, StatusCode};
+use serde_json::{Value, json};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+
+fn client() -> Client {
+    Client::builder().no_proxy().build().unwrap()
+}
+
+async fn post(url: &str, body: &Value) -> (StatusCode, Value) {
+    let r = client().post(url).json(body).send().await.unwrap();
+    let status = r.status();
+    (status, r.json().await.unwrap())
+}
+
+async fn post_raw(url: &str, content_type: Option<&str>, body: Vec<u8>) -> (StatusCode, Value) {
+    let mut req = client().post(url).body(body);
+    if let Some(ct) = content_type {
+        req = req.header("content-type", ct);
+    }
+    let r = req.send().await.unwrap();
+    let status = r.status();
+    let text = r.text().await.unwrap();
+    let v = serde_json::from_str(&text).unwrap_or_else(|_| panic!("not JSON: {text:?}"));
+    (status, v)
+}
+
+fn error_of(v: &Value) -> (&str, &str) {
+    (
+        v["error"]["code"]
+            .as_str()
+            .unwrap_or_else(|| panic!("no error code in {v}")),
+        v["error"]["message"].as_str().unwrap(),
+    )
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn completes_poses_and_keeps_observed_keypoints_exactly() {
+    let server = start(TestConfig::default()).await;
+    // r_wrist (4), l_knee (12) and l_ear (17) missing: body and head are completed.
+    let missing = [4, 12, 17];
+    let odd = [[123.456_789_012_345_67, 400.1000000000001, 0.123456789]];
+    let mut pose = person18_missing(&missing);
+    pose[3] = Some([odd[0][0], odd[0][1], odd[0][2]]);
+    let (status, v) = post(
+        &server.url("/v1/complete"),
+        &json!({"poses": [{"keypoints": pose}, pose_json(&[])]}),
+    )
+    .await;
+    assert_eq!(status, StatusCode::OK, "{v}");
+    assert_eq!(v["model"], server.core.info().id.as_ref());
+    assert_eq!(v["layout"], "openpose18");
+    let p = &v["poses"][0];
+    let kps = p["keypoints"].as_array().unwrap();
+    assert_eq!(kps.len(), 18);
+    for (j, kp) in kps.iter().enumerate() {
+        let imputed = p["imputed"][j].as_bool().unwrap();
+        assert_eq!(imputed, missing.contains(&j), "keypoint {j}");
+        let got: Vec<f64> = kp
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        if imputed {
+            assert_eq!(got[2], 0.0, "null sent: confidence 0");
+            assert!(got[0].is_finite() && got[1].is_finite());
+        } else {
+            let sent = pose[j].unwrap();
+            assert_eq!(
+                got,
+                sent.to_vec(),
+                "observed keypoint {j} must be bit-identical"
+            );
+        }
+    }
+    assert_eq!(p["parts"]["head"]["status"], "imputed");
+    assert_eq!(p["parts"]["body"]["status"], "imputed");
+    // The complete pose skips the model and comes back untouched.
+    let q = &v["poses"][1];
+    assert_eq!(q["parts"]["head"]["status"], "complete");
+    assert_eq!(q["parts"]["body"]["status"], "complete");
+    assert!(q["imputed"].as_array().unwrap().iter().all(|b| b == false));
+    let want: Vec<Value> = PERSON18.iter().map(|k| json!(k)).collect();
+    assert_eq!(q["keypoints"].as_array().unwrap(), &want);
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn layouts_coco17_and_body25() {
+    let server = start(TestConfig::default()).await;
+    // COCO-17: nose, l_eye, r_eye, l_ear, r_ear, l_shoulder, r_shoulder, ...
+    let op = PERSON18;
+    let coco_from_op = [0, 15, 14, 17, 16, 5, 2, 6, 3, 7, 4, 11, 8, 12, 9, 13, 10];
+    let mut coco: Vec<Value> = coco_from_op.iter().map(|&i| json!(op[i])).collect();
+    coco[15] = Value::Null; // l_ankle
+    coco[3] = json!([0, 0, 0]); // l_ear, OpenPose-style missing
+    let (status, v) = post(
+        &server.url("/v1/complete"),
+        &json!({"layout": "coco17", "poses": [{"keypoints": coco}]}),
+    )
+    .await;
+    assert_eq!(status, StatusCode::OK, "{v}");
+    assert_eq!(v["layout"], "coco17");
+    let p = &v["poses"][0];
+    assert_eq!(
+        p["keypoints"].as_array().unwrap().len(),
+        17,
+        "no neck in COCO-17"
+    );
+    let imputed: Vec<usize> = (0..17).filter(|&j| p["imputed"][j] == true).collect();
+    assert_eq!(imputed, vec![3, 15]);
+    assert_eq!(p["keypoints"][3][2], 0.0);
+
+    // BODY_25: mid_hip (8) and feet (19-24) are passed through, never completed.
+    let mut body25: Vec<Value> = vec![Value::Null; 25];
+    let b25_from_op = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17];
+    let targets = [
+        0, 1, 2, 3, 4, 5, 6, 7, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18,
+    ];
+    for (t, s) in targets.iter().zip(b25_from_op) {
+        body25[*t] = json!(op[s]);
+    }
+    body25[8] = json!([0.0, 0.0, 0.0]); // mid_hip missing: stays as sent
+    body25[10] = Value::Null; // r_knee missing: completed
+    body25[19] = json!([181.5, 640.25, 0.6]);
+    let (status, v) = post(
+        &server.url("/v1/complete"),
+        &json!({"layout": "body25", "poses": [{"keypoints": body25.clone()}]}),
+    )
+    .await;
+    assert_eq!(status, StatusCode::OK, "{v}");
+    let p = &v["poses"][0];
+    assert_eq!(p["keypoints"].as_array().unwrap().len(), 25);
+    let imputed: Vec<usize> = (0..25).filter(|&j| p["imputed"][j] == true).collect();
+    assert_eq!(imputed, vec![10]);
+    assert_eq!(p["keypoints"][8], json!([0.0, 0.0, 0.0]));
+    assert_eq!(p["keypoints"][19], json!([181.5, 640.25, 0.6]));
+    for j in 20..25 {
+        assert_eq!(p["keypoints"][j], Value::Null);
+    }
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn openpose_documents_are_completed_in_place() {
+    let server = start(TestConfig::default()).await;
+    let mut flat: Vec<Value> = Vec::new();
+    for (j, k) in PERSON18.iter().enumerate() {
+        if j == 9 || j == 10 {
+            flat.extend([json!(0), json!(0), json!(0)]); // r_knee, r_ankle missing
+        } else if j == 0 {
+            flat.extend([json!(169), json!(345), json!(0.9)]); // integers stay integers
+        } else {
+            flat.extend(k.iter().map(|x| json!(x)));
+        }
+    }
+    let doc = json!({"version": 1.3, "people": [
+        {"person_id": [-1], "pose_keypoints_2d": flat, "face_keypoints_2d": [], "hand_left_keypoints_2d": []}
+    ], "part_candidates": []});
+    let (status, v) = post(&server.url("/v1/openpose?layout=openpose18"), &doc).await;
+    assert_eq!(status, StatusCode::OK, "{v}");
+    assert_eq!(v["version"], 1.3);
+    assert_eq!(v["part_candidates"], json!([]));
+    let person = &v["people"][0];
+    assert_eq!(person["person_id"], json!([-1]));
+    assert_eq!(person["face_keypoints_2d"], json!([]));
+    let out = person["pose_keypoints_2d"].as_array().unwrap();
+    assert_eq!(out.len(), 54);
+    assert_eq!(&out[0..3], &[json!(169), json!(345), json!(0.9)]);
+    let flags: Vec<bool> = person["pose_keypoints_2d_imputed"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|b| b.as_bool().unwrap())
+        .collect();
+    assert_eq!(flags.iter().filter(|f| **f).count(), 2);
+    assert!(flags[9] && flags[10]);
+    assert!(
+        out[27].as_f64().unwrap().is_finite() && out[27] != json!(0),
+        "r_knee x filled: {person}"
+    );
+    assert_eq!(out[29], json!(0), "imputed confidence is the sent one");
+
+    // No people: a normal OpenPose frame, returned as is.
+    let empty = json!({"version": 1.3, "people": []});
+    let (status, v) = post(&server.url("/v1/openpose"), &empty).await;
+    assert_eq!(status, StatusCode::OK);
+    assert_eq!(v, empty);
+
+    // Errors name OpenPose's fields.
+    let bad = json!({"people": [{"pose_keypoints_2d": [1, 2, 3]}]});
+    let (status, v) = post(&server.url("/v1/openpose?layout=body25"), &bad).await;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY);
+    let (_, msg) = error_of(&v);
+    assert!(
+        msg.contains("people[0].pose_keypoints_2d") && msg.contains("75 numbers"),
+        "{msg}"
+    );
+    let mut neg = doc.clone();
+    neg["people"][0]["pose_keypoints_2d"][4] = json!(-5);
+    let (status, v) = post(&server.url("/v1/openpose"), &neg).await;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(
+        error_of(&v)
+            .1
+            .starts_with("people[0].pose_keypoints_2d[4]:"),
+        "{v}"
+    );
+    let (status, v) = post(&server.url("/v1/openpose?layout=coco18"), &doc).await;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(error_of(&v).1.contains("unknown layout"), "{v}");
+    let (status, _) = post(&server.url("/v1/openpose"), &json!({"version": 1})).await;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY);
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_bad_input_gets_a_clear_4xx_and_nothing_else_is_disturbed() {
+    let cfg = TestConfig {
+        max_poses: 4,
+        max_body_bytes: 16 * 1024,
+        ..TestConfig::default()
+    };
+    let server = start(cfg).await;
+    let url = server.url("/v1/complete");
+    let good = json!({"poses": [pose_json(&[3])]});
+
+    let mut short = pose_json(&[]);
+    short["keypoints"].as_array_mut().unwrap().pop();
+    let nan_like = br#"{"poses": [{"keypoints": [[1e400, 2, 0.5]]}]}"#.to_vec();
+    let mut negative = pose_json(&[]);
+    negative["keypoints"][5] = json!([-3.0, 10.0, 0.9]);
+    let mut absurd = pose_json(&[]);
+    absurd["keypoints"][6] = json!([10.0, 2.0e6, 0.9]);
+    let mut two = pose_json(&[]);
+    two["keypoints"][2] = json!([1.0, 2.0]);
+    let cases: Vec<(&str, Value, StatusCode, &str, &str)> = vec![
+        (
+            "wrong count",
+            json!({"poses": [short]}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid_argument",
+            "poses[0].keypoints: layout openpose18 needs exactly 18 keypoints, got 17",
+        ),
+        (
+            "wrong count for layout",
+            json!({"layout": "body25", "poses": [pose_json(&[])]}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid_argument",
+            "body25 needs exactly 25",
+        ),
+        (
+            "negative",
+            json!({"poses": [negative]}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid_argument",
+            "poses[0].keypoints[5][0]: x must be in [0, 1e6] pixels",
+        ),
+        (
+            "absurd",
+            json!({"poses": [absurd]}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid_argument",
+            "poses[0].keypoints[6][1]: y must be in [0, 1e6] pixels",
+        ),
+        (
+            "two numbers",
+            json!({"poses": [two]}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid_argument",
+            "poses[0].keypoints[2]",
+        ),
+        (
+            "unknown layout",
+            json!({"layout": "coco18", "poses": [pose_json(&[])]}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid_argument",
+            "layout: unknown variant `coco18`",
+        ),
+        (
+            "empty",
+            json!({"poses": []}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid_argument",
+            "poses: must contain at least one pose",
+        ),
+        (
+            "too many",
+            json!({"poses": vec![pose_json(&[]); 5]}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid_argument",
+            "poses: at most 4 poses per request, got 5",
+        ),
+        (
+            "unknown field",
+            json!({"poses": [pose_json(&[])], "min_confidnce": 0.2}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid_argument",
+            "min_confidnce",
+        ),
+        (
+            "min_confidence",
+            json!({"poses": [pose_json(&[])], "min_confidence": -1}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid_argument",
+            "min_confidence: must be a finite number",
+        ),
+        (
+            "string coordinate",
+            json!({"poses": [{"keypoints": [["a", 1, 1]]}]}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid_argument",
+            "poses[0].keypoints[0]",
+        ),
+    ];
+    for (name, body, status, code, needle) in cases {
+        let (got, v) = post(&url, &body).await;
+        assert_eq!(got, status, "{name}: {v}");
+        let (c, msg) = error_of(&v);
+        assert_eq!(c, code, "{name}: {msg}");
+        assert!(
+            msg.contains(needle),
+            "{name}: {msg:?} should contain {needle:?}"
+        );
+    }
+
+    type RawCase<'a> = (&'a str, Option<&'a str>, Vec<u8>, StatusCode, &'a str);
+    let raw_cases: Vec<RawCase> = vec![
+        (
+            "overflow to inf",
+            Some("application/json"),
+            nan_like,
+            StatusCode::BAD_REQUEST,
+            "invalid_json",
+        ),
+        (
+            "bad JSON",
+            Some("application/json"),
+            b"{\"poses\": [".to_vec(),
+            StatusCode::BAD_REQUEST,
+            "invalid_json",
+        ),
+        (
+            "NaN literal",
+            Some("application/json"),
+            br#"{"poses": [{"keypoints": [[NaN, 1, 1]]}]}"#.to_vec(),
+            StatusCode::BAD_REQUEST,
+            "invalid_json",
+        ),
+        (
+            "bad UTF-8",
+            Some("application/json"),
+            b"{\"layout\": \"\xc3\x28\", \"poses\": []}".to_vec(),
+            StatusCode::BAD_REQUEST,
+            "invalid_json",
+        ),
+        (
+            "trailing data",
+            Some("application/json"),
+            b"{\"poses\": []} {}".to_vec(),
+            StatusCode::BAD_REQUEST,
+            "invalid_json",
+        ),
+        (
+            "no content type",
+            None,
+            serde_json::to_vec(&good).unwrap(),
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported_media_type",
+        ),
+        (
+            "text content type",
+            Some("text/plain"),
+            serde_json::to_vec(&good).unwrap(),
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported_media_type",
+        ),
+        (
+            "too large",
+            Some("application/json"),
+            vec![b' '; 20 * 1024],
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "payload_too_large",
+        ),
+    ];
+    for (name, ct, body, status, code) in raw_cases {
+        let (got, v) = post_raw(&url, ct, body).await;
+        assert_eq!(got, status, "{name}: {v}");
+        assert_eq!(error_of(&v).0, code, "{name}: {v}");
+    }
+    let (status, v) = post_raw(
+        &server.url("/v1/nope"),
+        Some("application/json"),
+        b"{}".to_vec(),
+    )
+    .await;
+    assert_eq!(status, StatusCode::NOT_FOUND, "{v}");
+    let r = client().get(&url).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::METHOD_NOT_ALLOWED);
+
+    // A body that stops half-way (the client hangs up) must not hurt anyone either.
+    let mut tcp = tokio::net::TcpStream::connect(server.http).await.unwrap();
+    tcp.write_all(b"POST /v1/complete HTTP/1.1\r\nhost: x\r\ncontent-type: application/json\r\ncontent-length: 1000\r\n\r\n{\"poses\": [")
+        .await
+        .unwrap();
+    drop(tcp);
+
+    // The server is still healthy and answers good requests.
+    let (status, v) = post(&url, &good).await;
+    assert_eq!(status, StatusCode::OK, "{v}");
+    let metrics = client()
+        .get(server.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        metrics.contains(
+            "sdr_gain_requests_total{outcome=\"invalid\",route=\"/v1/complete\",transport=\"http\"}"
+        ),
+        "{metrics}"
+    );
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn health_readiness_models_openapi_and_metrics() {
+    let server = start(TestConfig::default()).await;
+    let c = client();
+    let r = c.get(server.url("/healthz")).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::OK);
+    let r = c.get(server.url("/readyz")).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::OK);
+    assert!(r.headers().contains_key("x-request-id"));
+    let r = c
+        .get(server.url("/readyz"))
+        .header("x-request-id", "abc-123")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.headers()["x-request-id"], "abc-123");
+
+    let models: Value = c
+        .get(server.url("/v1/models"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let m = &models["models"][0];
+    assert_eq!(m["name"], server.core.info().name.as_str());
+    assert_eq!(m["id"], server.core.info().id.as_ref());
+    assert_eq!(m["provider"], "cpu");
+    assert_eq!(m["layout"], "openpose18");
+    assert_eq!(m["batching"]["max_batch"], 512);
+    assert_eq!(m["parts"][0]["name"], "head");
+    let openapi: Value = c
+        .get(server.url("/openapi.json"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(openapi["openapi"], "3.0.3");
+    assert!(openapi["paths"]["/v1/complete"]["post"].is_object());
+
+    let (status, _) = post(
+        &server.url("/v1/complete"),
+        &json!({"poses": [pose_json(&[0, 9]), pose_json(&[0, 14, 15, 16, 17])]}),
+    )
+    .await;
+    assert_eq!(status, StatusCode::OK);
+    let text = c
+        .get(server.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    for needle in [
+        "sdr_gain_request_duration_seconds_bucket{route=\"/v1/complete\",transport=\"http\",le=\"0.000001\"}",
+        "sdr_gain_request_duration_seconds_count{route=\"/v1/complete\",transport=\"http\"} 1",
+        "sdr_gain_requests_total{outcome=\"ok\",route=\"/v1/complete\",transport=\"http\"} 1",
+        "sdr_gain_stage_duration_seconds_count{stage=\"queue_wait\"} 1",
+        "sdr_gain_stage_duration_seconds_count{stage=\"preprocess\"} 1",
+        "sdr_gain_stage_duration_seconds_count{stage=\"inference\"} 1",
+        "sdr_gain_stage_duration_seconds_count{stage=\"postprocess\"} 1",
+        "sdr_gain_batch_size_count{part=\"body\"} 1",
+        "sdr_gain_batch_size_count{part=\"head\"} 1",
+        "sdr_gain_batch_size_sum{part=\"body\"} 1",
+        "sdr_gain_queue_depth 0",
+        "sdr_gain_poses_total{outcome=\"imputed\"} 1",
+        "sdr_gain_poses_total{outcome=\"incomplete\"} 1",
+        "sdr_gain_parts_total{part=\"head\",status=\"too_few_observed\"} 1",
+        "sdr_gain_keypoints_imputed_total{part=\"body\"} 1",
+        "sdr_gain_keypoints_imputed_total{part=\"head\"} 1",
+        &format!(
+            "sdr_gain_build_info{{model=\"{}\",model_version=\"{}\",provider=\"cpu\"",
+            server.core.info().name,
+            server.core.info().version
+        ),
+        "sdr_gain_ready 1",
+        "# TYPE sdr_gain_request_duration_seconds histogram",
+    ] {
+        assert!(text.contains(needle), "metrics lack {needle}:\n{text}");
+    }
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn over_capacity_is_refused_at_once_with_429() {
+    // Capacity 1 pose, and the inference thread holds the first job for 600 ms.
+    let server = start(holding(Duration::from_millis(600), 1)).await;
+    let url = server.url("/v1/complete");
+    let body = json!({"poses": [pose_json(&[3])]});
+    let first = tokio::spawn({
+        let url = url.clone();
+        let body = body.clone();
+        async move { post(&url, &body).await }
+    });
+    tokio::time::sleep(Duration::from_millis(150)).await;
+    let t = Instant::now();
+    let (status, v) = post(&url, &body).await;
+    assert_eq!(status, StatusCode::TOO_MANY_REQUESTS, "{v}");
+    assert!(
+        t.elapsed() < Duration::from_millis(300),
+        "refused at once, not queued"
+    );
+    assert_eq!(error_of(&v).0, "overloaded");
+    // A pose with nothing missing needs no queue slot and is answered meanwhile.
+    let (status, _) = post(&url, &json!({"poses": [pose_json(&[])]})).await;
+    assert_eq!(status, StatusCode::OK);
+    let (status, v) = first.await.unwrap();
+    assert_eq!(
+        status,
+        StatusCode::OK,
+        "the admitted request is answered: {v}"
+    );
+    let (status, _) = post(&url, &body).await;
+    assert_eq!(status, StatusCode::OK, "capacity is released");
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn callers_that_go_away_are_dropped_from_the_queue() {
+    let server = start(holding(Duration::from_millis(500), 64)).await;
+    let url = server.url("/v1/complete");
+    let body = json!({"poses": [pose_json(&[3])]});
+    let impatient = Client::builder()
+        .no_proxy()
+        .timeout(Duration::from_millis(100))
+        .build()
+        .unwrap();
+    assert!(impatient.post(&url).json(&body).send().await.is_err());
+    tokio::time::sleep(Duration::from_millis(700)).await;
+    let text = client()
+        .get(server.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(text.contains("sdr_gain_cancelled_jobs_total 1"), "{text}");
+    assert!(text.contains("sdr_gain_queue_depth 0"), "{text}");
+    let (status, _) = post(&url, &body).await;
+    assert_eq!(status, StatusCode::OK);
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn graceful_shutdown_answers_admitted_work_and_refuses_new_work() {
+    // Work is held 1 s in the batcher, so it is in flight when the signal comes.
+    let mut server = start(holding(Duration::from_millis(1000), 64)).await;
+    let url = server.url("/v1/complete");
+    let body = json!({"poses": [pose_json(&[3])]});
+    let in_flight: Vec<_> = (0..3)
+        .map(|_| {
+            let (url, body) = (url.clone(), body.clone());
+            tokio::spawn(async move { post(&url, &body).await })
+        })
+        .collect();
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let signalled = Instant::now();
+    server.begin_shutdown();
+    tokio::time::sleep(Duration::from_millis(100)).await;
+
+    // Draining: not ready, new work refused with 503, liveness still fine.
+    let r = client().get(server.url("/readyz")).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::SERVICE_UNAVAILABLE);
+    let (status, v) = post(&url, &body).await;
+    assert_eq!(status, StatusCode::SERVICE_UNAVAILABLE, "{v}");
+    assert_eq!(error_of(&v).0, "shutting_down");
+
+    for t in in_flight {
+        let (status, v) = t.await.unwrap();
+        assert_eq!(status, StatusCode::OK, "admitted work is answered: {v}");
+    }
+    let task = server.task.take().unwrap();
+    tokio::time::timeout(Duration::from_secs(5), task)
+        .await
+        .expect("run returns within the drain timeout")
+        .unwrap()
+        .unwrap();
+    assert!(signalled.elapsed() < Duration::from_secs(5));
+    // And the port is closed.
+    assert!(tokio::net::TcpStream::connect(server.http).await.is_err());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn drain_timeout_bounds_shutdown() {
+    let cfg = TestConfig {
+        drain_timeout: Duration::from_millis(300),
+        ..holding(Duration::from_secs(5), 64)
+    };
+    let mut server = start(cfg).await;
+    let url = server.url("/v1/complete");
+    let held = tokio::spawn(async move {
+        let body = json!({"poses": [pose_json(&[3])]});
+        client().post(&url).json(&body).send().await
+    });
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let t = Instant::now();
+    server.begin_shutdown();
+    let task = server.task.take().unwrap();
+    tokio::time::timeout(Duration::from_secs(3), task)
+        .await
+        .expect("exit within the drain timeout")
+        .unwrap()
+        .unwrap();
+    assert!(t.elapsed() < Duration::from_secs(2), "{:?}", t.elapsed());
+    held.abort();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn keep_alive_connection_serves_many_requests() {
+    let server = start(TestConfig::default()).await;
+    let mut tcp = tokio::net::TcpStream::connect(server.http).await.unwrap();
+    let body = serde_json::to_string(&json!({"poses": [pose_json(&[4])]})).unwrap();
+    for _ in 0..3 {
+        let req = format!(
+            "POST /v1/complete HTTP/1.1\r\nhost: x\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n{body}",
+            body.len()
+        );
+        tcp.write_all(req.as_bytes()).await.unwrap();
+        let text = read_response(&mut tcp).await;
+        assert!(text.starts_with("HTTP/1.1 200"), "{text}");
+    }
+    server.stop().await.unwrap();
+}
+
+/// Reads one HTTP/1.1 response (headers and a content-length body) from a raw connection.
+async fn read_response(tcp: &mut tokio::net::TcpStream) -> String {
+    let mut buf = Vec::new();
+    let mut chunk = [0u8; 4096];
+    loop {
+        let n = tcp.read(&mut chunk).await.unwrap();
+        assert!(n > 0, "connection closed early");
+        buf.extend_from_slice(&chunk[..n]);
+        let text = String::from_utf8_lossy(&buf).to_string();
+        if let Some(end) = text.find("\r\n\r\n") {
+            let len = text[..end]
+                .lines()
+                .find_map(|l| {
+                    l.to_ascii_lowercase()
+                        .strip_prefix("content-length:")
+                        .map(|v| v.trim().parse::<usize>().unwrap())
+                })
+                .unwrap_or(0);
+            if buf.len() >= end + 4 + len {
+                return text;
+            }
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn metrics_can_have_their_own_port() {
+    let server = start(TestConfig {
+        metrics_port: true,
+        ..TestConfig::default()
+    })
+    .await;
+    let addr = server.metrics.expect("metrics port");
+    let r = client()
+        .get(format!("http://{addr}/metrics"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::OK);
+    assert!(r.text().await.unwrap().contains("sdr_gain_build_info"));
+    let r = client()
+        .post(format!("http://{addr}/v1/complete"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::NOT_FOUND, "only /metrics there");
+    server.stop().await.unwrap();
+}
