@@ -90,6 +90,9 @@ impl Drop for Permit {
 
 /// A queued job.
 struct Job {
+    /// Admission held until the job is dropped. First, because fields drop in order: a job
+    /// dropped unanswered releases its capacity before its caller sees the channel close.
+    _permit: Permit,
     /// Rows per part, manifest order.
     parts: Vec<PartRows>,
     /// Poses in the job (the most rows of any part), for packing.
@@ -100,8 +103,18 @@ struct Job {
     enqueued: Instant,
     /// Past this instant the job is answered with DeadlineExceeded instead of being run.
     deadline: Option<Instant>,
-    /// Admission held until the job is dropped.
-    _permit: Permit,
+}
+
+impl Job {
+    /// Answers the caller. The admission is released first, so a caller that follows up the
+    /// moment it has its answer finds the capacity free (a send error means it went away).
+    fn answer(self, reply: Reply) {
+        let Job {
+            reply: tx, _permit, ..
+        } = self;
+        drop(_permit);
+        let _ = tx.send(reply);
+    }
 }
 
 /// Handle to the queue and its inference threads. Dropping it stops the threads once the
@@ -291,15 +304,18 @@ impl Worker {
                 Ok(Err(reason)) => {
                     tracing::error!(error = %reason, jobs = batch.len(), "inference failed");
                     for job in batch.drain(..) {
-                        let _ = job
-                            .reply
-                            .send(Err(Error::Internal(format!("inference failed: {reason}"))));
+                        job.answer(Err(Error::Internal(format!("inference failed: {reason}"))));
                     }
                 }
-                Err(_) => {
+                Err(payload) => {
                     // Dropping the jobs closes their channels: callers get an internal error,
                     // and this thread goes on serving.
-                    tracing::error!(jobs = batch.len(), "inference panicked");
+                    let cause = payload
+                        .downcast_ref::<&str>()
+                        .map(|s| (*s).to_owned())
+                        .or_else(|| payload.downcast_ref::<String>().cloned())
+                        .unwrap_or_else(|| "unknown panic payload".into());
+                    tracing::error!(jobs = batch.len(), error = %cause, "inference panicked");
                     batch.clear();
                 }
             }
@@ -313,7 +329,7 @@ impl Worker {
             return None;
         }
         if job.deadline.is_some_and(|d| Instant::now() >= d) {
-            let _ = job.reply.send(Err(Error::DeadlineExceeded));
+            job.answer(Err(Error::DeadlineExceeded));
             return None;
         }
         self.metrics.stage(Stage::QueueWait, job.enqueued.elapsed());
@@ -330,7 +346,15 @@ impl Worker {
     /// ends, or the queue is empty.
     fn gather(&self, carry: &mut Option<Job>, batch: &mut Vec<Job>) -> Gathered {
         let rx = self.rx.lock().unwrap_or_else(|p| p.into_inner());
-        let first = match carry.take() {
+        // A carried job waited through the last batch: its caller may have gone meanwhile.
+        let carried = carry.take().filter(|job| {
+            let gone = job.reply.is_closed();
+            if gone {
+                self.metrics.cancelled.inc();
+            }
+            !gone
+        });
+        let first = match carried {
             Some(job) => job,
             None => loop {
                 match self.next_job(&rx) {
@@ -417,7 +441,7 @@ impl Worker {
         {
             // The single job takes the output buffers as they are: no copy.
             let parts = buf.outputs.iter_mut().map(std::mem::take).collect();
-            let _ = job.reply.send(Ok(JobOutput { parts }));
+            job.answer(Ok(JobOutput { parts }));
             return Ok(());
         }
         let mut offsets = vec![0usize; buf.outputs.len()];
@@ -429,7 +453,7 @@ impl Worker {
                 *off += n;
             }
             // A send error means the caller went away meanwhile: nothing to do.
-            let _ = job.reply.send(Ok(JobOutput { parts }));
+            job.answer(Ok(JobOutput { parts }));
         }
         Ok(())
     }

@@ -149,7 +149,8 @@ pub struct ServeArgs {
     #[arg(long, env = "SDR_GAIN_METRICS_ADDR")]
     pub metrics_addr: Option<SocketAddr>,
 
-    /// Largest accepted request body in bytes (HTTP 413 beyond; gRPC messages likewise).
+    /// Largest accepted request body in bytes (HTTP 413 beyond; a larger gRPC message gets
+    /// OUT_OF_RANGE).
     #[arg(long, env = "SDR_GAIN_MAX_BODY_BYTES", default_value_t = 4 * 1024 * 1024)]
     pub max_body_bytes: usize,
 

@@ -450,7 +450,7 @@ impl Core {
                 Self::unwrap_reply(reply)?
             }
         };
-        Ok(self.postprocess(req, &prepared, &outputs))
+        self.postprocess(req, &prepared, &outputs)
     }
 
     /// Blocking variant of [`Core::complete`] for callers outside an async runtime (benchmarks,
@@ -462,7 +462,7 @@ impl Core {
             None => Vec::new(),
             Some(rx) => Self::unwrap_reply(rx.blocking_recv())?,
         };
-        Ok(self.postprocess(req, &prepared, &outputs))
+        self.postprocess(req, &prepared, &outputs)
     }
 
     fn enter(&self) -> Result<InFlight<'_>, Error> {
@@ -573,7 +573,7 @@ impl Core {
         req: &CompleteRequest,
         prepared: &Prepared,
         outputs: &[Vec<f32>],
-    ) -> CompleteResponse {
+    ) -> Result<CompleteResponse, Error> {
         let started = Instant::now();
         let specs = &self.inner.specs;
         let np = specs.len();
@@ -590,22 +590,25 @@ impl Core {
                 let frame = &prepared.frames[i * np + p];
                 let row = prepared.rows[i * np + p];
                 let mut filled = 0u64;
-                if row != u32::MAX
-                    && let Some(out) = outputs.get(p)
-                {
+                if row != u32::MAX {
                     let d = spec.d();
                     let start = row as usize * d;
-                    if let Some(slice) = out.get(start..start + d) {
-                        let before = imputed.iter().filter(|f| **f).count();
-                        transforms::inverse_into(
-                            c,
-                            spec,
-                            frame,
-                            slice,
-                            &mut completed,
-                            &mut imputed,
-                        );
-                        filled = (imputed.iter().filter(|f| **f).count() - before) as u64;
+                    let Some(slice) = outputs.get(p).and_then(|o| o.get(start..start + d)) else {
+                        return Err(Error::Internal(format!(
+                            "no model output for part {} of pose {i} (this is a bug)",
+                            spec.name
+                        )));
+                    };
+                    let before = imputed.iter().filter(|f| **f).count();
+                    transforms::inverse_into(c, spec, frame, slice, &mut completed, &mut imputed);
+                    filled = (imputed.iter().filter(|f| **f).count() - before) as u64;
+                    let missing = spec.indices.iter().filter(|&&k| !c.observed[k]).count();
+                    if filled != missing as u64 {
+                        // Answering `imputed` with keypoints left unfilled would be a lie.
+                        return Err(Error::Internal(format!(
+                            "the {} model gave a non-finite output for pose {i}",
+                            spec.name
+                        )));
                     }
                 }
                 parts.push((spec.name, frame.status));
@@ -624,11 +627,11 @@ impl Core {
         self.inner
             .metrics
             .stage(Stage::Postprocess, started.elapsed());
-        CompleteResponse {
+        Ok(CompleteResponse {
             model: self.inner.model_id.clone(),
             layout: req.layout,
             poses,
-        }
+        })
     }
 }
 

@@ -83,9 +83,9 @@ impl Error {
         match self {
             Error::InvalidArgument { .. } | Error::InvalidJson(_) => tonic::Code::InvalidArgument,
             Error::UnsupportedMediaType(_) => tonic::Code::InvalidArgument,
-            Error::PayloadTooLarge { .. } | Error::Overloaded { .. } => {
-                tonic::Code::ResourceExhausted
-            }
+            // What tonic's decoder answers for an over-limit message, so both agree.
+            Error::PayloadTooLarge { .. } => tonic::Code::OutOfRange,
+            Error::Overloaded { .. } => tonic::Code::ResourceExhausted,
             Error::ShuttingDown => tonic::Code::Unavailable,
             Error::DeadlineExceeded => tonic::Code::DeadlineExceeded,
             Error::NotFound(_) => tonic::Code::Unimplemented,

@@ -193,6 +193,16 @@ fn log_failure(e: &Error) {
     }
 }
 
+/// A frame's task, aborted when dropped unanswered (the caller went away), so its poses leave
+/// the queue instead of being computed for nobody.
+struct FrameTask(tokio::task::JoinHandle<Result<core::CompleteResponse, Error>>);
+
+impl Drop for FrameTask {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
+}
+
 /// One item for the stream's ordered writer.
 enum Ordered {
     /// A frame being processed.
@@ -202,7 +212,7 @@ enum Ordered {
         /// When it was read.
         started: Instant,
         /// Its answer, when ready.
-        task: tokio::task::JoinHandle<Result<core::CompleteResponse, Error>>,
+        task: FrameTask,
     },
     /// End the stream with this status after the frames before it.
     End(Status),
@@ -274,7 +284,7 @@ impl PoseCompletion for Service {
                         Ok(Some(frame)) => {
                             let core = core.clone();
                             let started = Instant::now();
-                            let task = tokio::spawn(
+                            let task = FrameTask(tokio::spawn(
                                 async move {
                                     let req = frame.request.ok_or_else(|| {
                                         Error::invalid("request", "every frame needs a request")
@@ -283,7 +293,7 @@ impl PoseCompletion for Service {
                                     core.complete(&req).await
                                 }
                                 .in_current_span(),
-                            );
+                            ));
                             let item = Ordered::Frame {
                                 frame_id: frame.frame_id,
                                 started,
@@ -310,7 +320,7 @@ impl PoseCompletion for Service {
         tokio::spawn(
             async move {
                 while let Some(item) = order_rx.recv().await {
-                    let (frame_id, started, task) = match item {
+                    let (frame_id, started, mut task) = match item {
                         Ordered::Frame {
                             frame_id,
                             started,
@@ -321,7 +331,7 @@ impl PoseCompletion for Service {
                             break;
                         }
                     };
-                    let result = task.await.unwrap_or_else(|e| {
+                    let result = (&mut task.0).await.unwrap_or_else(|e| {
                         Err(Error::Internal(format!("frame task failed: {e}")))
                     });
                     let result = match result {

@@ -252,8 +252,8 @@ pub fn to_openpose18(layout: Layout, keypoints: &[Keypoint], min_confidence: f64
     for (i, src) in layout.source().iter().enumerate() {
         if let Some(s) = src {
             let kp = &keypoints[*s];
-            if let Some([x, y, c]) = kp
-                && *c > min_confidence
+            if let Some([x, y, _]) = kp
+                && is_observed(kp, min_confidence)
             {
                 pose.xy[i] = [*x, *y];
                 pose.observed[i] = true;
@@ -262,9 +262,9 @@ pub fn to_openpose18(layout: Layout, keypoints: &[Keypoint], min_confidence: f64
     }
     if layout == Layout::Coco17 {
         let (r, l) = COCO17_SHOULDERS;
-        if let (Some([rx, ry, rc]), Some([lx, ly, lc])) = (keypoints[r], keypoints[l])
-            && rc > min_confidence
-            && lc > min_confidence
+        if let (Some([rx, ry, _]), Some([lx, ly, _])) = (keypoints[r], keypoints[l])
+            && is_observed(&keypoints[r], min_confidence)
+            && is_observed(&keypoints[l], min_confidence)
         {
             // Same arithmetic as the trainer: 0.5 * (r + l).
             pose.xy[NECK] = [0.5 * (rx + lx), 0.5 * (ry + ly)];

@@ -18,21 +18,17 @@ use tracing_subscriber::EnvFilter;
 
 fn main() -> ExitCode {
     match Cli::parse().into_command() {
-        Command::Serve(args) => {
-            init_logging(&args.model);
-            report(serve(args))
-        }
-        Command::Complete(args) => {
-            init_logging(&args.model);
-            report(complete(args))
-        }
+        Command::Serve(args) => report(init_logging(&args.model).and_then(|()| serve(args))),
+        Command::Complete(args) => report(init_logging(&args.model).and_then(|()| complete(args))),
         Command::Health(args) => health(&args),
     }
 }
 
-/// Logs to stderr (stdout is the `complete` command's output).
-fn init_logging(args: &ModelArgs) {
-    let filter = EnvFilter::try_new(&args.log).unwrap_or_else(|_| EnvFilter::new("info"));
+/// Logs to stderr (stdout is the `complete` command's output). A bad filter is refused, not
+/// silently replaced, so a typo cannot hide the logs someone asked for.
+fn init_logging(args: &ModelArgs) -> Result<(), StartupError> {
+    let filter = EnvFilter::try_new(&args.log)
+        .map_err(|e| StartupError::Config(format!("--log / SDR_GAIN_LOG {:?}: {e}", args.log)))?;
     let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_ansi(std::io::stderr().is_terminal())
@@ -41,6 +37,7 @@ fn init_logging(args: &ModelArgs) {
         LogFormat::Text => builder.init(),
         LogFormat::Json => builder.json().flatten_event(true).init(),
     }
+    Ok(())
 }
 
 fn report(result: Result<(), StartupError>) -> ExitCode {

@@ -81,7 +81,7 @@ impl std::fmt::Debug for Metrics {
 /// A registration failure is a programming error (duplicate name); fail start-up loudly.
 fn reg<T: prometheus::core::Collector + Clone + 'static>(registry: &Registry, c: T) -> T {
     if let Err(e) = registry.register(Box::new(c.clone())) {
-        panic!("metric registration failed (duplicate name?): {e}");
+        panic!("metric registration failed (duplicate name? this is a bug): {e}");
     }
     c
 }
@@ -90,17 +90,19 @@ impl Metrics {
     /// Creates and registers every metric.
     pub fn new() -> Metrics {
         let registry = Registry::new_custom(Some("sdr_gain".into()), None)
-            .unwrap_or_else(|e| panic!("metric registry: {e}"));
+            .unwrap_or_else(|e| panic!("metric registry (this is a bug): {e}"));
         let hist = |name: &str, help: &str, labels: &[&str], buckets: Vec<f64>| {
             let opts = HistogramOpts::new(name, help).buckets(buckets);
-            HistogramVec::new(opts, labels).unwrap_or_else(|e| panic!("metric {name}: {e}"))
+            HistogramVec::new(opts, labels)
+                .unwrap_or_else(|e| panic!("metric {name} (this is a bug): {e}"))
         };
         let counter = |name: &str, help: &str, labels: &[&str]| {
             IntCounterVec::new(Opts::new(name, help), labels)
-                .unwrap_or_else(|e| panic!("metric {name}: {e}"))
+                .unwrap_or_else(|e| panic!("metric {name} (this is a bug): {e}"))
         };
         let gauge = |name: &str, help: &str| {
-            IntGauge::new(name, help).unwrap_or_else(|e| panic!("metric {name}: {e}"))
+            IntGauge::new(name, help)
+                .unwrap_or_else(|e| panic!("metric {name} (this is a bug): {e}"))
         };
         let request_duration = reg(
             &registry,
@@ -135,7 +137,8 @@ impl Metrics {
         let batch_size = reg(
             &registry,
             hist(
-                "batch_size",
+                // Unit suffix per Prometheus naming (like `_bytes`): the unit is poses.
+                "batch_size_poses",
                 "Rows (poses) per ONNX Runtime session run, by part.",
                 &["part"],
                 batch_buckets(),
@@ -184,7 +187,7 @@ impl Metrics {
                 "cancelled_jobs_total",
                 "Queued jobs dropped because their caller went away.",
             )
-            .unwrap_or_else(|e| panic!("metric cancelled_jobs_total: {e}")),
+            .unwrap_or_else(|e| panic!("metric cancelled_jobs_total (this is a bug): {e}")),
         );
         let ready = reg(
             &registry,
@@ -202,7 +205,7 @@ impl Metrics {
                 ),
                 &["version", "model", "model_version", "provider"],
             )
-            .unwrap_or_else(|e| panic!("metric build_info: {e}")),
+            .unwrap_or_else(|e| panic!("metric build_info (this is a bug): {e}")),
         );
         Metrics {
             registry,

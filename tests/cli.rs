@@ -185,6 +185,18 @@ fn startup_errors_say_what_and_where() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("cuda"), "{err}");
+
+    // A log filter that does not parse is refused, not silently replaced.
+    let out = bin()
+        .args(["complete", "--log", "sdr_gain=loud", "-"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("SDR_GAIN_LOG") && err.contains("sdr_gain=loud"),
+        "{err}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -96,7 +96,13 @@ async fn invalid_arguments_name_the_field() {
     inf.keypoints[2].y = f64::INFINITY;
     let mut negative = pose(&[]);
     negative.keypoints[7].x = -1.0;
+    let mut absurd = pose(&[]);
+    absurd.keypoints[6].y = 2.0e6;
     let cases = vec![
+        (
+            request(vec![absurd]),
+            "poses[0].keypoints[6][1]: y must be in [0, 1e6] pixels",
+        ),
         (
             request(vec![short]),
             "poses[0].keypoints: layout openpose18 needs exactly 18 keypoints, got 17",
@@ -149,6 +155,16 @@ async fn invalid_arguments_name_the_field() {
             status.message()
         );
     }
+    // A message over the size limit is refused by tonic's decoder with OUT_OF_RANGE, naming
+    // the size and the limit (documented in the proto).
+    let cfg_limit = TestConfig::default().max_body_bytes;
+    let huge = request(vec![pose(&[]); cfg_limit / 200]);
+    let status = c.complete(huge).await.expect_err("too large");
+    assert_eq!(status.code(), Code::OutOfRange, "{status:?}");
+    assert!(
+        status.message().contains("too large") && status.message().contains("limit"),
+        "{status:?}"
+    );
     // Still serving.
     c.complete(request(vec![pose(&[3])])).await.expect("ok");
     server.stop().await.unwrap();
