@@ -95,7 +95,9 @@ class Settings:
     mf_depth: int = 12
     mf_iter: int = 5
     pypots_rows: int = 6000
-    pypots_epochs: int = 5
+    pypots_epochs: int = 10
+    pypots_batch: int = 32
+    pypots_lr: float = 3e-3
     pypots_d_model: int = 64
     latency_poses: int = 30
     seed: int = 0
@@ -213,7 +215,7 @@ class Method:
     mode: str  # transforms mode: "observed" | "paper" | "paper-joint"
     runners: dict  # part name -> pipeline runner
     family: str = ""  # row of the paper's table it corresponds to
-    train_seconds: float = 0.0
+    train_seconds: float | None = 0.0  # None: not trained here (the served model)
     info: dict = field(default_factory=dict)
 
 
@@ -281,7 +283,7 @@ def fit_baselines(protocol: str, parts: dict, mode: str, rows: dict, S: Settings
         "Mean": lambda d: B.MeanImputer(),
         "k-NN": lambda d: B.KNN(S.knn_k),
         "MissForest": lambda d: B.MissForest(S.mf_trees, S.mf_depth, S.mf_iter, S.seed),
-        **{k: (lambda d, k=k: B.PyPOTSImputer(k, d, S.pypots_epochs, seed=S.seed, threads=S.threads,
+        **{k: (lambda d, k=k: B.PyPOTSImputer(k, d, S.pypots_epochs, S.pypots_batch, S.seed, S.threads, S.pypots_lr,
                                               d_model=S.pypots_d_model, d_ffn=2 * S.pypots_d_model,
                                               n_heads=4 if S.pypots_d_model >= 32 else 2))
            for k in B.PYPOTS_MODELS},
@@ -444,36 +446,43 @@ def write_plots(out: Path, served: dict, names: list[str]) -> list[str]:
 
     files = []
     width = 0.8 / max(len(names), 1)
-    fig, ax = plt.subplots(figsize=(11, 4.5))
+    fig, ax = plt.subplots(figsize=(12.5, 4.5))
     x = np.arange(len(KINDS))
     for i, n in enumerate(names):
-        ax.bar(x + i * width, [served[n]["kinds"][k]["mean_err"] for k in KINDS], width, label=n)
+        ax.bar(x + i * width, _nan([served[n]["kinds"][k]["mean_err"] for k in KINDS]), width, label=n)
     ax.set_xticks(x + width * (len(names) - 1) / 2, [KIND_LABEL[k] for k in KINDS])
     ax.set_ylabel("mean error of hidden keypoints / bbox diagonal")
     ax.set_title("Error by mask kind (served protocol, COCO test split, complete persons)")
-    ax.legend(fontsize=8, ncol=3)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
     fig.savefig(out / "error_by_mask.png", dpi=110)
     plt.close(fig)
     files.append("error_by_mask.png")
 
-    pick = [n for n in names if n in served][:6]
-    fig, ax = plt.subplots(figsize=(12, 4.5))
+    # the served model, the four best other methods (mean error over the kinds) and the mean floor
+    others = sorted((n for n in names[1:] if n != "Mean"),
+                    key=lambda n: np.nanmean(_nan([served[n]["kinds"][k]["mean_err"] for k in KINDS])))
+    pick = [names[0]] + others[:4] + (["Mean"] if "Mean" in served else [])
+    fig, ax = plt.subplots(figsize=(13.5, 4.5))
     x = np.arange(18)
     width = 0.8 / max(len(pick), 1)
     for i, n in enumerate(pick):
-        ax.bar(x + i * width, served[n]["per_keypoint_err"], width, label=n)
+        ax.bar(x + i * width, _nan(served[n]["per_keypoint_err"]), width, label=n)
     ax.set_xticks(x + width * (len(pick) - 1) / 2, OPENPOSE18, rotation=60, fontsize=8)
     ax.set_ylabel("mean error / bbox diagonal")
     ax.set_title("Error by keypoint (served protocol, all keypoint-level mask kinds pooled)")
-    ax.legend(fontsize=8, ncol=3)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
     fig.savefig(out / "error_by_keypoint.png", dpi=110)
     plt.close(fig)
     files.append("error_by_keypoint.png")
     return files
+
+
+def _nan(values) -> np.ndarray:
+    return np.array([np.nan if v is None else v for v in values], dtype=float)
 
 
 def clean(o):
@@ -524,14 +533,22 @@ def render(doc: dict) -> str:
              "diagonal (lower is better); last columns: the paper's RMSE under the paper's protocol, ours and the "
              "paper's (tab:cp1).")
     L.append("")
-    rows = []
+    rows, own_space = [], False
     for n in s_names:
         r = served[n]
         pf = doc["paper_family_row"].get(n)
-        prm = paper[pf]["coordinate"]["pooled"] if pf in paper else None
+        prm = _f(paper[pf]["coordinate"]["pooled"]) if pf in paper else "—"
+        if pf in paper and (paper[pf]["mode"] != "paper" or paper[pf]["parts"] != ["head", "body"]):
+            prm, own_space = prm + " *", True
         ref = PAPER_CP1.get(r["family"], (None, None))[0]
-        rows.append([n] + [_f(r["kinds"][k]["mean_err"]) for k in KINDS] + [_f(prm), _f(ref)])
+        rows.append([n] + [_f(r["kinds"][k]["mean_err"]) for k in KINDS] + [prm, _f(ref)])
     L.append(table(["method"] + [KIND_LABEL[k] for k in KINDS] + ["RMSE, paper protocol (ours)", "RMSE (paper)"], rows))
+    L.append("")
+    L.append("The RMSE columns are the paper's metric (per-coordinate masks p_m 0.2, hidden entries, the paper's leaky "
+             "normalized space) for the same method fitted under the paper's protocol; for SDR-GAIN that is a model "
+             "trained here with the paper's defaults, not the served model." +
+             (" * In the method's own normalized space (one part over 18 keypoints, joint x/y min-max): not "
+              "comparable with the other rows." if own_space else ""))
     L.append("")
     cov = served[ours]["kinds"]
     L.append("Coverage of the served pipeline (share of hidden keypoints it completes): " +
@@ -547,12 +564,24 @@ def render(doc: dict) -> str:
         rows.append([n] + [f"{_f(per[k]['ratio'], '{:.2f}×')} ({per[k]['difference'] * 100:+.2f})" for k in KINDS])
     L.append(table(["baseline"] + [KIND_LABEL[k] for k in KINDS], rows))
     L.append("")
-    losses = [(n, k) for n, per in doc["comparison"].items() for k in KINDS if not per[k]["served_wins"]]
+    losses = {n: [k for k in KINDS if not per[k]["served_wins"]] for n, per in doc["comparison"].items()}
+    losses = {n: ks for n, ks in losses.items() if ks}
     if losses:
-        L.append("**The served model does NOT beat every baseline:** " +
-                 "; ".join(f"{n} is as good or better on {KIND_LABEL[k]}" for n, k in losses) + ".")
+        L.append("**The served model does NOT beat every baseline.** As good or better than the served model: " +
+                 "; ".join(f"{n} on " + ("every mask kind" if len(ks) == len(KINDS) else ", ".join(KIND_LABEL[k] for k in ks))
+                           for n, ks in losses.items()) + ".")
     else:
         L.append("The served model beats every baseline on every keypoint-level mask kind.")
+    sp = paper.get("SDR-GAIN (paper protocol)", {}).get("coordinate", {}).get("pooled")
+    if sp is not None:
+        best = min(((n, r["coordinate"]["pooled"]) for n, r in paper.items()
+                    if n in p_names and n != "SDR-GAIN (paper protocol)" and r["coordinate"]["pooled"] is not None),
+                   key=lambda t: t[1], default=(None, None))
+        mean = paper.get("Mean", {}).get("coordinate", {}).get("pooled")
+        L.append("")
+        L.append(f"Paper target (RMSE ≤ 0.0225 under the paper's protocol): ours **{sp:.4f}**, "
+                 f"{'met' if sp <= 0.0225 else 'not met'}; under the same protocol mean imputation gets "
+                 f"{_f(mean)} and the best baseline ({best[0]}) {_f(best[1])}.")
     L.append("")
     L.append("## Served protocol, every metric")
     L.append("")
@@ -632,11 +661,14 @@ def render(doc: dict) -> str:
     L.append("")
     L.append("- Served model: " + ", ".join(f"{p['name']} `{p['file']}` (sha256 {p['sha256'][:12]}…)" for p in doc["model"]["parts"]) +
              f", manifest created {doc['model']['created']}.")
-    L.append("- Baselines (served protocol): fitted per part on training rows drawn like the served model's training "
-             "rows (persons with the part labelled, masks from the served training mixture, statistics from the "
-             "observed keypoints); k-NN and Mean on the complete rows (truth in that frame), MissForest and PyPOTS "
-             "on the masked rows. Paper protocol: the complete training persons in the paper's space, "
-             "per-coordinate masks p_m 0.2.")
+    L.append("- Baselines, served protocol: fitted per part on training rows drawn like the served model's own "
+             "(training persons with the part labelled, masks from the served training mixture, statistics from the "
+             "observed keypoints), each row as the masked input and its truth in the same frame. Paper protocol: the "
+             "complete training persons in the paper's space, per-coordinate masks p_m 0.2. Mean and k-NN "
+             "(`KNNImputer`, distance-weighted) use the complete rows; MissForest (`IterativeImputer` with random "
+             "forests) fits on masked rows plus as many complete ones; the PyPOTS models (layout [N, 2 steps (x, y), "
+             "n features]) train with PyPOTS' loop on the masked rows with the truth of the hidden entries as their "
+             "MIT target — the same supervision the served model's training has.")
     L.append(f"- Settings: `{json.dumps(doc['settings'])}`.")
     L.append("- Vanilla GAIN: one generator over all 18 keypoints, no rotation, MSE, no residual, the paper's other "
              "defaults; under the served protocol trained on the served mask mixture with observed statistics "
@@ -658,6 +690,11 @@ def main(args) -> int:
     S = QUICK if quick else FULL
     model_dir = Path(args.model)
     out = Path(args.out if getattr(args, "out", None) else model_dir)
+    if quick and out.resolve() == _default_model().resolve():
+        import tempfile
+
+        out = Path(tempfile.gettempdir()) / "sdrgain-evaluate-quick"  # never over the shipped report
+        log(f"--quick: writing to {out}, not over the shipped model's report")
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(S.threads)
     torch.manual_seed(S.seed)
@@ -684,7 +721,7 @@ def main(args) -> int:
     t0 = time.time()
     served_methods = [Method("SDR-GAIN (served model)", "served", served_parts, "observed",
                              {p["name"]: E.ort_runner(model_dir / p["file"]) for p in manifest["parts"]},
-                             "SDR-GAIN", 0.0, {"manifest": str(model_dir / "manifest.json")})]
+                             "SDR-GAIN", None, {"manifest": str(model_dir / "manifest.json")})]
     tcfg = manifest.get("training", {})
     rng = np.random.default_rng(S.seed + 3)
     rows, pools = {}, {}

@@ -203,11 +203,23 @@ def test_baselines_keep_observed_entries_and_fill_the_rest():
 
 def test_pypots_configs_satisfy_their_constraints():
     for d in (10, 26, 36):
+        for kind in B.PYPOTS_MODELS:
+            c = B.pypots_config(kind, d)
+            assert c["n_steps"] > 1 and c["n_steps"] * c["n_features"] == d
         r = B.pypots_config("Reformer", d)
-        assert d % (2 * r["bucket_size"]) == 0
-        assert B.pypots_config("Crossformer", d)["seg_len"] * 2 == d
+        assert r["n_steps"] % (2 * r["bucket_size"]) == 0
     with pytest.raises(ValueError):
         B.pypots_config("Transformer", 1)
+
+
+def test_pypots_series_layout_is_x_half_then_y_half():
+    m = B.PyPOTSImputer("Transformer", 10, epochs=1)
+    X = np.arange(20, dtype=float).reshape(2, 10)
+    s = m._series(X)
+    assert s.shape == (2, 2, 5)
+    np.testing.assert_array_equal(s[0, 0], X[0, :5])  # step 0: the x of the 5 keypoints
+    np.testing.assert_array_equal(s[0, 1], X[0, 5:])  # step 1: their y
+    np.testing.assert_array_equal(s.reshape(2, 10), X)
 
 
 # ----------------------------------------------------------------------------- the command
