@@ -832,8 +832,26 @@ def main(args) -> int:
     doc = clean(doc)
     (out / "evaluation.json").write_text(json.dumps(doc, indent=1) + "\n")
     (out / "evaluation.md").write_text(render(doc))
+    if out.resolve() == model_dir.resolve():
+        E.record_evaluation(model_dir, headline(doc))
     log(f"wrote {out / 'evaluation.md'} and evaluation.json in {doc['wall_seconds'] / 60:.1f} min")
     return 0
+
+
+def headline(doc: dict) -> dict:
+    """What the manifest keeps of the report: the served model's pixel metrics per mask kind and
+    the paper-protocol RMSE; the rest stays in evaluation.json."""
+    served = doc["served"][doc["served_model_row"]]["kinds"]
+    paper = doc["paper"].get("SDR-GAIN (paper protocol)", {}).get("coordinate", {})
+    return {
+        "report": "evaluation.md",
+        "created": doc["created"],
+        "test_persons": doc["data"]["test_persons_used"],
+        "pixel_error_over_bbox_diagonal": {k: v["mean_err"] for k, v in served.items()},
+        "pck@0.1": {k: v["pck@0.1"] for k, v in served.items()},
+        "coverage": {k: v["coverage"] for k, v in served.items()},
+        "paper_protocol_rmse": paper.get("pooled"),
+    }
 
 
 def _cores() -> int:

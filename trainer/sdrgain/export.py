@@ -117,3 +117,11 @@ def load_parts(manifest: dict) -> dict[str, T.PartParams]:
         out[e["name"]] = T.PartParams(e["name"], idx, (idx.index(e["anchors"][0]), idx.index(e["anchors"][1])),
                                       float(e["span"]), int(e["min_observed"]), float(e["min_extent_px"]))
     return out
+
+
+def record_evaluation(model_dir: Path, summary: dict) -> None:
+    """Writes the evaluation headline into the manifest (its ONNX digests are untouched)."""
+    path = model_dir / "manifest.json"
+    manifest = json.loads(path.read_text())
+    manifest["evaluation"] = summary
+    path.write_text(json.dumps(manifest, indent=2) + "\n")
