@@ -81,7 +81,7 @@ class Sampler:
             _, _, frame, _ = T.forward(pxy, np.ones(pxy.shape[:2], bool), part, "paper")
             self.paper_truth = T.normalize_with(pxy, frame)
 
-    def _refill(self):
+    def refill(self):
         cfg, n = self.cfg, self.chunk
         pick = self.rng.integers(0, len(self.xy), n)
         if cfg.protocol == "paper":
@@ -113,7 +113,7 @@ class Sampler:
 
     def batch(self, size: int) -> tuple[torch.Tensor, torch.Tensor]:
         if self.buf is None or self.pos + size > len(self.buf[0]):
-            self._refill()
+            self.refill()
         x, m = self.buf
         sl = slice(self.pos, self.pos + size)
         self.pos += size
@@ -205,7 +205,7 @@ def column_scale(sampler: Sampler, q: float, shared: bool = False) -> ColumnScal
     """Per-entry [q, 1 - q] quantile range of the training truth (hidden entries too), widened by
     the same width on each side: outliers beyond it are rare, and a plain min-max would squeeze
     the bulk into a sliver of [0, 1]."""
-    sampler._refill()
+    sampler.refill()
     x = sampler.buf[0].astype(np.float64)
     lo, hi = np.quantile(x, q, axis=0), np.quantile(x, 1 - q, axis=0)
     if shared:
