@@ -18,6 +18,7 @@ missing (their values are ignored); the pipeline only reads the output at those 
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import logging
 import os
@@ -39,7 +40,7 @@ def keep_observed(pred: np.ndarray, values: np.ndarray, mask: np.ndarray) -> np.
     return np.where(np.asarray(mask) > 0, values, pred).astype(np.float32)
 
 
-class Baseline:
+class Baseline(abc.ABC):
     """fit(X [N, d] float, NaN = missing) once; then call it like a runner."""
 
     name = "baseline"
@@ -56,12 +57,13 @@ class Baseline:
         self.fit_seconds = time.perf_counter() - t0
         return self
 
+    @abc.abstractmethod
     def _fit(self, X: np.ndarray, truth: np.ndarray | None) -> None:
-        raise NotImplementedError
+        """Learn from rows X (NaN = hidden), with the hidden entries' truth where given."""
 
+    @abc.abstractmethod
     def impute(self, X: np.ndarray) -> np.ndarray:
         """X [N, d] with NaN -> [N, d] without NaN."""
-        raise NotImplementedError
 
     def __call__(self, values: np.ndarray, mask: np.ndarray) -> np.ndarray:
         return keep_observed(self.impute(with_nan(values, mask)), values, mask)
