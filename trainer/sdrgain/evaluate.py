@@ -442,43 +442,40 @@ def write_plots(out: Path, served: dict, names: list[str]) -> list[str]:
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    files = []
-    width = 0.8 / max(len(names), 1)
-    fig, ax = plt.subplots(figsize=(12.5, 4.5))
-    x = np.arange(len(KINDS))
-    for i, n in enumerate(names):
-        ax.bar(x + i * width, _nan([served[n]["kinds"][k]["mean_err"] for k in KINDS]), width, label=n)
-    ax.set_xticks(x + width * (len(names) - 1) / 2, [KIND_LABEL[k] for k in KINDS])
-    ax.set_ylabel("mean error of hidden keypoints / bbox diagonal")
-    ax.set_title("Error by mask kind (served protocol, COCO test split, complete persons)")
-    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    ax.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out / "error_by_mask.png", dpi=110)
-    plt.close(fig)
-    files.append("error_by_mask.png")
+    by_kind = {n: _nan([served[n]["kinds"][k]["mean_err"] for k in KINDS]) for n in names}
+    _bars(out / "error_by_mask.png", [KIND_LABEL[k] for k in KINDS], by_kind, (12.5, 4.5),
+          "mean error of hidden keypoints / bbox diagonal",
+          "Error by mask kind (served protocol, COCO test split, complete persons)")
 
     # the served model, the four best other methods (mean error over the kinds) and the mean floor
-    others = sorted((n for n in names[1:] if n != "Mean"),
-                    key=lambda n: np.nanmean(_nan([served[n]["kinds"][k]["mean_err"] for k in KINDS])))
+    others = sorted((n for n in names[1:] if n != "Mean"), key=lambda n: np.nanmean(by_kind[n]))
     pick = [names[0]] + others[:4] + (["Mean"] if "Mean" in served else [])
-    fig, ax = plt.subplots(figsize=(13.5, 4.5))
-    x = np.arange(18)
-    width = 0.8 / max(len(pick), 1)
-    for i, n in enumerate(pick):
-        ax.bar(x + i * width, _nan(served[n]["per_keypoint_err"]), width, label=n)
-    ax.set_xticks(x + width * (len(pick) - 1) / 2, OPENPOSE18, rotation=60, fontsize=8)
-    ax.set_ylabel("mean error / bbox diagonal")
-    ax.set_title("Error by keypoint (served protocol, all keypoint-level mask kinds pooled)")
+    _bars(out / "error_by_keypoint.png", list(OPENPOSE18),
+          {n: _nan(served[n]["per_keypoint_err"]) for n in pick}, (13.5, 4.5),
+          "mean error / bbox diagonal",
+          "Error by keypoint (served protocol, all keypoint-level mask kinds pooled)", rotate=True)
+    return ["error_by_mask.png", "error_by_keypoint.png"]
+
+
+def _bars(path: Path, groups: list[str], series: dict, size, ylabel: str, title: str,
+          rotate: bool = False) -> None:
+    """One grouped bar chart: a bar per series in each group."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=size)
+    x = np.arange(len(groups))
+    width = 0.8 / max(len(series), 1)
+    for i, (name, values) in enumerate(series.items()):
+        ax.bar(x + i * width, values, width, label=name)
+    ax.set_xticks(x + width * (len(series) - 1) / 2, groups, rotation=60 if rotate else 0,
+                  fontsize=8 if rotate else None)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
-    fig.savefig(out / "error_by_keypoint.png", dpi=110)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
-    files.append("error_by_keypoint.png")
-    return files
 
 
 def _nan(values) -> np.ndarray:
