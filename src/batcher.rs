@@ -6,6 +6,12 @@
 //! ([`Error::Overloaded`]) instead of queueing without bound. Jobs whose caller went away
 //! (receiver dropped) are skipped before inference. Each inference thread owns its own ONNX
 //! Runtime sessions; head and body run as separate session runs.
+//!
+//! A small job that arrives while nothing is admitted runs inline, on the caller's thread, on
+//! a session set kept for that. With nothing to batch it with, handing it to an inference
+//! thread would only add two thread wake-ups, and on a virtual machine with idle vCPUs each
+//! costs tens of microseconds. Whatever arrives meanwhile sees the admitted poses and is
+//! queued, so under load everything is batched as before.
 
 use std::{
     panic::AssertUnwindSafe,
@@ -37,6 +43,9 @@ pub struct BatcherConfig {
     pub queue_capacity: usize,
     /// Inference threads, each with its own sessions.
     pub threads: usize,
+    /// Jobs of at most this many poses that find nothing admitted run on the caller's thread
+    /// (0: never; never either with a `max_wait` window).
+    pub inline_max_poses: usize,
 }
 
 impl Default for BatcherConfig {
@@ -46,6 +55,7 @@ impl Default for BatcherConfig {
             max_wait: Duration::ZERO,
             queue_capacity: 8192,
             threads: 1,
+            inline_max_poses: 32,
         }
     }
 }
@@ -70,6 +80,15 @@ pub struct JobOutput {
 
 /// What an inference thread answers a job with.
 pub type Reply = Result<JobOutput, Error>;
+
+/// An admitted job: answered already (it ran inline) or queued.
+#[derive(Debug)]
+pub enum Admitted {
+    /// It ran on the caller's thread; here is the answer.
+    Done(Reply),
+    /// Queued; the answer comes on this channel.
+    Queued(oneshot::Receiver<Reply>),
+}
 
 /// Releases the job's admitted poses when the job is answered or dropped, wherever that is.
 struct Permit {
@@ -130,6 +149,9 @@ pub struct Batcher {
     metrics: Metrics,
     /// The inference threads.
     threads: Vec<JoinHandle<()>>,
+    /// Sessions for inline jobs (`None`: inline disabled). An inline job starts only when
+    /// nothing is admitted, so at most one runs at a time and the lock is never contended.
+    inline: Option<Mutex<Runner>>,
 }
 
 impl std::fmt::Debug for Batcher {
@@ -156,8 +178,7 @@ impl Batcher {
         let (tx, rx) = mpsc::channel::<Job>();
         let rx = Arc::new(Mutex::new(rx));
         let names: Vec<&'static str> = model.manifest.parts.iter().map(|p| p.spec.name).collect();
-        let mut threads = Vec::with_capacity(config.threads);
-        for i in 0..config.threads {
+        let runner = || -> Result<Runner, StartupError> {
             let mut sessions = model.sessions()?;
             sessions
                 .warm_up(config.max_batch)
@@ -165,12 +186,26 @@ impl Batcher {
                     path: model.manifest.path.clone(),
                     reason: format!("warm-up failed: {reason}"),
                 })?;
-            let worker = Worker {
-                rx: rx.clone(),
+            Ok(Runner {
+                buffers: Buffers::new(sessions.parts.len()),
                 sessions,
-                config: config.clone(),
+                max_batch: config.max_batch,
                 metrics: metrics.clone(),
                 names: names.clone(),
+            })
+        };
+        // A wait window asks for fuller batches at the cost of latency: no inline runs then.
+        let inline = match config.inline_max_poses == 0 || !config.max_wait.is_zero() {
+            true => None,
+            false => Some(Mutex::new(runner()?)),
+        };
+        let mut threads = Vec::with_capacity(config.threads);
+        for i in 0..config.threads {
+            let worker = Worker {
+                rx: rx.clone(),
+                runner: runner()?,
+                config: config.clone(),
+                metrics: metrics.clone(),
             };
             let handle = std::thread::Builder::new()
                 .name(format!("sdr-gain-infer-{i}"))
@@ -187,6 +222,7 @@ impl Batcher {
             config,
             metrics,
             threads,
+            inline,
         })
     }
 
@@ -200,8 +236,47 @@ impl Batcher {
         self.admitted.load(Ordering::Acquire)
     }
 
-    /// Admits a job of `poses` poses or refuses it at once when the queue is full.
+    /// Admits a job of `poses` poses or refuses it at once when the queue is full. A small
+    /// job that finds nothing admitted runs here, on the caller's thread (see the module doc).
     pub fn submit(
+        &self,
+        parts: Vec<PartRows>,
+        poses: usize,
+        deadline: Option<Instant>,
+    ) -> Result<Admitted, Error> {
+        if let Some(inline) = &self.inline
+            && poses <= self.config.inline_max_poses
+            && poses <= self.config.queue_capacity
+            && self
+                .admitted
+                .compare_exchange(0, poses, Ordering::AcqRel, Ordering::Acquire)
+                .is_ok()
+        {
+            self.metrics.queue_depth.add(poses as i64);
+            let _permit = Permit {
+                poses,
+                admitted: self.admitted.clone(),
+                metrics: self.metrics.clone(),
+            };
+            if deadline.is_some_and(|d| Instant::now() >= d) {
+                return Ok(Admitted::Done(Err(Error::DeadlineExceeded)));
+            }
+            self.metrics.stage(Stage::QueueWait, Duration::ZERO);
+            self.metrics.inline_jobs.inc();
+            let mut runner = inline.lock().unwrap_or_else(|p| p.into_inner());
+            let started = Instant::now();
+            let reply = guarded(|| runner.run_one(&parts)).map_err(|reason| {
+                tracing::error!(error = %reason, "inline inference failed");
+                Error::Internal(format!("inference failed: {reason}"))
+            });
+            self.metrics.stage(Stage::Inference, started.elapsed());
+            return Ok(Admitted::Done(reply));
+        }
+        self.enqueue(parts, poses, deadline).map(Admitted::Queued)
+    }
+
+    /// Admits a job to the queue of the inference threads.
+    fn enqueue(
         &self,
         parts: Vec<PartRows>,
         poses: usize,
@@ -259,18 +334,29 @@ impl Drop for Batcher {
     }
 }
 
+/// Runs `f`, turning a panic into an error (its message), so that a bug in one batch costs
+/// that batch an internal error and not the thread.
+fn guarded<T>(f: impl FnOnce() -> Result<T, String>) -> Result<T, String> {
+    std::panic::catch_unwind(AssertUnwindSafe(f)).unwrap_or_else(|payload| {
+        let cause = payload
+            .downcast_ref::<&str>()
+            .map(|s| (*s).to_owned())
+            .or_else(|| payload.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "unknown panic payload".into());
+        Err(format!("panicked (this is a bug): {cause}"))
+    })
+}
+
 /// One inference thread.
 struct Worker {
     /// Shared queue; whoever holds the lock is gathering a batch.
     rx: Arc<Mutex<mpsc::Receiver<Job>>>,
-    /// This thread's sessions.
-    sessions: Sessions,
+    /// This thread's sessions and buffers.
+    runner: Runner,
     /// Settings.
     config: BatcherConfig,
     /// Metrics.
     metrics: Metrics,
-    /// Part names, manifest order (batch size metric).
-    names: Vec<&'static str>,
 }
 
 /// Result of gathering: a batch, or the queue is closed.
@@ -285,7 +371,6 @@ impl Worker {
     fn run(mut self) {
         let mut carry: Option<Job> = None;
         let mut batch: Vec<Job> = Vec::with_capacity(64);
-        let mut buffers = Buffers::new(self.sessions.parts.len());
         loop {
             batch.clear();
             if let Gathered::Closed = self.gather(&mut carry, &mut batch) {
@@ -295,28 +380,12 @@ impl Worker {
                 continue;
             }
             let started = Instant::now();
-            let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| {
-                self.run_batch(&mut batch, &mut buffers)
-            }));
+            let outcome = guarded(|| self.runner.run_batch(&mut batch));
             self.metrics.stage(Stage::Inference, started.elapsed());
-            match outcome {
-                Ok(Ok(())) => {}
-                Ok(Err(reason)) => {
-                    tracing::error!(error = %reason, jobs = batch.len(), "inference failed");
-                    for job in batch.drain(..) {
-                        job.answer(Err(Error::Internal(format!("inference failed: {reason}"))));
-                    }
-                }
-                Err(payload) => {
-                    // Dropping the jobs closes their channels: callers get an internal error,
-                    // and this thread goes on serving.
-                    let cause = payload
-                        .downcast_ref::<&str>()
-                        .map(|s| (*s).to_owned())
-                        .or_else(|| payload.downcast_ref::<String>().cloned())
-                        .unwrap_or_else(|| "unknown panic payload".into());
-                    tracing::error!(jobs = batch.len(), error = %cause, "inference panicked");
-                    batch.clear();
+            if let Err(reason) = outcome {
+                tracing::error!(error = %reason, jobs = batch.len(), "inference failed");
+                for job in batch.drain(..) {
+                    job.answer(Err(Error::Internal(format!("inference failed: {reason}"))));
                 }
             }
         }
@@ -400,19 +469,71 @@ impl Worker {
         Gathered::Batch
     }
 
-    /// Runs every part over the whole batch (in chunks of `max_batch` rows) and answers each
-    /// job with its rows.
-    fn run_batch(&mut self, batch: &mut Vec<Job>, buf: &mut Buffers) -> Result<(), String> {
-        let max = self.config.max_batch;
-        for (p, session) in self.sessions.parts.iter_mut().enumerate() {
-            let d = session.d();
-            let out = &mut buf.outputs[p];
-            out.clear();
-            // A single job's rows are used in place; several are packed into one buffer.
-            let (values, mask, total): (&[f32], &[f32], usize) = if batch.len() == 1 {
-                let r = &batch[0].parts[p];
-                (&r.values, &r.mask, r.rows)
-            } else {
+}
+
+/// Sessions and buffers that run jobs: an inference thread's, or the inline set.
+struct Runner {
+    /// One session per part, manifest order.
+    sessions: Sessions,
+    /// Reused buffers.
+    buffers: Buffers,
+    /// Most rows per session run.
+    max_batch: usize,
+    /// Metrics.
+    metrics: Metrics,
+    /// Part names, manifest order (batch size metric).
+    names: Vec<&'static str>,
+}
+
+impl Runner {
+    /// Runs one job's rows; the outputs are moved out of the buffers, not copied.
+    fn run_one(&mut self, parts: &[PartRows]) -> Result<JobOutput, String> {
+        for (p, rows) in parts.iter().enumerate() {
+            self.run_part(p, Input::Own(rows))?;
+        }
+        let parts = self.buffers.outputs.iter_mut().map(std::mem::take).collect();
+        Ok(JobOutput { parts })
+    }
+
+    /// Runs every part over the whole batch and answers each job with its rows.
+    fn run_batch(&mut self, batch: &mut Vec<Job>) -> Result<(), String> {
+        if batch.len() == 1
+            && let Some(job) = batch.pop()
+        {
+            match self.run_one(&job.parts) {
+                Ok(out) => job.answer(Ok(out)),
+                Err(e) => {
+                    batch.push(job);
+                    return Err(e);
+                }
+            }
+            return Ok(());
+        }
+        for p in 0..self.sessions.parts.len() {
+            self.run_part(p, Input::Packed(batch))?;
+        }
+        let outputs = &self.buffers.outputs;
+        let mut offsets = vec![0usize; outputs.len()];
+        for job in batch.drain(..) {
+            let mut parts = Vec::with_capacity(offsets.len());
+            for (p, off) in offsets.iter_mut().enumerate() {
+                let n = job.parts[p].values.len();
+                parts.push(outputs[p][*off..*off + n].to_vec());
+                *off += n;
+            }
+            // A send error means the caller went away meanwhile: nothing to do.
+            job.answer(Ok(JobOutput { parts }));
+        }
+        Ok(())
+    }
+
+    /// Runs part `p` over its input rows, in chunks of `max_batch` rows, into the part's
+    /// output buffer.
+    fn run_part(&mut self, p: usize, input: Input<'_>) -> Result<(), String> {
+        let buf = &mut self.buffers;
+        let (values, mask, total): (&[f32], &[f32], usize) = match input {
+            Input::Own(r) => (&r.values, &r.mask, r.rows),
+            Input::Packed(batch) => {
                 buf.values.clear();
                 buf.mask.clear();
                 let mut total = 0;
@@ -423,43 +544,26 @@ impl Worker {
                     total += r.rows;
                 }
                 (&buf.values, &buf.mask, total)
-            };
-            if total == 0 {
-                continue;
             }
-            let mut start = 0;
-            while start < total {
-                let rows = max.min(total - start);
-                let range = start * d..(start + rows) * d;
-                session.run(&values[range.clone()], &mask[range], rows, out)?;
-                self.metrics.batch(self.names[p], rows);
-                start += rows;
-            }
-        }
-        if batch.len() == 1
-            && let Some(job) = batch.pop()
-        {
-            // The single job takes the output buffers as they are: no copy.
-            let parts = buf.outputs.iter_mut().map(std::mem::take).collect();
-            job.answer(Ok(JobOutput { parts }));
-            return Ok(());
-        }
-        let mut offsets = vec![0usize; buf.outputs.len()];
-        for job in batch.drain(..) {
-            let mut parts = Vec::with_capacity(offsets.len());
-            for (p, off) in offsets.iter_mut().enumerate() {
-                let n = job.parts[p].values.len();
-                parts.push(buf.outputs[p][*off..*off + n].to_vec());
-                *off += n;
-            }
-            // A send error means the caller went away meanwhile: nothing to do.
-            job.answer(Ok(JobOutput { parts }));
-        }
-        Ok(())
+        };
+        let out = &mut buf.outputs[p];
+        out.clear();
+        let (metrics, name) = (&self.metrics, self.names[p]);
+        self.sessions.parts[p].run_chunked(values, mask, total, self.max_batch, out, |rows| {
+            metrics.batch(name, rows)
+        })
     }
 }
 
-/// Reused per-thread buffers.
+/// The rows a part runs over.
+enum Input<'a> {
+    /// One job's rows, used in place.
+    Own(&'a PartRows),
+    /// Several jobs' rows, packed into the runner's buffer.
+    Packed(&'a [Job]),
+}
+
+/// Reused buffers of a runner.
 struct Buffers {
     /// Packed values of a multi-job batch.
     values: Vec<f32>,

@@ -87,6 +87,13 @@ pub struct ModelArgs {
     #[arg(long, env = "SDR_GAIN_MAX_WAIT_US", default_value_t = 0, value_parser = clap::value_parser!(u64).range(0..=1_000_000))]
     pub max_wait_us: u64,
 
+    /// Requests of at most this many poses that arrive while nothing else is being computed
+    /// run on the receiving thread instead of being handed to an inference thread, which saves
+    /// two thread wake-ups (0, or a --max-wait-us window: always hand over). Anything arriving
+    /// meanwhile is batched.
+    #[arg(long, env = "SDR_GAIN_INLINE_MAX_POSES", default_value_t = 32, value_parser = clap::value_parser!(u32).range(0..=65536))]
+    pub inline_max_poses: u32,
+
     /// Most poses admitted and not yet answered; beyond it requests get 429 /
     /// RESOURCE_EXHAUSTED at once.
     #[arg(long, env = "SDR_GAIN_QUEUE_CAPACITY", default_value_t = 8192, value_parser = clap::value_parser!(u32).range(1..))]
@@ -124,6 +131,7 @@ impl ModelArgs {
                 max_wait: Duration::from_micros(self.max_wait_us),
                 queue_capacity: self.queue_capacity as usize,
                 threads: usize::from(self.inference_threads),
+                inline_max_poses: self.inline_max_poses as usize,
             },
             max_poses_per_request: self.max_poses_per_request as usize,
         }

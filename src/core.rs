@@ -20,7 +20,7 @@ use serde::{
 use tokio::sync::{Notify, oneshot};
 
 use crate::{
-    batcher::{Batcher, BatcherConfig, PartRows, Reply},
+    batcher::{Admitted, Batcher, BatcherConfig, PartRows, Reply},
     error::{Error, StartupError},
     layout::{self, CanonicalPose, Keypoint, Layout, MAX_COORDINATE, OP18_LEN},
     metrics::{Metrics, Stage, Tally},
@@ -219,6 +219,8 @@ pub struct BatchingInfo {
     pub queue_capacity: usize,
     /// Inference threads.
     pub inference_threads: usize,
+    /// Requests of at most this many poses may run on the receiving thread when idle.
+    pub inline_max_poses: usize,
 }
 
 /// Shared state behind [`Core`].
@@ -273,8 +275,9 @@ impl Drop for InFlight<'_> {
     }
 }
 
-/// A preprocessed request, waiting for its model outputs.
-struct Prepared {
+/// A preprocessed request, waiting for its model outputs. Public with [`Core::preprocess`] and
+/// [`Core::postprocess`] so that the stage benchmark can time each stage alone.
+pub struct Prepared {
     /// Canonical pose per request pose.
     canonical: Vec<CanonicalPose>,
     /// Frame per (pose, part), pose-major.
@@ -285,6 +288,13 @@ struct Prepared {
     parts: Vec<PartRows>,
     /// Poses with at least one row.
     poses_to_run: usize,
+}
+
+impl Prepared {
+    /// The rows each part's model runs over, manifest order.
+    pub fn part_rows(&self) -> &[PartRows] {
+        &self.parts
+    }
 }
 
 impl Core {
@@ -336,6 +346,7 @@ impl Core {
                 max_wait_us: config.batcher.max_wait.as_micros() as u64,
                 queue_capacity: config.batcher.queue_capacity,
                 inference_threads: config.batcher.threads,
+                inline_max_poses: config.batcher.inline_max_poses,
             },
             max_poses_per_request: config.max_poses_per_request,
         };
@@ -348,6 +359,7 @@ impl Core {
             max_wait_us = config.batcher.max_wait.as_micros() as u64,
             queue_capacity = config.batcher.queue_capacity,
             inference_threads = config.batcher.threads,
+            inline_max_poses = config.batcher.inline_max_poses,
             "model loaded and warmed up"
         );
         metrics.ready.set(1);
@@ -440,7 +452,8 @@ impl Core {
         let (prepared, rx) = self.prepare_and_submit(req, deadline)?;
         let outputs = match rx {
             None => Vec::new(),
-            Some(rx) => {
+            Some(Admitted::Done(reply)) => Self::unwrap_reply(Ok(reply))?,
+            Some(Admitted::Queued(rx)) => {
                 let reply = match deadline {
                     None => rx.await,
                     Some(d) => tokio::time::timeout_at(d.into(), rx)
@@ -460,7 +473,8 @@ impl Core {
         let (prepared, rx) = self.prepare_and_submit(req, None)?;
         let outputs = match rx {
             None => Vec::new(),
-            Some(rx) => Self::unwrap_reply(rx.blocking_recv())?,
+            Some(Admitted::Done(reply)) => Self::unwrap_reply(Ok(reply))?,
+            Some(Admitted::Queued(rx)) => Self::unwrap_reply(rx.blocking_recv())?,
         };
         self.postprocess(req, &prepared, &outputs)
     }
@@ -495,7 +509,7 @@ impl Core {
         &self,
         req: &CompleteRequest,
         deadline: Option<Instant>,
-    ) -> Result<(Prepared, Option<oneshot::Receiver<Reply>>), Error> {
+    ) -> Result<(Prepared, Option<Admitted>), Error> {
         let started = Instant::now();
         validate(req, self.inner.max_poses)?;
         let prepared = self.preprocess(req);
@@ -528,7 +542,9 @@ impl Core {
         ))
     }
 
-    fn preprocess(&self, req: &CompleteRequest) -> Prepared {
+    /// Preprocessing stage: layout conversion and the forward transforms of every part of
+    /// every pose (the request must be valid, see [`validate`]).
+    pub fn preprocess(&self, req: &CompleteRequest) -> Prepared {
         let specs = &self.inner.specs;
         let n = req.poses.len();
         let mut canonical = Vec::with_capacity(n);
@@ -568,7 +584,10 @@ impl Core {
         }
     }
 
-    fn postprocess(
+    /// Postprocessing stage: the inverse transforms of the model outputs (per part, manifest
+    /// order, in the rows of `prepared`), the merge with the observed keypoints and the layout
+    /// conversion back.
+    pub fn postprocess(
         &self,
         req: &CompleteRequest,
         prepared: &Prepared,

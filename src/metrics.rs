@@ -66,6 +66,8 @@ pub struct Metrics {
     keypoints_imputed: IntCounterVec,
     /// Jobs dropped because their caller went away before inference.
     pub cancelled: IntCounter,
+    /// Jobs run on the receiving thread (nothing else admitted) instead of an inference thread.
+    pub inline_jobs: IntCounter,
     /// 1 while ready, 0 while starting or draining.
     pub ready: IntGauge,
     /// Build and model information (value 1).
@@ -189,6 +191,14 @@ impl Metrics {
             )
             .unwrap_or_else(|e| panic!("metric cancelled_jobs_total (this is a bug): {e}")),
         );
+        let inline_jobs = reg(
+            &registry,
+            IntCounter::new(
+                "inline_jobs_total",
+                "Jobs run on the receiving thread because nothing else was admitted.",
+            )
+            .unwrap_or_else(|e| panic!("metric inline_jobs_total (this is a bug): {e}")),
+        );
         let ready = reg(
             &registry,
             gauge(
@@ -219,6 +229,7 @@ impl Metrics {
             parts,
             keypoints_imputed,
             cancelled,
+            inline_jobs,
             ready,
             info,
         }

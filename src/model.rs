@@ -452,6 +452,40 @@ impl PartSession {
     }
 }
 
+impl PartSession {
+    /// Runs `rows` rows in session runs of at most `max_batch` rows, appending the outputs to
+    /// `out`; `ran` is told the rows of each run.
+    pub fn run_chunked(
+        &mut self,
+        values: &[f32],
+        mask: &[f32],
+        rows: usize,
+        max_batch: usize,
+        out: &mut Vec<f32>,
+        mut ran: impl FnMut(usize),
+    ) -> Result<(), String> {
+        let d = self.d;
+        let max_batch = max_batch.max(1);
+        let mut start = 0;
+        while start < rows {
+            let n = max_batch.min(rows - start);
+            let range = start * d..(start + n) * d;
+            let (Some(v), Some(m)) = (values.get(range.clone()), mask.get(range)) else {
+                return Err(format!(
+                    "batch of {rows} rows needs {} values, got {} values and {} mask entries",
+                    rows * d,
+                    values.len(),
+                    mask.len()
+                ));
+            };
+            self.run(v, m, n, out)?;
+            ran(n);
+            start += n;
+        }
+        Ok(())
+    }
+}
+
 /// One inference thread's sessions, one per part in manifest order.
 pub struct Sessions {
     /// Per part, manifest order.

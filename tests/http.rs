@@ -709,3 +709,57 @@ async fn metrics_can_have_their_own_port() {
     assert_eq!(r.status(), StatusCode::NOT_FOUND, "only /metrics there");
     server.stop().await.unwrap();
 }
+
+/// The value of an unlabelled counter in the Prometheus text.
+async fn counter(server: &common::TestServer, name: &str) -> u64 {
+    let text = client()
+        .get(server.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    text.lines()
+        .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.parse().ok())
+        .unwrap_or_else(|| panic!("no {name} in\n{text}"))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn small_requests_on_an_idle_server_run_inline_and_agree_with_batched_ones() {
+    let server = start(TestConfig::default()).await;
+    let url = server.url("/v1/complete");
+    let alone = json!({"poses": [pose_json(&[4, 17])]});
+    let (status, one) = post(&url, &alone).await;
+    assert_eq!(status, StatusCode::OK, "{one}");
+    assert_eq!(counter(&server, "sdr_gain_inline_jobs_total").await, 1);
+
+    // 40 poses exceed the inline limit (32): queued and batched, with the same answer.
+    let many = json!({"poses": vec![pose_json(&[4, 17]); 40]});
+    let (status, batched) = post(&url, &many).await;
+    assert_eq!(status, StatusCode::OK);
+    assert_eq!(counter(&server, "sdr_gain_inline_jobs_total").await, 1);
+    for p in batched["poses"].as_array().unwrap() {
+        for (a, b) in p["keypoints"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .zip(one["poses"][0]["keypoints"].as_array().unwrap())
+        {
+            for k in 0..2 {
+                let (a, b) = (a[k].as_f64().unwrap(), b[k].as_f64().unwrap());
+                assert!((a - b).abs() < 1e-3, "batched {a} vs inline {b}");
+            }
+        }
+    }
+    server.stop().await.unwrap();
+
+    // Inline disabled: everything is queued.
+    let mut config = TestConfig::default();
+    config.batcher.inline_max_poses = 0;
+    let server = start(config).await;
+    let (status, _) = post(&server.url("/v1/complete"), &alone).await;
+    assert_eq!(status, StatusCode::OK);
+    assert_eq!(counter(&server, "sdr_gain_inline_jobs_total").await, 0);
+    server.stop().await.unwrap();
+}

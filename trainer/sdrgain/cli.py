@@ -120,6 +120,14 @@ def cmd_fixtures(args) -> int:
     return 0
 
 
+def cmd_reexport(args) -> int:
+    from . import export as E
+
+    for name, diff in E.reexport(Path(args.model)).items():
+        print(f"{name}: re-exported, ORT parity {diff:.1e}", file=sys.stderr)
+    return 0
+
+
 def cmd_evaluate(args) -> int:
     from . import evaluate as EV
 
@@ -149,6 +157,10 @@ def main(argv=None) -> int:
     common(f)
     f.add_argument("--model", type=Path, default=DEFAULT_MODEL)
     f.set_defaults(func=cmd_fixtures)
+
+    r = sub.add_parser("reexport", help="rewrite a model's unfolded ONNX files in the folded form (same weights)")
+    r.add_argument("--model", type=Path, default=DEFAULT_MODEL)
+    r.set_defaults(func=cmd_reexport)
 
     e = sub.add_parser("evaluate", help="the paper's comparison table and ablations on our split")
     e.add_argument("--data", type=Path, default=DEFAULT_DATA)

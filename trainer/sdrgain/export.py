@@ -15,7 +15,7 @@ import torch
 from . import layouts
 from . import transforms as T
 from .data import sha256
-from .model import Served
+from .model import MLP, ColumnScale, Folded, Served
 
 OPSET = 17
 INPUTS = ("values", "mask")
@@ -24,8 +24,9 @@ SCHEMA_VERSION = 1
 
 
 def export_onnx(served: Served, d: int, path: Path) -> None:
-    """One self-contained file with a dynamic batch axis."""
-    served = served.eval()
+    """One self-contained file with a dynamic batch axis, of `served` in its folded form (the
+    same function, fewer graph nodes; `parity` checks it against `served` itself)."""
+    served = Folded(served.eval()).eval()
     example = (torch.rand(4, d), (torch.rand(4, d) > 0.3).float())
     path.parent.mkdir(parents=True, exist_ok=True)
     with warnings.catch_warnings():
@@ -66,6 +67,45 @@ def parity(served: Served, path: Path, d: int, n: int = 2048, seed: int = 0) -> 
         want = served(torch.from_numpy(values), torch.from_numpy(mask)).numpy()
     got = ort_runner(path)(values, mask)
     return float(np.abs(got - want).max())
+
+
+def served_from_onnx(path: Path, entry: dict, fill: float) -> Served:
+    """Rebuilds `Served` from an unfolded export (initializers named by its state dict: files
+    written before exports were folded), for `reexport`."""
+    model = onnx.load(str(path))
+    state = {i.name: torch.from_numpy(onnx.numpy_helper.to_array(i).copy()) for i in model.graph.initializer}
+    if not any(k.startswith("generator.") for k in state):
+        raise ValueError(f"{path}: not an unfolded export (no generator.* initializers)")
+    net, cs = entry["network"], entry["column_scale"]
+    served = Served(MLP(len(cs["lo"]), net["hidden"], net["layers"], net["residual"]),
+                    ColumnScale(cs["lo"], cs["hi"]), fill)
+    served.load_state_dict(state)
+    return served.eval()
+
+
+def reexport(model_dir: Path) -> dict[str, float]:
+    """Rewrites every part's ONNX file in the folded form from the weights of its unfolded
+    file, checks onnxruntime against PyTorch (<= 1e-5) and updates the manifest's digests.
+    Returns the parity per part."""
+    path = model_dir / "manifest.json"
+    manifest = json.loads(path.read_text())
+    fill = manifest["normalization"]["fill"]
+    diffs = {}
+    for entry in manifest["parts"]:
+        file = model_dir / entry["file"]
+        served = served_from_onnx(file, entry, fill)
+        d = len(entry["column_scale"]["lo"])
+        tmp = file.with_suffix(".folded.onnx")
+        export_onnx(served, d, tmp)
+        diff = parity(served, tmp, d)
+        if diff > 1e-5:
+            tmp.unlink()
+            raise RuntimeError(f"{file}: folded export differs by {diff:.2e} (> 1e-5)")
+        tmp.replace(file)
+        entry["sha256"] = sha256(file)
+        diffs[entry["name"]] = diff
+    path.write_text(json.dumps(manifest, indent=2) + "\n")
+    return diffs
 
 
 def tensor_spec(d: int) -> dict:

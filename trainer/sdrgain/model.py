@@ -74,3 +74,42 @@ class Served(nn.Module):
     def forward(self, values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         x = self.scale.to_unit(values) * mask + self.fill * (1.0 - mask)
         return self.scale.from_unit(self.generator(x, mask))
+
+
+class Folded(nn.Module):
+    """The exported form of `Served`: the same function with the column scale and the fill folded
+    into the generator's first layer. ONNX Runtime pays a fixed cost per graph node and run
+    (about 0.4 us at batch 1), and the fold removes five of the nineteen nodes.
+
+    With x = to_unit(v)*m + fill*(1 - m) = (v*m)/width + m*(-lo/width - fill) + fill, the first
+    layer W [x, m] + b equals W' [v*m, m] + b' with W'_x = W_x / width,
+    W'_m = W_m + W_x * (-lo/width - fill) and b' = b + fill * W_x 1.
+    """
+
+    def __init__(self, served: Served):
+        super().__init__()
+        g = served.generator
+        lo, width, fill = served.scale.lo, served.scale.width, float(served.fill)
+        d = lo.numel()
+        first = g.hidden[0]
+        with torch.no_grad():
+            wx, wm = first.weight[:, :d], first.weight[:, d:]
+            self.first = nn.Linear(2 * d, first.out_features)
+            self.first.weight.copy_(torch.cat([wx / width, wm + wx * (-lo / width - fill)], dim=1))
+            self.first.bias.copy_(first.bias + fill * wx.sum(dim=1))
+        self.rest = nn.ModuleList(list(g.hidden[1:]))
+        self.out = g.out
+        self.residual = g.residual
+        self.register_buffer("lo", lo.clone())
+        self.register_buffer("width", width.clone())
+
+    def forward(self, values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        h = torch.relu(self.first(torch.cat([values * mask, mask], dim=1)))
+        fourth = None
+        for i, lin in enumerate(self.rest, start=1):
+            h = torch.relu(lin(h))
+            if i == 3:
+                fourth = h
+        if self.residual:
+            h = h + fourth
+        return torch.sigmoid(self.out(h)) * self.width + self.lo

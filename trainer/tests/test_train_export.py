@@ -2,12 +2,15 @@ import json
 
 import numpy as np
 import onnx
+import pytest
+import torch
 
 from sdrgain import export as E
 from sdrgain import fixtures as FX
 from sdrgain import masks as M
 from sdrgain import pipeline as PL
 from sdrgain import transforms as T
+from sdrgain.model import Folded
 from sdrgain.train import Sampler, TrainConfig, runner, train
 
 PARTS = T.default_parts()
@@ -101,3 +104,32 @@ def test_pipeline_with_torch_and_onnx_runners_agree(real_poses, tmp_path):
     b = PL.complete(pool.xy, obs, {"body": E.ort_runner(tmp_path / "body.onnx")}, {"body": p})
     np.testing.assert_allclose(a.xy, b.xy, atol=1e-3)
     assert np.array_equal(a.imputed, b.imputed)
+
+
+def test_folded_export_is_the_same_function_with_fewer_nodes(real_poses, tmp_path):
+    for name, p in PARTS.items():
+        pool = real_poses.subset(real_poses.complete(p.indices))
+        served, rec = tiny(pool, part=name, iterations=20)
+        rng = np.random.default_rng(1)
+        v = torch.from_numpy(rng.random((64, p.d)).astype(np.float32))
+        m = torch.from_numpy((rng.random((64, p.d)) > 0.4).astype(np.float32))
+        with torch.no_grad():
+            np.testing.assert_allclose(Folded(served)(v, m).numpy(), served(v, m).numpy(), atol=1e-5)
+        # an unfolded file (as exported before folding) re-exports to the folded form
+        unfolded = tmp_path / f"{name}.onnx"
+        torch.onnx.export(served, (v[:2], m[:2]), str(unfolded), input_names=["values", "mask"],
+                          output_names=["imputed"], opset_version=E.OPSET, dynamo=False,
+                          dynamic_axes={n: {0: "N"} for n in ("values", "mask", "imputed")})
+        entry = {"name": name, "file": unfolded.name, "sha256": "",
+                 "network": {"hidden": rec["config"]["hidden"], "layers": rec["config"]["layers"],
+                             "residual": rec["config"]["residual"]},
+                 "column_scale": rec["column_scale"]}
+        manifest = {"normalization": {"fill": served.fill}, "parts": [entry]}
+        (tmp_path / "manifest.json").write_text(json.dumps(manifest))
+        before = len(onnx.load(str(unfolded)).graph.node)
+        diffs = E.reexport(tmp_path)
+        assert diffs[name] <= 1e-5
+        assert len(onnx.load(str(unfolded)).graph.node) < before
+        assert json.loads((tmp_path / "manifest.json").read_text())["parts"][0]["sha256"] == E.sha256(unfolded)
+        with pytest.raises(ValueError, match="not an unfolded export"):
+            E.reexport(tmp_path)

@@ -1,0 +1,268 @@
+//! In-process stage benchmark: validation, preprocessing, inference, postprocessing and a
+//! whole completion, at 1, 8, 64, 512 and 4096 poses a call, on real held-out poses.
+//!
+//! Run: `cargo bench --bench pipeline` (add `-- --quick` for a short pass, `-- --json PATH`
+//! for the result file, default `target/bench/pipeline.json`). Prints the settings and one
+//! table: per call and per pose, median and p99, and poses per second at the median.
+
+#[path = "../tests/common/mod.rs"]
+mod common;
+
+use std::{
+    path::PathBuf,
+    time::{Duration, Instant},
+};
+
+use sdr_gain::{
+    CompleteRequest, Core, CoreConfig, Metrics,
+    batcher::BatcherConfig,
+    core::{Pose, validate},
+    layout::{Keypoint, Layout},
+};
+use serde::Deserialize;
+use serde_json::json;
+
+const BATCHES: [usize; 5] = [1, 8, 64, 512, 4096];
+
+/// The golden fixture file's cases, as far as the benchmark needs them.
+#[derive(Deserialize)]
+struct Golden {
+    cases: Vec<Case>,
+}
+
+#[derive(Deserialize)]
+struct Case {
+    keypoints: Vec<Keypoint>,
+    parts: std::collections::HashMap<String, PartCase>,
+}
+
+#[derive(Deserialize)]
+struct PartCase {
+    status: String,
+}
+
+/// Real test poses (OpenPose-18) for which both parts need the model: the worst case, two
+/// session runs over every pose.
+fn poses() -> Vec<Pose> {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/golden.json");
+    let text = std::fs::read_to_string(&path)
+        .unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
+    let golden: Golden = serde_json::from_str(&text).expect("golden fixture file");
+    let poses: Vec<Pose> = golden
+        .cases
+        .into_iter()
+        .filter(|c| c.parts.values().all(|p| p.status == "imputed"))
+        .map(|c| Pose {
+            keypoints: c.keypoints,
+        })
+        .collect();
+    assert!(!poses.is_empty(), "no fixture case with both parts imputed");
+    poses
+}
+
+fn request(poses: &[Pose], n: usize) -> CompleteRequest {
+    CompleteRequest {
+        layout: Layout::Openpose18,
+        min_confidence: 0.0,
+        poses: poses.iter().cycle().take(n).cloned().collect(),
+    }
+}
+
+/// Per-call times of one (stage, batch) cell.
+struct Cell {
+    stage: &'static str,
+    batch: usize,
+    times: Vec<Duration>,
+}
+
+impl Cell {
+    fn quantile(&self, q: f64) -> Duration {
+        let mut t = self.times.clone();
+        t.sort();
+        t[((t.len() - 1) as f64 * q).round() as usize]
+    }
+}
+
+/// Calls `f` for about `budget` (at least `min_iters` times) after a warm-up, timing each call.
+fn measure(budget: Duration, min_iters: usize, mut f: impl FnMut()) -> Vec<Duration> {
+    let warm = Instant::now();
+    while warm.elapsed() < budget / 10 {
+        f();
+    }
+    let mut times = Vec::new();
+    let start = Instant::now();
+    while start.elapsed() < budget || times.len() < min_iters {
+        let t = Instant::now();
+        f();
+        times.push(t.elapsed());
+    }
+    times
+}
+
+fn core(inline_max_poses: usize) -> Core {
+    let config = CoreConfig {
+        batcher: BatcherConfig {
+            inline_max_poses,
+            ..BatcherConfig::default()
+        },
+        max_poses_per_request: 4096,
+    };
+    Core::new(common::load_model(), config, Metrics::new()).expect("core")
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let quick = args.iter().any(|a| a == "--quick");
+    let json_path = args
+        .iter()
+        .position(|a| a == "--json")
+        .and_then(|i| args.get(i + 1))
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("target/bench/pipeline.json"));
+    let budget = Duration::from_millis(if quick { 150 } else { 1000 });
+
+    let poses = poses();
+    let batched = core(BatcherConfig::default().inline_max_poses);
+    let queued = core(0);
+    let defaults = BatcherConfig::default();
+    let model = common::load_model();
+    let mut sessions = model.sessions().expect("sessions");
+    let cpus = std::thread::available_parallelism().map_or(0, |n| n.get());
+    println!("sdr-gain in-process pipeline benchmark");
+    println!(
+        "  model {}, ONNX Runtime {} ({}), CPU provider",
+        batched.info().id,
+        model.ort_build_info,
+        model.ort_library.display()
+    );
+    println!(
+        "  intra-op threads 1, inter-op threads 1, inference threads {}, max batch {}, \
+         inline up to {} poses, {} CPUs; {} real held-out poses with both parts imputed",
+        defaults.threads,
+        defaults.max_batch,
+        defaults.inline_max_poses,
+        cpus,
+        poses.len()
+    );
+    println!("  times per call (one thread calls, one at a time); per pose = per call / batch");
+
+    let mut cells = Vec::new();
+    for &n in &BATCHES {
+        let req = request(&poses, n);
+        let min = 20;
+        cells.push(Cell {
+            stage: "validate",
+            batch: n,
+            times: measure(budget, min, || validate(&req, 4096).expect("valid")),
+        });
+        cells.push(Cell {
+            stage: "preprocess",
+            batch: n,
+            times: measure(budget, min, || {
+                std::hint::black_box(batched.preprocess(&req));
+            }),
+        });
+        let prepared = batched.preprocess(&req);
+        let mut outputs: Vec<Vec<f32>> = vec![Vec::new(); sessions.parts.len()];
+        cells.push(Cell {
+            stage: "inference (1 thread, both parts)",
+            batch: n,
+            times: measure(budget, min, || {
+                for ((s, rows), out) in sessions
+                    .parts
+                    .iter_mut()
+                    .zip(prepared.part_rows())
+                    .zip(outputs.iter_mut())
+                {
+                    out.clear();
+                    s.run_chunked(&rows.values, &rows.mask, rows.rows, defaults.max_batch, out, |_| {})
+                        .expect("inference");
+                }
+            }),
+        });
+        cells.push(Cell {
+            stage: "postprocess",
+            batch: n,
+            times: measure(budget, min, || {
+                std::hint::black_box(batched.postprocess(&req, &prepared, &outputs).expect("post"));
+            }),
+        });
+        cells.push(Cell {
+            stage: "complete (server default)",
+            batch: n,
+            times: measure(budget, min, || {
+                batched.complete_blocking(&req).expect("complete");
+            }),
+        });
+        cells.push(Cell {
+            stage: "complete via inference thread",
+            batch: n,
+            times: measure(budget, min, || {
+                queued.complete_blocking(&req).expect("complete");
+            }),
+        });
+    }
+
+    println!();
+    println!(
+        "| {:<33} | {:>5} | {:>12} | {:>12} | {:>11} | {:>11} | {:>12} |",
+        "stage", "batch", "call p50 µs", "call p99 µs", "pose p50 µs", "pose p99 µs", "poses/s p50"
+    );
+    println!("|{:-<35}|{:->7}|{:->14}|{:->14}|{:->13}|{:->13}|{:->14}|", "", "", "", "", "", "", "");
+    let mut rows = Vec::new();
+    for c in &cells {
+        let (p50, p99) = (c.quantile(0.5), c.quantile(0.99));
+        let us = |d: Duration| d.as_secs_f64() * 1e6;
+        let rate = c.batch as f64 / p50.as_secs_f64();
+        println!(
+            "| {:<33} | {:>5} | {:>12.2} | {:>12.2} | {:>11.3} | {:>11.3} | {:>12.0} |",
+            c.stage,
+            c.batch,
+            us(p50),
+            us(p99),
+            us(p50) / c.batch as f64,
+            us(p99) / c.batch as f64,
+            rate
+        );
+        rows.push(json!({
+            "stage": c.stage, "batch": c.batch, "iterations": c.times.len(),
+            "call_p50_us": us(p50), "call_p99_us": us(p99),
+            "pose_p50_us": us(p50) / c.batch as f64, "pose_p99_us": us(p99) / c.batch as f64,
+            "poses_per_s_p50": rate,
+        }));
+    }
+    let find = |stage: &str, batch: usize| {
+        cells.iter().find(|c| c.stage == stage && c.batch == batch).map(|c| c.quantile(0.5))
+    };
+    println!();
+    if let Some(d) = find("complete (server default)", 1) {
+        let us = d.as_secs_f64() * 1e6;
+        println!("target: completion of 1 pose ≤ 20 µs median: {us:.1} µs ({})", verdict(us <= 20.0));
+    }
+    if let Some(d) = find("inference (1 thread, both parts)", 512) {
+        let rate = 512.0 / d.as_secs_f64();
+        println!(
+            "target: one inference thread at 512 poses a batch ≥ 1,000,000 poses/s: {rate:.0} ({})",
+            verdict(rate >= 1e6)
+        );
+    }
+    let report = json!({
+        "benchmark": "pipeline",
+        "model": batched.info().id.as_ref(),
+        "ort": model.ort_build_info,
+        "settings": {"intra_op_threads": 1, "inference_threads": defaults.threads,
+                     "max_batch": defaults.max_batch, "inline_max_poses": defaults.inline_max_poses,
+                     "cpus": cpus, "budget_ms_per_cell": budget.as_millis() as u64},
+        "cells": rows,
+    });
+    if let Some(dir) = json_path.parent() {
+        std::fs::create_dir_all(dir).expect("result folder");
+    }
+    std::fs::write(&json_path, serde_json::to_string_pretty(&report).expect("json") + "\n")
+        .unwrap_or_else(|e| panic!("cannot write {}: {e}", json_path.display()));
+    println!("wrote {}", json_path.display());
+}
+
+fn verdict(met: bool) -> &'static str {
+    if met { "met" } else { "MISSED" }
+}
