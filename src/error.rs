@@ -225,6 +225,14 @@ pub enum StartupError {
     /// Inconsistent configuration.
     #[error("configuration: {0}")]
     Config(String),
+    /// The `complete` command's request was rejected (the message names the field and rule).
+    #[error("request rejected ({code}): {message}")]
+    Rejected {
+        /// The error code, as the HTTP API reports it.
+        code: &'static str,
+        /// What is wrong.
+        message: String,
+    },
     /// A socket could not be bound or served.
     #[error("{context}: {source}")]
     Io {

@@ -115,7 +115,10 @@ fn complete(args: CompleteArgs) -> Result<(), StartupError> {
 }
 
 fn bad_input(e: &sdr_gain::Error) -> StartupError {
-    StartupError::Config(format!("request rejected ({}): {e}", e.code()))
+    StartupError::Rejected {
+        code: e.code(),
+        message: e.to_string(),
+    }
 }
 
 fn read_stdin() -> Result<Vec<u8>, StartupError> {

@@ -66,7 +66,17 @@ fn is_ort_library_name(name: &str) -> bool {
             .is_some_and(|v| v.chars().all(|c| c.is_ascii_digit() || c == '.'))
 }
 
-/// The ORT libraries in `dir`, best (highest version string) first.
+/// The version numbers in a library file name (`libonnxruntime.so.1.31.1` → [1, 31, 1]; the
+/// unversioned name → []), for ordering: numerically, so that 1.31 comes after 1.9.
+fn library_version(path: &Path) -> Vec<u64> {
+    path.file_name()
+        .and_then(|n| n.to_str())
+        .and_then(|n| n.strip_prefix("libonnxruntime.so."))
+        .map(|v| v.split('.').filter_map(|p| p.parse().ok()).collect())
+        .unwrap_or_default()
+}
+
+/// The ORT libraries in `dir`, highest version first.
 fn ort_libraries_in(dir: &Path) -> Vec<PathBuf> {
     let Ok(entries) = std::fs::read_dir(dir) else {
         return Vec::new();
@@ -76,8 +86,7 @@ fn ort_libraries_in(dir: &Path) -> Vec<PathBuf> {
         .filter(|e| e.file_name().to_str().is_some_and(is_ort_library_name))
         .map(|e| e.path())
         .collect();
-    found.sort();
-    found.reverse();
+    found.sort_by_key(|p| std::cmp::Reverse(library_version(p)));
     found
 }
 
@@ -523,6 +532,24 @@ mod tests {
         assert!(is_ort_library_name("libonnxruntime.so.1.31.1"));
         assert!(!is_ort_library_name("libonnxruntime_providers_cuda.so"));
         assert!(!is_ort_library_name("libonnxruntime.so.bak"));
+    }
+
+    #[test]
+    fn libraries_are_ordered_by_numeric_version() {
+        let dir = std::env::temp_dir().join(format!("sdr-gain-ortlibs-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        for n in ["libonnxruntime.so.1.9.0", "libonnxruntime.so.1.31.1", "libonnxruntime.so"] {
+            std::fs::write(dir.join(n), b"").unwrap();
+        }
+        let names: Vec<String> = ort_libraries_in(&dir)
+            .iter()
+            .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+            .collect();
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert_eq!(
+            names,
+            ["libonnxruntime.so.1.31.1", "libonnxruntime.so.1.9.0", "libonnxruntime.so"]
+        );
     }
 
     #[test]

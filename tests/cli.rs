@@ -97,6 +97,10 @@ fn complete_reads_a_file_or_stdin_and_prints_the_response() {
         err.contains("poses[0].keypoints: layout openpose18 needs exactly 18 keypoints"),
         "{err}"
     );
+    assert!(
+        err.contains("request rejected (invalid_argument)") && !err.contains("configuration"),
+        "{err}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 
