@@ -69,6 +69,7 @@ COPY Cargo.toml Cargo.lock build.rs ./
 COPY proto proto
 COPY docs/openapi.json docs/openapi.json
 COPY src src
+COPY benches benches
 RUN --mount=type=secret,id=cacert,target=/run/secrets/cacert \
     --mount=type=cache,target=/usr/local/cargo/registry,sharing=locked \
     --mount=type=cache,target=/src/target,sharing=locked \

@@ -1,6 +1,9 @@
 # One vehicle compute node: `docker compose up -d` (or `podman-compose up -d`).
 # Ports: HTTP API + health on 8080, gRPC on 50051, Prometheus /metrics alone on 9090.
 # Every SDR_GAIN_* variable is a `sdr-gain serve` flag (README, "Configuration").
+# Host side overridable (compose variables, e.g. from a .env file): SDR_GAIN_IMAGE, and the
+# published ports SDR_GAIN_HTTP_PORT / SDR_GAIN_GRPC_PORT / SDR_GAIN_METRICS_PORT; the defaults
+# are the deployment. scripts/test-compose brings this file up for real (podman-compose).
 name: sdr-gain
 services:
   sdr-gain:
@@ -10,7 +13,7 @@ services:
         VARIANT: cpu            # cuda: see the Dockerfile header
       # behind a TLS-intercepting proxy: uncomment (and the top-level `secrets:` below)
       # secrets: [cacert]
-    image: sdr-gain:latest
+    image: ${SDR_GAIN_IMAGE:-sdr-gain:latest}
     restart: unless-stopped
     init: false                 # the image's entrypoint is tini already
     read_only: true
@@ -29,9 +32,9 @@ services:
       SDR_GAIN_INTRA_OP_THREADS: "1"
       SDR_GAIN_LOG_FORMAT: json
     ports:
-      - "8080:8080"
-      - "50051:50051"
-      - "9090:9090"
+      - "${SDR_GAIN_HTTP_PORT:-8080}:8080"
+      - "${SDR_GAIN_GRPC_PORT:-50051}:50051"
+      - "${SDR_GAIN_METRICS_PORT:-9090}:9090"
     # another model: mount it over the shipped one
     # volumes:
     #   - /srv/models/sdr-gain-coco:/opt/sdr-gain/models/sdr-gain-coco:ro
