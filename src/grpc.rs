@@ -331,7 +331,14 @@ impl PoseCompletion for Service {
                             break;
                         }
                     };
-                    let result = (&mut task.0).await.unwrap_or_else(|e| {
+                    // Waiting for the oldest frame, watch for the caller going away too: breaking
+                    // out drops every frame task of the stream, so queued frames are dropped
+                    // from the batcher instead of being computed for nobody.
+                    let joined = tokio::select! {
+                        r = &mut task.0 => r,
+                        _ = out_tx.closed() => break,
+                    };
+                    let result = joined.unwrap_or_else(|e| {
                         Err(Error::Internal(format!("frame task failed: {e}")))
                     });
                     let result = match result {
