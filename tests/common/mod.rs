@@ -1,6 +1,8 @@
 //! Shared helpers of the integration tests: the real model, a real server on port 0.
 #![allow(dead_code)]
 
+pub mod process;
+
 use std::{net::SocketAddr, path::PathBuf, time::Duration};
 
 use sdr_gain::{
@@ -187,4 +189,40 @@ pub fn holding(wait: Duration, queue_capacity: usize) -> TestConfig {
         max_poses: queue_capacity.min(64),
         ..TestConfig::default()
     }
+}
+
+/// GET /metrics of the server at `addr` (the Prometheus text).
+pub async fn scrape(addr: SocketAddr) -> String {
+    let r = reqwest::Client::builder()
+        .no_proxy()
+        .timeout(Duration::from_secs(10))
+        .build()
+        .unwrap()
+        .get(format!("http://{addr}/metrics"))
+        .send()
+        .await
+        .expect("GET /metrics");
+    assert!(r.status().is_success(), "GET /metrics: {}", r.status());
+    r.text().await.expect("metrics text")
+}
+
+/// The value of one series in Prometheus text, named exactly as rendered (labels in
+/// alphabetical order), e.g. `sdr_gain_queue_depth` or
+/// `sdr_gain_batch_size_poses_count{part="head"}`; `None` if the series is absent (a labelled
+/// counter that was never incremented).
+pub fn metric(text: &str, series: &str) -> Option<f64> {
+    text.lines().find_map(|line| {
+        let value = line.strip_prefix(series)?.strip_prefix(' ')?;
+        Some(
+            value
+                .trim()
+                .parse()
+                .unwrap_or_else(|e| panic!("{line:?}: {e}")),
+        )
+    })
+}
+
+/// Like [`metric`], for a series that must be there.
+pub fn metric_of(text: &str, series: &str) -> f64 {
+    metric(text, series).unwrap_or_else(|| panic!("no series {series} in\n{text}"))
 }
