@@ -1,5 +1,5 @@
 //! The real server (in-process, port 0, real model) over real gRPC: unary, streaming,
-//! errors, limits, deadlines, health, reflection and shutdown.
+//! errors, limits, health, reflection and shutdown (deadlines: tests/faults.rs).
 
 mod common;
 
@@ -309,7 +309,7 @@ async fn health_and_reflection() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn overload_is_resource_exhausted_and_deadlines_are_deadline_exceeded() {
+async fn overload_is_resource_exhausted() {
     let server = start(holding(Duration::from_millis(700), 1)).await;
     let mut c1 = client(server.grpc).await;
     let mut c2 = client(server.grpc).await;
@@ -323,14 +323,7 @@ async fn overload_is_resource_exhausted_and_deadlines_are_deadline_exceeded() {
     assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
     assert!(t.elapsed() < Duration::from_millis(300));
     first.await.unwrap().expect("admitted request answered");
-
-    // Held for 700 ms, but the caller allows 150 ms.
-    let mut req = Request::new(request(vec![pose(&[3])]));
-    req.set_timeout(Duration::from_millis(150));
-    let t = Instant::now();
-    let e = c2.complete(req).await.expect_err("deadline");
-    assert_eq!(e.code(), Code::DeadlineExceeded, "{e:?}");
-    assert!(t.elapsed() < Duration::from_millis(500));
+    // Deadlines: tests/faults.rs (with a client that does not race the server's answer).
     server.stop().await.unwrap();
 }
 
