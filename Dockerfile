@@ -76,7 +76,7 @@ RUN --mount=type=secret,id=cacert,target=/run/secrets/cacert \
     set -eu; \
     if [ -s /run/secrets/cacert ]; then export CARGO_HTTP_CAINFO=/run/secrets/cacert; fi; \
     features=; if [ "$VARIANT" = cuda ]; then features="--features cuda"; fi; \
-    cargo build --release --locked $features; \
+    cargo build --release --locked --bin sdr-gain $features; \
     cp target/release/sdr-gain /usr/local/bin/sdr-gain
 
 # ---- runtime
