@@ -104,6 +104,15 @@ pub fn from_pb(req: pb::CompleteRequest) -> Result<core::CompleteRequest, Error>
     })
 }
 
+/// Converts one frame of `CompleteStream` to the core's request: the frame must carry a
+/// request, which follows the rules of [`from_pb`]. (The frame id is echoed, not interpreted.)
+pub fn from_pb_frame(frame: pb::CompleteStreamRequest) -> Result<core::CompleteRequest, Error> {
+    let req = frame
+        .request
+        .ok_or_else(|| Error::invalid("request", "every frame needs a request"))?;
+    from_pb(req)
+}
+
 fn layout_pb(layout: Layout) -> pb::Layout {
     match layout {
         Layout::Openpose18 => pb::Layout::Openpose18,
@@ -284,18 +293,16 @@ impl PoseCompletion for Service {
                         Ok(Some(frame)) => {
                             let core = core.clone();
                             let started = Instant::now();
+                            let frame_id = frame.frame_id;
                             let task = FrameTask(tokio::spawn(
                                 async move {
-                                    let req = frame.request.ok_or_else(|| {
-                                        Error::invalid("request", "every frame needs a request")
-                                    })?;
-                                    let req = from_pb(req)?;
+                                    let req = from_pb_frame(frame)?;
                                     core.complete(&req).await
                                 }
                                 .in_current_span(),
                             ));
                             let item = Ordered::Frame {
-                                frame_id: frame.frame_id,
+                                frame_id,
                                 started,
                                 task,
                             };

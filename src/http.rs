@@ -16,7 +16,7 @@ use serde_json::Value;
 use tracing::Instrument;
 
 use crate::{
-    core::{CompleteRequest, Core, Pose},
+    core::{CompleteRequest, CompleteResponse, Core, Pose},
     error::Error,
     layout::{Keypoint, Layout},
     metrics::RouteMetrics,
@@ -284,13 +284,39 @@ pub async fn complete_openpose(
     layout: Layout,
     min_confidence: f64,
 ) -> Result<(), Error> {
-    let Some(obj) = doc.as_object_mut() else {
+    let Some(req) = openpose_request(doc, layout, min_confidence)? else {
+        // A frame without people is a normal OpenPose output: nothing to complete.
+        return Ok(());
+    };
+    let response = core.complete(&req).await.map_err(|e| match e {
+        // Name the OpenPose field, not the internal one.
+        Error::InvalidArgument { field, rule } => Error::InvalidArgument {
+            field: openpose_field(&field),
+            rule,
+        },
+        other => other,
+    })?;
+    merge_openpose(doc, response);
+    Ok(())
+}
+
+/// Reads the poses of an OpenPose per-frame document (`people[].pose_keypoints_2d`, flat
+/// x, y, c in `layout`) into a request, or `None` for a frame without people. Only the shape
+/// is checked here (an object with a `people` array, `3 × layout.len()` numbers per person);
+/// the values are checked by [`crate::core::validate`]. The first half of
+/// [`complete_openpose`], public for the fuzz targets.
+pub fn openpose_request(
+    doc: &Value,
+    layout: Layout,
+    min_confidence: f64,
+) -> Result<Option<CompleteRequest>, Error> {
+    let Some(obj) = doc.as_object() else {
         return Err(Error::invalid(
             "body",
             "must be an OpenPose JSON object with a `people` array",
         ));
     };
-    let Some(people) = obj.get_mut("people").and_then(Value::as_array_mut) else {
+    let Some(people) = obj.get("people").and_then(Value::as_array) else {
         return Err(Error::invalid(
             "people",
             "must be an array of people (OpenPose per-frame JSON)",
@@ -327,33 +353,35 @@ pub async fn complete_openpose(
         poses.push(Pose { keypoints });
     }
     if poses.is_empty() {
-        // A frame without people is a normal OpenPose output: nothing to complete.
-        return Ok(());
+        return Ok(None);
     }
-    let req = CompleteRequest {
+    Ok(Some(CompleteRequest {
         layout,
         min_confidence,
         poses,
+    }))
+}
+
+/// Writes the answer to [`openpose_request`]'s request back into the document: imputed
+/// keypoints' x and y into `pose_keypoints_2d` and `pose_keypoints_2d_imputed` per person;
+/// nothing else is touched. The second half of [`complete_openpose`], public for the fuzz
+/// targets.
+pub fn merge_openpose(doc: &mut Value, response: CompleteResponse) {
+    let Some(people) = doc.get_mut("people").and_then(Value::as_array_mut) else {
+        return;
     };
-    let response = core.complete(&req).await.map_err(|e| match e {
-        // Name the OpenPose field, not the internal one.
-        Error::InvalidArgument { field, rule } => Error::InvalidArgument {
-            field: openpose_field(&field),
-            rule,
-        },
-        other => other,
-    })?;
     for (person, done) in people.iter_mut().zip(response.poses) {
         if let Some(flat) = person
             .get_mut("pose_keypoints_2d")
             .and_then(Value::as_array_mut)
         {
-            for (j, kp) in done.keypoints.iter().enumerate() {
-                if done.imputed[j]
+            for (j, (kp, &imputed)) in done.keypoints.iter().zip(&done.imputed).enumerate() {
+                if imputed
                     && let Some([x, y, _]) = kp
+                    && let Some([fx, fy]) = flat.get_mut(3 * j..3 * j + 2)
                 {
-                    flat[3 * j] = Value::from(*x);
-                    flat[3 * j + 1] = Value::from(*y);
+                    *fx = Value::from(*x);
+                    *fy = Value::from(*y);
                 }
             }
         }
@@ -364,7 +392,6 @@ pub async fn complete_openpose(
             );
         }
     }
-    Ok(())
 }
 
 /// Maps `poses[i].keypoints[j][a]` to `people[i].pose_keypoints_2d[3j + a]`.

@@ -15,6 +15,11 @@ use crate::{
 /// The only manifest schema this server reads.
 pub const SCHEMA_VERSION: u64 = 1;
 
+/// Largest accepted normalization span. The observed keypoints land in a box 1/span wide at
+/// the float32 model input, so a much larger span leaves them no resolution; and a huge one
+/// (above ~1e302) makes `span × extent` infinite, so every imputed keypoint became NaN.
+pub const MAX_SPAN: f64 = 1000.0;
+
 /// The manifest as written by the trainer (unknown fields are ignored: training, data and
 /// evaluation are free-form).
 #[derive(Debug, Clone, Deserialize)]
@@ -137,9 +142,18 @@ impl Manifest {
                  The shipped model is models/sdr-gain-coco"
             ))
         })?;
-        let raw: RawManifest =
-            serde_json::from_str(&text).map_err(|e| fail(format!("not a valid manifest: {e}")))?;
-        Manifest::validate(raw, dir, &path)
+        Manifest::parse(&text, dir, &path)
+    }
+
+    /// Parses the text of a manifest and validates it ([`Manifest::validate`]); `dir` is the
+    /// model directory and `path` the manifest's path, for messages. [`Manifest::load`] reads
+    /// the file and calls this.
+    pub fn parse(text: &str, dir: &Path, path: &Path) -> Result<Manifest, StartupError> {
+        let raw: RawManifest = serde_json::from_str(text).map_err(|e| StartupError::Manifest {
+            path: path.to_path_buf(),
+            reason: format!("not a valid manifest: {e}"),
+        })?;
+        Manifest::validate(raw, dir, path)
     }
 
     /// Checks a parsed manifest against the contract.
@@ -215,9 +229,9 @@ impl Manifest {
                     rp.anchors
                 )));
             }
-            if !(rp.span.is_finite() && rp.span >= 1.0) {
+            if !(1.0..=MAX_SPAN).contains(&rp.span) {
                 return Err(fail(format!(
-                    "{at}: span must be a finite number >= 1, got {}",
+                    "{at}: span must be a number in [1, {MAX_SPAN}], got {}",
                     rp.span
                 )));
             }
@@ -404,11 +418,61 @@ mod tests {
         rejects(|v| v["parts"][1]["min_observed"] = 0.into(), "min_observed");
         rejects(|v| v["parts"][1]["span"] = 0.5.into(), "span");
         rejects(
+            |v| v["parts"][1]["span"] = 1000.5.into(),
+            "span must be a number in [1, 1000]",
+        );
+        rejects(|v| v["parts"][0]["span"] = f64::MAX.into(), "span");
+        rejects(
             |v| {
                 v["parts"].as_array_mut().unwrap().pop();
             },
             "exactly head and body",
         );
+    }
+
+    /// Found by the `transforms` fuzz target: a span the manifest accepted (f64::MAX) made the
+    /// scale infinite, so every imputed keypoint came out NaN. With the largest span now
+    /// accepted, the widest valid pose still normalizes to finite values.
+    #[test]
+    fn largest_span_keeps_the_transform_finite() {
+        let mut v = manifest_json();
+        v["parts"][0]["span"] = MAX_SPAN.into();
+        v["parts"][1]["span"] = MAX_SPAN.into();
+        let m = check(v).unwrap();
+        let max = crate::layout::MAX_COORDINATE;
+        let mut pose = crate::layout::CanonicalPose {
+            xy: [[0.0; 2]; 18],
+            observed: [true; 18],
+        };
+        for (i, xy) in pose.xy.iter_mut().enumerate() {
+            *xy = if i % 2 == 0 { [0.0, max] } else { [max, 0.0] };
+        }
+        pose.observed[4] = false;
+        pose.observed[17] = false;
+        for part in &m.parts {
+            let f = crate::transforms::forward(&pose, &part.spec);
+            assert_eq!(f.frame.status, crate::transforms::Status::Imputed);
+            assert!(
+                f.frame.scale.is_finite(),
+                "{}: {}",
+                part.spec.name,
+                f.frame.scale
+            );
+            assert!(f.normalized().iter().all(|x| (*x as f32).is_finite()));
+            let out = vec![1.0f32; part.spec.d()];
+            let mut completed = [[0.0; 2]; 18];
+            let mut imputed = [false; 18];
+            crate::transforms::inverse_into(
+                &pose,
+                &part.spec,
+                &f.frame,
+                &out,
+                &mut completed,
+                &mut imputed,
+            );
+            assert!(imputed.iter().any(|f| *f));
+            assert!(completed.iter().flatten().all(|x| x.is_finite()));
+        }
     }
 
     #[test]
