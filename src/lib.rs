@@ -5,12 +5,13 @@
 //! [`layout`] (layouts and conversions), [`transforms`] (the preprocessing contract, f64),
 //! [`manifest`] (model manifest and digests), [`model`] (ONNX Runtime sessions),
 //! [`batcher`] (bounded queue and inference threads), [`core`] (the shared inference core),
-//! [`http`] and [`grpc`] (front ends), [`metrics`], [`error`] (one mapping of errors to
+//! [`http`] and [`grpc`] (front ends; [`codec`] the gRPC protobuf codec), [`metrics`], [`error`] (one mapping of errors to
 //! protocol codes), [`config`] (flags and environment), [`server`] (run and drain).
 
 #![warn(missing_docs)]
 
 pub mod batcher;
+pub mod codec;
 pub mod config;
 pub mod core;
 pub mod error;

@@ -16,6 +16,9 @@ use sdr_gain::{
 };
 use tracing_subscriber::EnvFilter;
 
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn main() -> ExitCode {
     match Cli::parse().into_command() {
         Command::Serve(args) => report(init_logging(&args.model).and_then(|()| serve(args))),

@@ -29,6 +29,11 @@ use std::{io::Write, process::ExitCode};
 
 use clap::Parser;
 
+/// The same allocator as the server: the generator shares the machine's cores with it, so the
+/// cheaper its own encoding and decoding, the more of the machine the server gets.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 /// Exit status for unusable arguments or inputs.
 const BAD_INPUT: u8 = 2;
 
