@@ -118,7 +118,9 @@ fn main() {
         .position(|a| a == "--json")
         .and_then(|i| args.get(i + 1))
         .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("target/bench/pipeline.json"));
+        .unwrap_or_else(|| {
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("target/bench/pipeline.json")
+        });
     let budget = Duration::from_millis(if quick { 150 } else { 1000 });
 
     let poses = poses();
@@ -175,8 +177,15 @@ fn main() {
                     .zip(outputs.iter_mut())
                 {
                     out.clear();
-                    s.run_chunked(&rows.values, &rows.mask, rows.rows, defaults.max_batch, out, |_| {})
-                        .expect("inference");
+                    s.run_chunked(
+                        &rows.values,
+                        &rows.mask,
+                        rows.rows,
+                        defaults.max_batch,
+                        out,
+                        |_| {},
+                    )
+                    .expect("inference");
                 }
             }),
         });
@@ -184,7 +193,11 @@ fn main() {
             stage: "postprocess",
             batch: n,
             times: measure(budget, min, || {
-                std::hint::black_box(batched.postprocess(&req, &prepared, &outputs).expect("post"));
+                std::hint::black_box(
+                    batched
+                        .postprocess(&req, &prepared, &outputs)
+                        .expect("post"),
+                );
             }),
         });
         cells.push(Cell {
@@ -208,7 +221,10 @@ fn main() {
         "| {:<33} | {:>5} | {:>12} | {:>12} | {:>11} | {:>11} | {:>12} |",
         "stage", "batch", "call p50 µs", "call p99 µs", "pose p50 µs", "pose p99 µs", "poses/s p50"
     );
-    println!("|{:-<35}|{:->7}|{:->14}|{:->14}|{:->13}|{:->13}|{:->14}|", "", "", "", "", "", "", "");
+    println!(
+        "|{:-<35}|{:->7}|{:->14}|{:->14}|{:->13}|{:->13}|{:->14}|",
+        "", "", "", "", "", "", ""
+    );
     let mut rows = Vec::new();
     for c in &cells {
         let (p50, p99) = (c.quantile(0.5), c.quantile(0.99));
@@ -232,12 +248,18 @@ fn main() {
         }));
     }
     let find = |stage: &str, batch: usize| {
-        cells.iter().find(|c| c.stage == stage && c.batch == batch).map(|c| c.quantile(0.5))
+        cells
+            .iter()
+            .find(|c| c.stage == stage && c.batch == batch)
+            .map(|c| c.quantile(0.5))
     };
     println!();
     if let Some(d) = find("complete (server default)", 1) {
         let us = d.as_secs_f64() * 1e6;
-        println!("target: completion of 1 pose ≤ 20 µs median: {us:.1} µs ({})", verdict(us <= 20.0));
+        println!(
+            "target: completion of 1 pose ≤ 20 µs median: {us:.1} µs ({})",
+            verdict(us <= 20.0)
+        );
     }
     if let Some(d) = find("inference (1 thread, both parts)", 512) {
         let rate = 512.0 / d.as_secs_f64();
@@ -258,8 +280,11 @@ fn main() {
     if let Some(dir) = json_path.parent() {
         std::fs::create_dir_all(dir).expect("result folder");
     }
-    std::fs::write(&json_path, serde_json::to_string_pretty(&report).expect("json") + "\n")
-        .unwrap_or_else(|e| panic!("cannot write {}: {e}", json_path.display()));
+    std::fs::write(
+        &json_path,
+        serde_json::to_string_pretty(&report).expect("json") + "\n",
+    )
+    .unwrap_or_else(|e| panic!("cannot write {}: {e}", json_path.display()));
     println!("wrote {}", json_path.display());
 }
 

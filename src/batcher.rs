@@ -468,7 +468,6 @@ impl Worker {
         }
         Gathered::Batch
     }
-
 }
 
 /// Sessions and buffers that run jobs: an inference thread's, or the inline set.
@@ -491,7 +490,12 @@ impl Runner {
         for (p, rows) in parts.iter().enumerate() {
             self.run_part(p, Input::Own(rows))?;
         }
-        let parts = self.buffers.outputs.iter_mut().map(std::mem::take).collect();
+        let parts = self
+            .buffers
+            .outputs
+            .iter_mut()
+            .map(std::mem::take)
+            .collect();
         Ok(JobOutput { parts })
     }
 

@@ -538,7 +538,11 @@ mod tests {
     fn libraries_are_ordered_by_numeric_version() {
         let dir = std::env::temp_dir().join(format!("sdr-gain-ortlibs-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        for n in ["libonnxruntime.so.1.9.0", "libonnxruntime.so.1.31.1", "libonnxruntime.so"] {
+        for n in [
+            "libonnxruntime.so.1.9.0",
+            "libonnxruntime.so.1.31.1",
+            "libonnxruntime.so",
+        ] {
             std::fs::write(dir.join(n), b"").unwrap();
         }
         let names: Vec<String> = ort_libraries_in(&dir)
@@ -548,7 +552,11 @@ mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
         assert_eq!(
             names,
-            ["libonnxruntime.so.1.31.1", "libonnxruntime.so.1.9.0", "libonnxruntime.so"]
+            [
+                "libonnxruntime.so.1.31.1",
+                "libonnxruntime.so.1.9.0",
+                "libonnxruntime.so"
+            ]
         );
     }
 
