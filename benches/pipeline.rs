@@ -22,6 +22,10 @@ use sdr_gain::{
 use serde::Deserialize;
 use serde_json::json;
 
+/// The server's allocator (src/main.rs), so that allocation costs are the server's.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 const BATCHES: [usize; 5] = [1, 8, 64, 512, 4096];
 
 /// The golden fixture file's cases, as far as the benchmark needs them.
