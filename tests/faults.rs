@@ -1278,6 +1278,25 @@ async fn stream_that_stops_reading_is_bounded() {
     server.stop().await.unwrap();
 }
 
+/// How long the inference thread of [`held_queue`] holds each batch open.
+const WINDOW: Duration = Duration::from_millis(1000);
+
+/// A server whose inference thread holds each batch open for [`WINDOW`] (so that work queued
+/// behind a first large request certainly waits), with room for large requests.
+fn held_queue() -> TestConfig {
+    TestConfig {
+        batcher: BatcherConfig {
+            max_batch: 4096,
+            max_wait: WINDOW,
+            queue_capacity: 8192,
+            ..BatcherConfig::default()
+        },
+        max_poses: 1024,
+        max_body_bytes: 4 * 1024 * 1024,
+        ..TestConfig::default()
+    }
+}
+
 /// Callers that vanish while their work waits in the queue: a raw HTTP client that closes its
 /// connection after sending, one that closes half-way through its body, a gRPC call that is
 /// cancelled, and a stream abandoned after half of its frames were answered. None of their
@@ -1288,19 +1307,7 @@ async fn stream_that_stops_reading_is_bounded() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn vanished_clients_leave_no_work_behind() {
     let _serial = SERIAL.lock().await;
-    const WINDOW: Duration = Duration::from_millis(1000);
-    let server = start(TestConfig {
-        batcher: BatcherConfig {
-            max_batch: 4096,
-            max_wait: WINDOW,
-            queue_capacity: 8192,
-            ..BatcherConfig::default()
-        },
-        max_poses: 1024,
-        max_body_bytes: 4 * 1024 * 1024,
-        ..TestConfig::default()
-    })
-    .await;
+    let server = start(held_queue()).await;
     let url = server.url("/v1/complete");
     let admitted = |t: &str| metric_of(t, PREPROCESSED) as usize;
 
@@ -1467,19 +1474,7 @@ async fn vanished_clients_leave_no_work_behind() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn deadline_shorter_than_queue_wait_is_exceeded_and_not_run() {
     let _serial = SERIAL.lock().await;
-    const WINDOW: Duration = Duration::from_millis(1000);
-    let server = start(TestConfig {
-        batcher: BatcherConfig {
-            max_batch: 4096,
-            max_wait: WINDOW,
-            queue_capacity: 8192,
-            ..BatcherConfig::default()
-        },
-        max_poses: 1024,
-        max_body_bytes: 4 * 1024 * 1024,
-        ..TestConfig::default()
-    })
-    .await;
+    let server = start(held_queue()).await;
     let ch = channel(server.grpc).await;
     let admitted = |t: &str| metric_of(t, PREPROCESSED) as usize;
 

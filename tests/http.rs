@@ -710,19 +710,11 @@ async fn metrics_can_have_their_own_port() {
     server.stop().await.unwrap();
 }
 
-/// The value of an unlabelled counter in the Prometheus text.
-async fn counter(server: &common::TestServer, name: &str) -> u64 {
-    let text = client()
-        .get(server.url("/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
-    text.lines()
-        .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.parse().ok())
-        .unwrap_or_else(|| panic!("no {name} in\n{text}"))
+async fn inline_jobs(server: &common::TestServer) -> f64 {
+    common::metric_of(
+        &common::scrape(server.http).await,
+        "sdr_gain_inline_jobs_total",
+    )
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -732,13 +724,13 @@ async fn small_requests_on_an_idle_server_run_inline_and_agree_with_batched_ones
     let alone = json!({"poses": [pose_json(&[4, 17])]});
     let (status, one) = post(&url, &alone).await;
     assert_eq!(status, StatusCode::OK, "{one}");
-    assert_eq!(counter(&server, "sdr_gain_inline_jobs_total").await, 1);
+    assert_eq!(inline_jobs(&server).await, 1.0);
 
     // 40 poses exceed the inline limit (32): queued and batched, with the same answer.
     let many = json!({"poses": vec![pose_json(&[4, 17]); 40]});
     let (status, batched) = post(&url, &many).await;
     assert_eq!(status, StatusCode::OK);
-    assert_eq!(counter(&server, "sdr_gain_inline_jobs_total").await, 1);
+    assert_eq!(inline_jobs(&server).await, 1.0);
     for p in batched["poses"].as_array().unwrap() {
         for (a, b) in p["keypoints"]
             .as_array()
@@ -760,6 +752,6 @@ async fn small_requests_on_an_idle_server_run_inline_and_agree_with_batched_ones
     let server = start(config).await;
     let (status, _) = post(&server.url("/v1/complete"), &alone).await;
     assert_eq!(status, StatusCode::OK);
-    assert_eq!(counter(&server, "sdr_gain_inline_jobs_total").await, 0);
+    assert_eq!(inline_jobs(&server).await, 0.0);
     server.stop().await.unwrap();
 }

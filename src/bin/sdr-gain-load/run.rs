@@ -79,9 +79,7 @@ pub async fn run(settings: Settings, inputs: Inputs) -> Result<Report, String> {
     match (s.protocol, s.mode) {
         (Protocol::Http, mode) => {
             let url = s.http.clone().ok_or("internal: no HTTP target")?;
-            let limit = match mode {
-                Mode::Open { connections, .. } | Mode::Closed { connections, .. } => connections,
-            };
+            let limit = connections(mode);
             let target = Arc::new(HttpTarget::new(
                 url,
                 bodies,
@@ -102,11 +100,13 @@ pub async fn run(settings: Settings, inputs: Inputs) -> Result<Report, String> {
         }
         (Protocol::Grpc, mode) => {
             let (addr, authority) = s.grpc.clone().ok_or("internal: no gRPC target")?;
-            let count = match mode {
-                Mode::Open { connections, .. } | Mode::Closed { connections, .. } => connections,
-            };
-            let channels =
-                grpc_client::channels(addr, &authority, count, s.timeout, opened.clone())?;
+            let channels = grpc_client::channels(
+                addr,
+                &authority,
+                connections(mode),
+                s.timeout,
+                opened.clone(),
+            )?;
             let target = Arc::new(UnaryTarget::new(channels, bodies)?);
             drive_unary(
                 target,
@@ -121,11 +121,13 @@ pub async fn run(settings: Settings, inputs: Inputs) -> Result<Report, String> {
         }
         (Protocol::GrpcStream, mode) => {
             let (addr, authority) = s.grpc.clone().ok_or("internal: no gRPC target")?;
-            let count = match mode {
-                Mode::Open { connections, .. } | Mode::Closed { connections, .. } => connections,
-            };
-            let channels =
-                grpc_client::channels(addr, &authority, count, s.timeout, opened.clone())?;
+            let channels = grpc_client::channels(
+                addr,
+                &authority,
+                connections(mode),
+                s.timeout,
+                opened.clone(),
+            )?;
             let mut lanes = Vec::new();
             let mut tasks = Vec::new();
             for (i, channel) in channels.into_iter().enumerate() {
@@ -141,7 +143,7 @@ pub async fn run(settings: Settings, inputs: Inputs) -> Result<Report, String> {
                     channel,
                     bodies: bodies.clone(),
                     first_body: i,
-                    body_stride: count,
+                    body_stride: connections(mode),
                     rec: rec.clone(),
                     timeline: tl,
                     timeout: s.timeout,
@@ -298,5 +300,12 @@ async fn windows(rec: Shared, tl: Timeline, interval: Duration, pid: Option<u32>
             println!("{}", window_line(&w));
         }
         k += 1;
+    }
+}
+
+/// The connections of either loop (in the open loop, HTTP's cap and gRPC's spread).
+fn connections(mode: Mode) -> usize {
+    match mode {
+        Mode::Open { connections, .. } | Mode::Closed { connections, .. } => connections,
     }
 }
