@@ -5,8 +5,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import multiprocessing
+import os
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -22,10 +25,11 @@ DEFAULT_MODEL = REPO / "models" / "sdr-gain-coco"
 DEFAULT_FIXTURES = REPO / "tests" / "fixtures" / "golden.json"
 
 # The served model's settings where they differ from the paper's defaults (see MODEL_CARD.md).
-SERVED = {"iterations": 40000, "batch_size": 512, "l1_reduction": "mean", "hidden_weight": 100.0,
-          "adversarial_weight": 0.1, "lr_final": 0.05,
+SERVED = {"iterations": 40000, "batch_size": 512, "l1_reduction": "mean", "hidden_weight": 30.0,
+          "hidden_loss": "euclidean",
+          "adversarial_weight": 0.1, "lr_final": 0.05, "flip": 0.5,
           "mix": {"keypoint": 0.7, "real": 0.2, "legs": 0.05, "arm": 0.05}}
-SERVED_HIDDEN = {"head": 32, "body": 48}
+SERVED_HIDDEN = {"head": 32, "body": 64}
 
 
 def add_train_options(ap: argparse.ArgumentParser) -> None:
@@ -48,7 +52,15 @@ def add_train_options(ap: argparse.ArgumentParser) -> None:
     for part in ("head", "body"):
         ap.add_argument(f"--hidden-{part}", type=int, default=0, help=f"hidden width of the {part} (0: --hidden)")
     ap.add_argument("--served", action="store_true",
-                    help=f"use the shipped model's settings: {SERVED}, hidden {SERVED_HIDDEN}")
+                    help=f"start from the shipped model's settings ({SERVED}, hidden {SERVED_HIDDEN}); "
+                         "options given explicitly still win")
+
+
+def served_defaults() -> dict:
+    """The shipped model's settings as option defaults (what --served switches to)."""
+    return {**{k: v for k, v in SERVED.items() if k != "mix"},
+            "mix": ",".join(f"{k}={v}" for k, v in SERVED["mix"].items()),
+            **{f"hidden_{part}": h for part, h in SERVED_HIDDEN.items()}}
 
 
 def config_from(args, part: str) -> TrainConfig:
@@ -57,8 +69,6 @@ def config_from(args, part: str) -> TrainConfig:
     values["mix"] = {k: float(v) for k, v in (kv.split("=") for kv in args.mix.split(","))}
     if getattr(args, f"hidden_{part}"):
         values["hidden"] = getattr(args, f"hidden_{part}")
-    if args.served:
-        values.update(SERVED, hidden=SERVED_HIDDEN[part])
     residual = {"auto": None, "yes": True, "no": False}[args.residual]
     return TrainConfig(part=part, residual=residual, **values)
 
@@ -80,23 +90,14 @@ def cmd_train(args) -> int:
     parts = T.default_parts()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    records, fill = {}, None
-    for name, p in parts.items():
-        cfg = config_from(args, name)
+    tasks = []
+    for i, (name, p) in enumerate(parts.items()):
         pool = train_set.subset(train_set.complete(p.indices))
         print(f"{name}: {len(pool)} training persons with the part fully labelled", file=sys.stderr)
-        served, record = train(Sampler(pool.xy, p, cfg, patterns), cfg, progress=not args.quiet)
-        path = out / f"{name}.onnx"
-        E.export_onnx(served, p.d, path)
-        diff = E.parity(served, path, p.d)
-        if diff > 1e-5:
-            raise SystemExit(f"{path}: onnxruntime and PyTorch differ by {diff:.2e} (> 1e-5)")
-        record["onnx_parity_max_abs"] = diff
-        record["final"] = record["history"][-1]
-        (out / f"train-{name}.json").write_text(json.dumps(record, indent=2) + "\n")
-        del record["history"]
-        records[name], fill = record, served.fill
-        print(f"{name}: trained in {record['seconds']:.0f} s, ORT parity {diff:.1e}", file=sys.stderr)
+        tasks.append((p, config_from(args, name), pool.xy, patterns, out, not args.quiet, i))
+    results = train_parts(tasks, args.jobs)
+    records = {t[0].name: rec for t, (rec, _) in zip(tasks, results)}
+    fill = results[-1][1].fill
     data_info = {"source": Path(args.data).name, "sha256": D.sha256(args.data),
                  "persons": len(poses), "split": D.split_record(poses, tr, te, args.split_seed),
                  "selection": "per part: training persons with every keypoint of the part labelled",
@@ -107,6 +108,44 @@ def cmd_train(args) -> int:
     print(f"wrote {out}/manifest.json, {n} fixture cases to {args.fixtures} in {time.time() - t0:.0f} s",
           file=sys.stderr)
     return 0
+
+
+def train_parts(tasks: list, jobs: int = 0) -> list:
+    """train_part for every task; the parts are independent and each trains on one thread, so
+    with jobs > 1 (0: as many as cores) each part gets a process of its own."""
+    jobs = max(1, min(jobs or (os.cpu_count() or 1), len(tasks)))
+    if jobs == 1:
+        return [train_part(t) for t in tasks]
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as ex:
+        return list(ex.map(train_part, tasks))
+
+
+def train_part(task) -> tuple[dict, "Served"]:
+    """Train one part's generator and, when out is a directory, export and check it there;
+    returns the training record (without its history when exported) and the trained module."""
+    from . import export as E
+
+    p, cfg, pool_xy, patterns, out, progress, position = task
+    served, record = train(Sampler(pool_xy, p, cfg, patterns), cfg, progress=progress, position=position)
+    if out is None:
+        return record, served
+    path = out / f"{p.name}.onnx"
+    E.export_onnx(served, p.d, path)
+    diff = E.parity(served, path, p.d)
+    if diff > 1e-5:
+        raise SystemExit(f"{path}: onnxruntime and PyTorch differ by {diff:.2e} (> 1e-5)")
+    record["onnx_parity_max_abs"] = diff
+    record["final"] = record["history"][-1]
+    (out / f"train-{p.name}.json").write_text(json.dumps(record, indent=2) + "\n")
+    del record["history"]
+    print(f"{p.name}: trained in {record['seconds']:.0f} s, ORT parity {diff:.1e}", file=sys.stderr)
+    return record, served
+
+
+def cmd_validate(args) -> int:
+    from . import validate as V
+
+    return V.main(args, [config_from(args, name) for name in T.default_parts()])
 
 
 def cmd_fixtures(args) -> int:
@@ -150,8 +189,25 @@ def main(argv=None) -> int:
     t.add_argument("--name", default="sdr-gain-coco")
     t.add_argument("--version", default="1.0.0")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.add_argument("--jobs", type=int, default=0,
+                   help="parts trained at once, one process each (0: as many as cores, at most one per part)")
     add_train_options(t)
     t.set_defaults(func=cmd_train)
+
+    v = sub.add_parser("validate", help="train a configuration on 90 %% of the training split and score it on the "
+                                        "other 10 %% (tuning without touching the test split)")
+    v.add_argument("--data", type=Path, default=DEFAULT_DATA, help="COCO person_keypoints JSON (.json or .json.gz)")
+    v.add_argument("--split-seed", type=int, default=0, help="seed of the 8:2 person split (the test split is not used)")
+    v.add_argument("--val-fraction", type=float, default=0.1, help="share of the training persons held out")
+    v.add_argument("--val-seed", type=int, default=123, help="seed of the held-out share")
+    v.add_argument("--repeat", type=int, default=4, help="mask draws per held-out complete person")
+    v.add_argument("--baselines", action="store_true", help="also fit and score k-NN and MissForest")
+    v.add_argument("--quick", action="store_true", help="the baselines at the evaluation's --quick sizes (for tests)")
+    v.add_argument("--json", type=Path, help="write the scores here")
+    v.add_argument("--quiet", action="store_true", help="no progress bar")
+    v.add_argument("--jobs", type=int, default=0, help="parts trained at once (0: as many as cores)")
+    add_train_options(v)
+    v.set_defaults(func=cmd_validate)
 
     f = sub.add_parser("fixtures", help="rewrite the golden fixtures from an exported model")
     common(f)
@@ -170,5 +226,10 @@ def main(argv=None) -> int:
     e.add_argument("--quick", action="store_true", help="small sizes (for tests)")
     e.set_defaults(func=cmd_evaluate)
 
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--served", action="store_true")
+    if pre.parse_known_args(argv)[0].served:
+        for p in (t, v):
+            p.set_defaults(**served_defaults())
     args = ap.parse_args(argv)
     return args.func(args)

@@ -76,7 +76,29 @@ PAPER_ABLATION = {
     "w/o DR": (0.0713, "tab:ab2, average over its four loss/structure rows"),
     "w/o separation": (0.0495, "tab:ab2, w/o S No Dev, Huber & Res"),
     "GAIN (w/o S, R, DR; MSE, no Res)": (0.0768, "tab:cp1 GAIN = tab:ab2 w/o S & DR, MSE w/o Res"),
+    "GAIN + served losses": (0.0768, "tab:cp1 GAIN = tab:ab2 w/o S & DR, MSE w/o Res"),
 }
+
+
+RECIPE_ROW = "SDR-GAIN (paper protocol, served recipe)"
+ABLATION_BASE = "paper defaults + served losses"
+GAIN_ABLATION = "GAIN + served losses"
+# What the ablation base takes over from the served model: its loss terms, not its size or schedule.
+RECIPE_LOSSES = ("l1_reduction", "hidden_weight", "hidden_loss", "adversarial_weight")
+# Training settings that belong to the served protocol and are not part of a recipe.
+NOT_RECIPE = ("part", "protocol", "mask", "mix", "flip", "seed", "threads")
+
+
+def served_recipe(training: dict, iterations: int = 0) -> dict:
+    """Per part, the served model's training config (from its manifest) without what belongs to
+    the served protocol, to train the same recipe in the paper's space."""
+    out = {}
+    for pname, rec in training.items():
+        c = {k: v for k, v in rec.get("config", {}).items() if k not in NOT_RECIPE}
+        if iterations:
+            c["iterations"] = iterations
+        out[pname] = c
+    return out
 
 
 @dataclass
@@ -86,6 +108,7 @@ class Settings:
     test_max: int = 0  # cap on complete test persons (0: all)
     iterations: int = 5000  # GAIN iterations (paper: 5000), SDR-GAIN (paper protocol) and vanilla GAIN
     ablation_iterations: int = 5000
+    recipe_iterations: int = 0  # the served recipe under the paper protocol (0: the served model's own)
     chunk: int = 32768  # sampler chunk
     served_rows: int = 30000  # training rows per part drawn for the baselines (served protocol)
     knn_k: int = 10
@@ -105,7 +128,7 @@ class Settings:
 
 
 FULL = Settings()
-QUICK = Settings(test_max=40, iterations=40, ablation_iterations=25, chunk=2048, served_rows=600,
+QUICK = Settings(test_max=40, iterations=40, ablation_iterations=25, recipe_iterations=40, chunk=2048, served_rows=600,
                  knn_donors=400, mf_rows=200, mf_trees=4, mf_depth=6, mf_iter=2, pypots_rows=200,
                  pypots_epochs=1, pypots_d_model=16, latency_poses=2)
 
@@ -235,12 +258,14 @@ def whole_part(span: float, min_observed: int, min_extent_px: float, rotate: boo
 
 
 def train_gain(name: str, protocol: str, parts: dict, mode: str, pool_xy: np.ndarray, S: Settings,
-               overrides: dict, patterns=None, family: str = "", iterations: int | None = None) -> Method:
-    """One generator per part, trained with train.py (cfg = TrainConfig defaults + overrides)."""
+               overrides: dict, patterns=None, family: str = "", iterations: int | None = None,
+               per_part: dict | None = None) -> Method:
+    """One generator per part, trained with train.py (cfg = TrainConfig defaults + overrides, then
+    per_part[part name] where given)."""
     runners, info, seconds = {}, {}, 0.0
     for pname, p in parts.items():
-        cfg = TrainConfig(part=pname, iterations=iterations or S.iterations, seed=S.seed, threads=S.threads,
-                          **overrides)
+        values = {"iterations": iterations or S.iterations, **overrides, **(per_part or {}).get(pname, {})}
+        cfg = TrainConfig(part=pname, seed=S.seed, threads=S.threads, **values)
         sampler_cls = JointSampler if mode == "paper-joint" else Sampler
         sampler = sampler_cls(pool_xy, p, cfg, patterns, chunk=S.chunk)
         served, rec = train(sampler, cfg, progress=False)
@@ -274,7 +299,8 @@ def paper_rows(pool_xy, p: T.PartParams, mode: str, rng, p_m):
     return truth, np.where(cm > 0, truth, np.nan)
 
 
-def fit_baselines(protocol: str, parts: dict, mode: str, rows: dict, S: Settings) -> list[Method]:
+def fit_baselines(protocol: str, parts: dict, mode: str, rows: dict, S: Settings,
+                  only: tuple[str, ...] | None = None) -> list[Method]:
     """Mean, k-NN, MissForest and the four PyPOTS models, one instance per part, each fitted on
     what it can use of the training rows (truth [R, d] complete, masked [R, d] NaN hidden):
     Mean and k-NN on complete rows; MissForest on masked rows plus as many complete ones;
@@ -290,6 +316,8 @@ def fit_baselines(protocol: str, parts: dict, mode: str, rows: dict, S: Settings
     }
     methods = []
     for name, make in makers.items():
+        if only is not None and name not in only:
+            continue
         runners, info, secs = {}, {}, 0.0
         for pname, p in parts.items():
             truth, masked = rows[pname]
@@ -501,8 +529,8 @@ def render(doc: dict) -> str:
     served, paper, abl = doc["served"], doc["paper"], doc["ablations"]
     ours = doc["served_model_row"]
     s_names = list(served)
-    heads = ["SDR-GAIN (paper protocol)", "GAIN (w/o S, R, DR; MSE, no Res)"]
-    p_names = [n for n in heads if n in paper] + [n for n in paper if n not in abl]
+    heads = [RECIPE_ROW, "SDR-GAIN (paper protocol)", "GAIN (w/o S, R, DR; MSE, no Res)"]
+    p_names = [n for n in heads if n in paper] + [n for n in paper if n not in abl and n not in heads]
     L = []
     L.append(f"# Evaluation of {doc['model']['name']} {doc['model']['version']}")
     L.append("")
@@ -543,7 +571,8 @@ def render(doc: dict) -> str:
     L.append("")
     L.append("The RMSE columns are the paper's metric (per-coordinate masks p_m 0.2, hidden entries, the paper's leaky "
              "normalized space) for the same method fitted under the paper's protocol; for SDR-GAIN that is a model "
-             "trained here with the paper's defaults, not the served model." +
+             "trained here with the served model's recipe in the paper's space and with its per-coordinate masks, "
+             "not the served model itself (the paper's own defaults: see the paper-protocol section)." +
              (" * In the method's own normalized space (one part over 18 keypoints, joint x/y min-max): not "
               "comparable with the other rows." if own_space else ""))
     L.append("")
@@ -569,16 +598,16 @@ def render(doc: dict) -> str:
                            for n, ks in losses.items()) + ".")
     else:
         L.append("The served model beats every baseline on every keypoint-level mask kind.")
-    sp = paper.get("SDR-GAIN (paper protocol)", {}).get("coordinate", {}).get("pooled")
+    rmse = {n: r["coordinate"]["pooled"] for n, r in paper.items()}
+    sp, sd = rmse.get(RECIPE_ROW), rmse.get("SDR-GAIN (paper protocol)")
     if sp is not None:
-        best = min(((n, r["coordinate"]["pooled"]) for n, r in paper.items()
-                    if n in p_names and n != "SDR-GAIN (paper protocol)" and r["coordinate"]["pooled"] is not None),
-                   key=lambda t: t[1], default=(None, None))
-        mean = paper.get("Mean", {}).get("coordinate", {}).get("pooled")
+        best = min(((n, v) for n, v in rmse.items() if n in p_names and paper[n]["family"] != "SDR-GAIN"
+                    and paper[n]["mode"] == "paper" and v is not None), key=lambda t: t[1], default=(None, None))
         L.append("")
-        L.append(f"Paper target (RMSE ≤ 0.0225 under the paper's protocol): ours **{sp:.4f}**, "
-                 f"{'met' if sp <= 0.0225 else 'not met'}; under the same protocol mean imputation gets "
-                 f"{_f(mean)} and the best baseline ({best[0]}) {_f(best[1])}.")
+        L.append(f"Paper target (RMSE ≤ 0.0225 under the paper's protocol): ours **{sp:.4f}** with the served "
+                 f"recipe, {_f(sd)} with the paper's defaults; {'met' if min(sp, sd or sp) <= 0.0225 else 'not met'}. "
+                 f"Under the same protocol mean imputation gets {_f(rmse.get('Mean'))} and the best baseline "
+                 f"({best[0]}) {_f(best[1])}.")
     L.append("")
     L.append("## Served protocol, every metric")
     L.append("")
@@ -615,6 +644,15 @@ def render(doc: dict) -> str:
     L.append(table(["method", "RMSE per-coordinate (pooled)", "head", "body", "paper (tab:cp1)"] +
                    [f"RMSE {KIND_LABEL[k]}" for k in KINDS], rows))
     L.append("")
+    if sd is not None and rmse.get("Mean") is not None:
+        l1m = rmse.get("paper defaults, λ·mean|W|")
+        L.append(f"With the paper's defaults SDR-GAIN ends where mean imputation is ({sd:.4f} vs {rmse['Mean']:.4f}): "
+                 "the L1 term λ·Σ|W| (λ 0.001, summed over every weight) pulls the weights towards zero faster than "
+                 "the reconstruction term, which is small in [0, 1] data, can hold them, so the output hardly "
+                 "depends on the input" + (f"; the same training with λ·mean|W| gets {l1m:.4f}" if l1m else "") +
+                 ". The served recipe adds a loss on the artificially hidden entries (whose truth is known in "
+                 "training) and trains longer.")
+        L.append("")
     L.append("Pixel metric under the paper protocol (mean error / bbox diagonal; the normalization has seen the hidden "
              "keypoints, so these are optimistic; same scored keypoints as above):")
     L.append("")
@@ -624,10 +662,12 @@ def render(doc: dict) -> str:
     L.append("")
     L.append(metric_table(paper, p_names, "pck@0.1", _pct))
     L.append("")
-    L.append("## Ablations (paper protocol, paper defaults)")
+    L.append("## Ablations (paper protocol)")
     L.append("")
-    L.append(f"Each variant differs from SDR-GAIN (paper protocol) in one respect; {doc['settings']['ablation_iterations']} "
-             "iterations each. RMSE values of variants with another normalization (w/o DR, w/o separation, GAIN) are in "
+    L.append(f"Each variant differs from `{ABLATION_BASE}` (the paper's defaults with the served model's loss terms: "
+             f"{', '.join(RECIPE_LOSSES)}) in one respect; {doc['settings']['ablation_iterations']} iterations each. "
+             "The first two rows are the paper's defaults as they are and with the L1 term averaged instead of "
+             "summed. RMSE values of variants with another normalization (w/o DR, w/o separation, GAIN) are in "
              "their own space; the pixel metric compares them all. The paper's tab:ab2 numbers come from its own "
              "unified normalization and are indicative only.")
     L.append("")
@@ -762,22 +802,36 @@ def main(args) -> int:
     paper = {"protocol": "paper", "mask": "coordinate"}
     xy_c = complete_train.xy
     ai = S.ablation_iterations
-    paper_methods = [train_gain("SDR-GAIN (paper protocol)", "paper", paper_parts, "paper", xy_c, S, paper,
-                                family="SDR-GAIN")]
+    # The paper's defaults; the served model's own recipe in the paper's space; and as the base of
+    # the ablations the paper's defaults with the served model's losses (with the paper's λ·Σ|W|
+    # every variant ends at mean imputation, so an ablation from there would measure nothing).
+    recipe = served_recipe(tcfg, S.recipe_iterations)
+    losses = {k: v for k, v in recipe.get("body", {}).items() if k in RECIPE_LOSSES}
+    base = {**paper, **losses}
+    paper_methods = [
+        train_gain("SDR-GAIN (paper protocol)", "paper", paper_parts, "paper", xy_c, S, paper, family="SDR-GAIN"),
+        train_gain(RECIPE_ROW, "paper", paper_parts, "paper", xy_c, S, paper, family="SDR-GAIN",
+                   per_part={n: {**recipe.get(n, {}), **paper} for n in paper_parts}),
+        train_gain("paper defaults, λ·mean|W|", "paper", paper_parts, "paper", xy_c, S,
+                   {**paper, "l1_reduction": "mean"}, iterations=ai),
+        train_gain(ABLATION_BASE, "paper", paper_parts, "paper", xy_c, S, base, iterations=ai),
+    ]
     ablations = [
-        ("w/o separation", both, "paper", {**paper, "residual": True}),
-        ("w/o DR", paper_parts, "paper-joint", paper),
-        ("w/o rotation", norot, "paper", paper),
-        ("Huber & Res (both parts)", paper_parts, "paper", {**paper, "residual": True}),
-        ("Huber w/o Res (both parts)", paper_parts, "paper", {**paper, "residual": False}),
-        ("MSE & Res (both parts)", paper_parts, "paper", {**paper, "loss": "mse", "residual": True}),
-        ("MSE w/o Res (both parts)", paper_parts, "paper", {**paper, "loss": "mse", "residual": False}),
-        ("MSE (paper's residual choice)", paper_parts, "paper", {**paper, "loss": "mse"}),
+        ("w/o separation", both, "paper", {**base, "residual": True}),
+        ("w/o DR", paper_parts, "paper-joint", base),
+        ("w/o rotation", norot, "paper", base),
+        ("Huber & Res (both parts)", paper_parts, "paper", {**base, "residual": True}),
+        ("Huber w/o Res (both parts)", paper_parts, "paper", {**base, "residual": False}),
+        ("MSE & Res (both parts)", paper_parts, "paper", {**base, "loss": "mse", "residual": True}),
+        ("MSE w/o Res (both parts)", paper_parts, "paper", {**base, "loss": "mse", "residual": False}),
+        ("MSE (paper's residual choice)", paper_parts, "paper", {**base, "loss": "mse"}),
     ]
     for name, parts, mode, over in ablations:
         paper_methods.append(train_gain(name, "paper", parts, mode, xy_c, S, over, family=name, iterations=ai))
     paper_methods.append(train_gain("GAIN (w/o S, R, DR; MSE, no Res)", "paper", gain_all, "paper-joint", xy_c, S,
                                     {**paper, "loss": "mse", "residual": False}, family="GAIN"))
+    paper_methods.append(train_gain(GAIN_ABLATION, "paper", gain_all, "paper-joint", xy_c, S,
+                                    {**base, "loss": "mse", "residual": False}, iterations=ai))
     stage("paper: GAIN variants", t0)
     t0 = time.time()
     rng = np.random.default_rng(S.seed + 5)
@@ -793,8 +847,9 @@ def main(args) -> int:
         log(f"  {m.name}: RMSE {paper_res[m.name]['coordinate']['pooled']:.4f}")
     stage("paper: evaluation", t0)
 
-    abl_names = ["SDR-GAIN (paper protocol)"] + [a[0] for a in ablations] + ["GAIN (w/o S, R, DR; MSE, no Res)"]
-    family_row = {"SDR-GAIN (served model)": "SDR-GAIN (paper protocol)", "GAIN (vanilla)": "GAIN (w/o S, R, DR; MSE, no Res)",
+    abl_names = ["SDR-GAIN (paper protocol)", "paper defaults, λ·mean|W|", ABLATION_BASE] + \
+        [a[0] for a in ablations] + [GAIN_ABLATION]
+    family_row = {"SDR-GAIN (served model)": RECIPE_ROW, "GAIN (vanilla)": "GAIN (w/o S, R, DR; MSE, no Res)",
                   **{n: n for n in served_res if n in paper_res}}
     ours = "SDR-GAIN (served model)"
     plots = write_plots(out, served_res, list(served_res))
@@ -839,7 +894,8 @@ def headline(doc: dict) -> dict:
     """What the manifest keeps of the report: the served model's pixel metrics per mask kind and
     the paper-protocol RMSE; the rest stays in evaluation.json."""
     served = doc["served"][doc["served_model_row"]]["kinds"]
-    paper = doc["paper"].get("SDR-GAIN (paper protocol)", {}).get("coordinate", {})
+    paper = doc["paper"].get(RECIPE_ROW, {}).get("coordinate", {})
+    defaults = doc["paper"].get("SDR-GAIN (paper protocol)", {}).get("coordinate", {})
     return {
         "report": "evaluation.md",
         "created": doc["created"],
@@ -848,6 +904,7 @@ def headline(doc: dict) -> dict:
         "pck@0.1": {k: v["pck@0.1"] for k, v in served.items()},
         "coverage": {k: v["coverage"] for k, v in served.items()},
         "paper_protocol_rmse": paper.get("pooled"),
+        "paper_protocol_rmse_paper_defaults": defaults.get("pooled"),
     }
 
 

@@ -33,6 +33,8 @@ BODY = (1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13)  # neck .. l_ankle
 HEAD_ANCHORS = (HEAD.index(16), HEAD.index(17))  # r_ear -> l_ear
 BODY_ANCHORS = (BODY.index(2), BODY.index(5))  # r_shoulder -> l_shoulder
 PARTS = {"head": (HEAD, HEAD_ANCHORS), "body": (BODY, BODY_ANCHORS)}
+# Left/right swap of OpenPose-18 (a mirrored person's r_* keypoint is the original's l_*).
+MIRROR = tuple(OP18_INDEX[n.replace("r_", "\0").replace("l_", "r_").replace("\0", "l_")] for n in OPENPOSE18)
 
 
 def source_index(layout: str) -> list[int | None]:

@@ -15,6 +15,7 @@ from tqdm import tqdm
 
 from . import masks as M
 from . import transforms as T
+from .layouts import MIRROR
 from .model import MLP, ColumnScale, Served
 
 DEFAULT_MIX = {"keypoint": 0.4, "real": 0.4, "legs": 0.1, "arm": 0.1}
@@ -39,12 +40,14 @@ class TrainConfig:
     l1_reduction: str = "sum"  # the paper's sum of |W|, or "mean"
     adversarial_weight: float = 1.0  # weight of the adversarial term (paper: 1)
     hidden_weight: float = 0.0  # beyond the paper: loss on artificially hidden entries (0 = off)
+    hidden_loss: str = "same"  # on hidden entries: "same" as `loss`, or "euclidean" (distance per keypoint)
     hidden: int = 0  # hidden width; 0 = the input dimension d (GAIN)
     layers: int = 8
     residual: bool | None = None  # None: the paper's choice (head no, body yes)
     optimizer: str = "adam"  # "adam" (GAIN's code) or "sgd" (the paper's text)
     lr: float = 1e-3
     lr_final: float = 1.0  # cosine decay of the learning rate to lr * lr_final (1 = constant, GAIN)
+    flip: float = 0.0  # beyond the paper: share of training poses mirrored left/right (augmentation)
     noise: float = 0.01  # missing entries get U(0, noise) in training; fill = noise / 2 served
     scale_quantile: float = 0.01  # per-entry range that ColumnScale maps onto [0, 1]
     scale_shared: bool = False  # one width for every entry, so the loss weighs entries as pixels do
@@ -93,7 +96,7 @@ class Sampler:
                 m = np.concatenate([obs, obs], axis=1).astype(np.float64)
             keep = m.min(axis=1) < 1  # something to learn from
         else:
-            pxy = self.xy[pick][:, self.cols]
+            pxy = mirror(self.xy[pick], self.rng.random(n) < cfg.flip)[:, self.cols]
             obs = self._masks(n)[:, self.cols]
             _, m, frame, _ = T.forward(pxy, obs, self.part, "observed")
             truth = T.normalize_with(pxy, frame)
@@ -120,6 +123,16 @@ class Sampler:
         return torch.from_numpy(x[sl]), torch.from_numpy(m[sl])
 
 
+def mirror(xy: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """[N, 18, 2] poses with the selected rows mirrored: x negated and left/right swapped. The
+    transforms are invariant to where the pose sits, so x -> -x needs no image width."""
+    if not rows.any():
+        return xy
+    out = xy.copy()
+    out[rows] = xy[rows][:, list(MIRROR)] * np.array([-1.0, 1.0])
+    return out
+
+
 def _recon(cfg: TrainConfig, pred, target, weight):
     """Masked reconstruction loss, averaged over the weighted entries."""
     if cfg.loss == "huber":
@@ -131,8 +144,22 @@ def _recon(cfg: TrainConfig, pred, target, weight):
     return (per * weight).sum() / weight.sum().clamp_min(1.0)
 
 
-def train(sampler: Sampler, cfg: TrainConfig, progress: bool = True, log_every: int = 100):
-    """Train G and D; returns (generator, history of losses)."""
+def _euclidean(pred, target, m, width):
+    """Mean distance between predicted and true keypoint over hidden keypoints, in the contract's
+    (isotropic) normalized space: the evaluation's pixel metric up to each pose's scale, which a
+    squared loss only approximates. A keypoint with one coordinate hidden counts that one's |error|."""
+    n = pred.shape[1] // 2
+    diff = (pred - target) * width
+    hx, hy = 1 - m[:, :n], 1 - m[:, n:]
+    both, only_x, only_y = hx * hy, hx * (1 - hy), hy * (1 - hx)
+    dist = torch.sqrt(diff[:, :n] ** 2 + diff[:, n:] ** 2 + 1e-10)
+    total = dist * both + diff[:, :n].abs() * only_x + diff[:, n:].abs() * only_y
+    return total.sum() / (both + only_x + only_y).sum().clamp_min(1.0)
+
+
+def train(sampler: Sampler, cfg: TrainConfig, progress: bool = True, log_every: int = 100, position: int = 0):
+    """Train G and D; returns (generator, history of losses). position: the progress bar's line
+    (parts trained side by side each get their own)."""
     d = sampler.part.d
     cfg = cfg.resolved(d)
     torch.manual_seed(cfg.seed)
@@ -152,7 +179,8 @@ def train(sampler: Sampler, cfg: TrainConfig, progress: bool = True, log_every: 
     gen = torch.Generator().manual_seed(cfg.seed)
     scale = column_scale(sampler, cfg.scale_quantile, cfg.scale_shared)
     history = []
-    bar = tqdm(range(cfg.iterations), desc=f"train {cfg.part}", disable=not progress, mininterval=1.0)
+    bar = tqdm(range(cfg.iterations), desc=f"train {cfg.part}", disable=not progress, mininterval=1.0,
+                position=position)
     t0 = time.time()
     for step in bar:
         x, m = sampler.batch(cfg.batch_size)
@@ -179,7 +207,8 @@ def train(sampler: Sampler, cfg: TrainConfig, progress: bool = True, log_every: 
         loss_obs = _recon(cfg, g, x_in, m)
         loss_g = cfg.adversarial_weight * loss_adv + cfg.alpha * loss_obs + cfg.l1_lambda * G.l1(cfg.l1_reduction)
         if cfg.hidden_weight > 0:
-            loss_hid = _recon(cfg, g, x, 1 - m)
+            loss_hid = (_euclidean(g, x, m, scale.width) if cfg.hidden_loss == "euclidean"
+                        else _recon(cfg, g, x, 1 - m))
             loss_g = loss_g + cfg.hidden_weight * loss_hid
         opt_g.zero_grad()
         loss_g.backward()

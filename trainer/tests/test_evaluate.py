@@ -255,7 +255,7 @@ def test_evaluate_quick_writes_the_report(subset_file, tmp_path):
     assert list(served)[0] == "SDR-GAIN (served model)"
     assert set(served) == {"SDR-GAIN (served model)", "GAIN (vanilla)", "Mean", "k-NN", "MissForest",
                            "Transformer", "Reformer", "Pyraformer", "Crossformer"}
-    assert {"SDR-GAIN (paper protocol)", "w/o separation", "w/o DR", "w/o rotation", "MSE & Res (both parts)",
+    assert {"SDR-GAIN (paper protocol)", EV.RECIPE_ROW, EV.ABLATION_BASE, EV.GAIN_ABLATION, "w/o separation", "w/o DR", "w/o rotation", "MSE & Res (both parts)",
             "Huber w/o Res (both parts)", "GAIN (w/o S, R, DR; MSE, no Res)", "k-NN", "Crossformer"} <= set(doc["paper"])
     n_scored = {k: served["SDR-GAIN (served model)"]["kinds"][k]["n"] for k in EV.KINDS}
     assert all(v > 0 for v in n_scored.values())
@@ -278,5 +278,19 @@ def test_evaluate_quick_writes_the_report(subset_file, tmp_path):
     E.record_evaluation(copy, EV.headline(doc))
     kept = json.loads((copy / "manifest.json").read_text())["evaluation"]
     assert kept["pixel_error_over_bbox_diagonal"]["legs"] == served["SDR-GAIN (served model)"]["kinds"]["legs"]["mean_err"]
-    assert kept["paper_protocol_rmse"] == doc["paper"]["SDR-GAIN (paper protocol)"]["coordinate"]["pooled"]
+    assert kept["paper_protocol_rmse"] == doc["paper"][EV.RECIPE_ROW]["coordinate"]["pooled"]
+    assert kept["paper_protocol_rmse_paper_defaults"] == doc["paper"]["SDR-GAIN (paper protocol)"]["coordinate"]["pooled"]
+    # the served recipe under the paper protocol is the manifest's, with the paper's masks
+    rec = doc["paper"][EV.RECIPE_ROW]["info"]["body"]["config"]
+    shipped = json.loads((MODEL / "manifest.json").read_text())["training"]["body"]["config"]
+    assert rec["mask"] == "coordinate" and rec["protocol"] == "paper"
+    assert {k: rec[k] for k in ("hidden", "hidden_weight", "batch_size")} == {k: shipped[k] for k in ("hidden", "hidden_weight", "batch_size")}
     assert json.loads((copy / "manifest.json").read_text())["parts"] == json.loads((MODEL / "manifest.json").read_text())["parts"]
+
+
+def test_served_recipe_drops_what_belongs_to_the_served_protocol():
+    training = {"body": {"config": {"part": "body", "protocol": "observed", "mask": "mixture", "mix": {"keypoint": 1.0},
+                                    "flip": 0.5, "seed": 3, "threads": 1, "hidden": 64, "iterations": 40000,
+                                    "hidden_weight": 100.0}}}
+    assert EV.served_recipe(training) == {"body": {"hidden": 64, "iterations": 40000, "hidden_weight": 100.0}}
+    assert EV.served_recipe(training, iterations=40)["body"]["iterations"] == 40

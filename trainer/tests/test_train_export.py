@@ -133,3 +133,97 @@ def test_folded_export_is_the_same_function_with_fewer_nodes(real_poses, tmp_pat
         assert json.loads((tmp_path / "manifest.json").read_text())["parts"][0]["sha256"] == E.sha256(unfolded)
         with pytest.raises(ValueError, match="not an unfolded export"):
             E.reexport(tmp_path)
+
+
+def test_mirror_swaps_left_and_right_and_negates_x(real_poses):
+    from sdrgain.layouts import MIRROR, OP18_INDEX
+    from sdrgain.train import mirror
+
+    xy = real_poses.xy[:20]
+    rows = np.arange(20) % 2 == 0
+    m = mirror(xy, rows)
+    np.testing.assert_array_equal(m[~rows], xy[~rows])  # unselected rows untouched
+    r, l = OP18_INDEX["r_knee"], OP18_INDEX["l_knee"]
+    np.testing.assert_array_equal(m[rows][:, r, 0], -xy[rows][:, l, 0])
+    np.testing.assert_array_equal(m[rows][:, r, 1], xy[rows][:, l, 1])
+    np.testing.assert_array_equal(m[rows][:, OP18_INDEX["nose"]], xy[rows][:, OP18_INDEX["nose"]] * [-1, 1])
+    np.testing.assert_array_equal(mirror(m, rows), xy)  # an involution
+    assert sorted(MIRROR) == list(range(18))
+
+
+def test_mirrored_training_poses_keep_the_sampler_valid(real_poses):
+    pool = real_poses.subset(real_poses.complete(PARTS["body"].indices))
+    cfg = TrainConfig(part="body", flip=1.0)
+    s = Sampler(pool.xy, PARTS["body"], cfg, M.real_patterns(real_poses.obs), chunk=512)
+    x, m = s.batch(256)
+    assert np.isfinite(x.numpy()).all() and x.shape == (256, 26) and set(np.unique(m.numpy())) <= {0.0, 1.0}
+
+
+def test_train_command_writes_the_same_model_with_one_or_two_processes(coco_file, tmp_path):
+    from sdrgain import cli
+
+    rng = np.random.default_rng(1)
+    probe = {n: (rng.random((4, p.d)).astype(np.float32), (rng.random((4, p.d)) > 0.3).astype(np.float32))
+             for n, p in PARTS.items()}
+    outputs = []
+    for jobs in ("1", "2"):
+        out, fixtures = tmp_path / f"model-{jobs}", tmp_path / f"golden-{jobs}.json"
+        argv = ["train", "--data", str(coco_file), "--out", str(out), "--fixtures", str(fixtures), "--quiet",
+                "--fixture-cases", "5", "--iterations", "20", "--batch-size", "32", "--flip", "0.5", "--jobs", jobs]
+        assert cli.main(argv) == 0
+        manifest = json.loads((out / "manifest.json").read_text())
+        assert [p["name"] for p in manifest["parts"]] == ["head", "body"]
+        assert manifest["training"]["body"]["config"]["flip"] == 0.5
+        assert fixtures.stat().st_size > 1000
+        outputs.append({n: E.ort_runner(out / f"{n}.onnx")(*probe[n]) for n in PARTS})
+    for n in PARTS:  # same seeds, same model, however the parts were scheduled
+        np.testing.assert_allclose(outputs[0][n], outputs[1][n], atol=1e-6)
+
+
+def test_validate_scores_a_configuration_on_held_out_training_persons(coco_file, tmp_path, capsys):
+    from sdrgain import cli
+    from sdrgain import validate as V
+    from sdrgain.data import load_coco
+
+    out = tmp_path / "val.json"
+    argv = ["validate", "--data", str(coco_file), "--quiet", "--iterations", "30", "--batch-size", "32",
+            "--val-fraction", "0.3", "--repeat", "2", "--baselines", "--quick", "--json", str(out), "--jobs", "1"]
+    assert cli.main(argv) == 0
+    doc = json.loads(out.read_text())
+    assert set(doc["scores"]) == {"SDR-GAIN (this configuration)", "k-NN", "MissForest"}
+    for row in doc["scores"].values():
+        assert row["keypoint"]["n"] > 0 and row["keypoint"]["mean_err"] > 0
+    assert "| SDR-GAIN (this configuration) |" in capsys.readouterr().out
+    # the held-out persons never overlap the fitted ones, and come from the training split only
+    poses = load_coco(coco_file)
+    train_idx, test_idx = cli.D.split(poses, 0)
+    fit, val = V.held_out(poses.subset(train_idx), 0.3, 123)
+    assert not set(fit.ids) & set(val.ids) and len(fit) + len(val) == len(train_idx)
+    assert not set(val.ids) & set(poses.subset(test_idx).ids)
+
+
+def test_served_settings_are_defaults_that_explicit_options_override(monkeypatch):
+    from sdrgain import cli
+
+    seen = []
+    monkeypatch.setattr(cli, "cmd_train", lambda a: seen.append(a) or 0)
+    cli.main(["train", "--served", "--flip", "0", "--hidden-body", "48"])
+    cli.main(["train"])
+    served, paper = seen
+    body, head = cli.config_from(served, "body"), cli.config_from(served, "head")
+    assert (body.hidden, body.flip, head.hidden, head.flip) == (48, 0.0, cli.SERVED_HIDDEN["head"], 0.0)
+    assert body.iterations == cli.SERVED["iterations"] and body.mix == cli.SERVED["mix"]
+    p = cli.config_from(paper, "body")
+    assert (p.iterations, p.batch_size, p.hidden, p.hidden_weight, p.flip) == (5000, 128, 0, 0.0, 0.0)
+
+
+def test_euclidean_hidden_loss_is_the_mean_keypoint_distance_in_normalized_space():
+    from sdrgain.train import _euclidean
+
+    width = torch.tensor([2.0, 2.0, 1.0, 1.0])  # 2 keypoints: [x1, x2, y1, y2]
+    target = torch.zeros(2, 4)
+    pred = torch.tensor([[1.5, 9.0, 4.0, 9.0],  # keypoint 1 hidden: (3, 4) after scaling, distance 5
+                         [0.0, 0.5, 0.0, 7.0]])  # only x2 hidden: |0.5 * 2| = 1; y2 observed, ignored
+    m = torch.tensor([[0.0, 1.0, 0.0, 1.0],
+                      [1.0, 0.0, 1.0, 1.0]])
+    assert _euclidean(pred, target, m, width).item() == pytest.approx((5.0 + 1.0) / 2)
