@@ -17,6 +17,7 @@ import numpy as np
 from . import data as D
 from . import masks as M
 from . import transforms as T
+from .model import Served
 from .train import DEFAULT_MIX, Sampler, TrainConfig, train
 
 REPO = Path(__file__).resolve().parents[2]
@@ -120,7 +121,7 @@ def train_parts(tasks: list, jobs: int = 0) -> list:
         return list(ex.map(train_part, tasks))
 
 
-def train_part(task) -> tuple[dict, "Served"]:
+def train_part(task) -> tuple[dict, Served]:
     """Train one part's generator and, when out is a directory, export and check it there;
     returns the training record (without its history when exported) and the trained module."""
     from . import export as E
