@@ -33,7 +33,8 @@
 # them (--build-arg RUNTIME_IMAGE=<a CUDA 13 + cuDNN 9 runtime image>) or mount them with the
 # NVIDIA container toolkit. Start-up fails loudly if CUDA cannot load (no CPU fallback).
 
-ARG RUST_VERSION=1.95
+# The toolchain of rust-toolchain.toml (scripts/lint checks that they agree).
+ARG RUST_VERSION=1.95.0
 ARG RUST_IMAGE=docker.io/library/rust:${RUST_VERSION}-slim-bookworm
 ARG RUNTIME_IMAGE=docker.io/library/debian:bookworm-slim
 ARG VARIANT=cpu
@@ -65,18 +66,20 @@ RUN --mount=type=secret,id=cacert,target=/run/secrets/cacert \
 FROM ${RUST_IMAGE} AS build
 ARG VARIANT
 WORKDIR /src
+# The whole workspace is copied (cargo reads every member's manifest), only the server built.
 COPY Cargo.toml Cargo.lock build.rs ./
 COPY proto proto
 COPY docs/openapi.json docs/openapi.json
 COPY src src
 COPY benches benches
+COPY loadgen loadgen
 RUN --mount=type=secret,id=cacert,target=/run/secrets/cacert \
     --mount=type=cache,target=/usr/local/cargo/registry,sharing=locked \
     --mount=type=cache,target=/src/target,sharing=locked \
     set -eu; \
     if [ -s /run/secrets/cacert ]; then export CARGO_HTTP_CAINFO=/run/secrets/cacert; fi; \
     features=; if [ "$VARIANT" = cuda ]; then features="--features cuda"; fi; \
-    cargo build --release --locked --bin sdr-gain $features; \
+    cargo build --release --locked --package sdr-gain --bin sdr-gain $features; \
     cp target/release/sdr-gain /usr/local/bin/sdr-gain
 
 # ---- runtime

@@ -9,9 +9,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut config = tonic_prost_build::Config::new();
     config.protoc_executable(protoc);
     tonic_prost_build::configure()
-        // src/codec.rs: decodes from one slice, encodes into a Vec (tonic's default codec
+        // src/grpc/codec.rs: decodes from one slice, encodes into a Vec (tonic's default codec
         // goes through its frame buffers one varint at a time).
-        .codec_path("crate::codec::SliceCodec")
+        .codec_path("crate::grpc::codec::SliceCodec")
         .file_descriptor_set_path(out.join("sdrgain_descriptor.bin"))
         .compile_with_config(config, &["proto/sdrgain/v1/sdrgain.proto"], &["proto"])?;
     println!("cargo:rerun-if-changed=proto");

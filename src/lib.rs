@@ -5,22 +5,25 @@
 //! [`layout`] (layouts and conversions), [`transforms`] (the preprocessing contract, f64),
 //! [`manifest`] (model manifest and digests), [`model`] (ONNX Runtime sessions),
 //! [`batcher`] (bounded queue and inference threads), [`core`] (the shared inference core),
-//! [`http`] and [`grpc`] (front ends; [`codec`] the gRPC protobuf codec), [`metrics`], [`error`] (one mapping of errors to
-//! protocol codes), [`config`] (flags and environment), [`server`] (run and drain).
+//! [`http`] and [`grpc`] (the front ends, one folder each), [`json`] (the JSON request parser
+//! of the HTTP API, the `complete` command, the load generator and the fuzz targets),
+//! [`request_id`], [`metrics`], [`error`] (one mapping of errors to protocol codes and
+//! metrics outcomes), [`config`] (flags and environment), [`server`] (run and drain).
 
 #![warn(missing_docs)]
 
 pub mod batcher;
-pub mod codec;
 pub mod config;
 pub mod core;
 pub mod error;
 pub mod grpc;
 pub mod http;
+pub mod json;
 pub mod layout;
 pub mod manifest;
 pub mod metrics;
 pub mod model;
+pub mod request_id;
 pub mod server;
 pub mod transforms;
 

@@ -11,7 +11,7 @@ use clap::Parser;
 use sdr_gain::{
     CompleteRequest, Core, Metrics, Model, StartupError,
     config::{Cli, Command, CompleteArgs, HealthArgs, LogFormat, ModelArgs, ServeArgs},
-    http::parse_json,
+    json::parse_json,
     server::{self, Listeners, ServerOptions},
 };
 use tracing_subscriber::EnvFilter;

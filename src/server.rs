@@ -5,7 +5,6 @@
 use std::{
     future::{Future, IntoFuture},
     net::SocketAddr,
-    sync::atomic::{AtomicU64, Ordering},
     time::{Duration, Instant},
 };
 
@@ -74,26 +73,6 @@ impl Default for ServerOptions {
             drain_timeout: Duration::from_secs(10),
         }
     }
-}
-
-/// A fresh request id: 16 hex digits, unique within the process and unlikely to repeat
-/// across restarts (seeded by the start time and pid).
-pub fn request_id() -> String {
-    static SEED: std::sync::OnceLock<u64> = std::sync::OnceLock::new();
-    static COUNTER: AtomicU64 = AtomicU64::new(0);
-    let seed = *SEED.get_or_init(|| {
-        let nanos = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_nanos() as u64)
-            .unwrap_or(0);
-        nanos ^ (u64::from(std::process::id()) << 40)
-    });
-    let n = COUNTER.fetch_add(1, Ordering::Relaxed);
-    // A multiplicative mix so consecutive ids do not look consecutive.
-    format!(
-        "{:016x}",
-        seed.wrapping_add(n.wrapping_mul(0x9e37_79b9_7f4a_7c15))
-    )
 }
 
 /// Waits until the watch turns true (or its sender is gone).

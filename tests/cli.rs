@@ -12,18 +12,10 @@ use std::{
 use common::{TestConfig, pose_json, start};
 use serde_json::{Value, json};
 
+/// The binary, with ONNX Runtime found only as the server finds it by itself (`./.venv`).
 fn bin() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_sdr-gain"));
-    // The crate root, where ./.venv (ONNX Runtime) and models/ are.
-    c.current_dir(env!("CARGO_MANIFEST_DIR"));
-    for var in [
-        "ORT_DYLIB_PATH",
-        "SDR_GAIN_MODEL_DIR",
-        "SDR_GAIN_ORT_LIBRARY",
-        "SDR_GAIN_HTTP_ADDR",
-    ] {
-        c.env_remove(var);
-    }
+    let mut c = common::process::sdr_gain();
+    c.env_remove("ORT_DYLIB_PATH");
     c
 }
 

@@ -30,7 +30,10 @@ use std::{
 };
 
 use bytes::Bytes;
-use common::{TestConfig, metric, metric_of, pose_json, process::Spawned, scrape, start};
+use common::{
+    TestConfig, channel, fresh_connection_client, grpc_client, http_client, metric, metric_of,
+    metric_settles, metrics_until, pb_copies, pose_json, process::Spawned, start,
+};
 use prost::Message;
 use reqwest::{Client, StatusCode};
 use sdr_gain::{
@@ -79,25 +82,6 @@ fn requests_series(transport: &str, route: &str, outcome: &str) -> String {
     )
 }
 
-/// A pooled HTTP client; every request gives up after 30 s (a hang fails, it does not block).
-fn http_client() -> Client {
-    Client::builder()
-        .no_proxy()
-        .timeout(Duration::from_secs(30))
-        .build()
-        .unwrap()
-}
-
-/// A client that opens a new connection for every request.
-fn fresh_connection_client() -> Client {
-    Client::builder()
-        .no_proxy()
-        .pool_max_idle_per_host(0)
-        .timeout(Duration::from_secs(10))
-        .build()
-        .unwrap()
-}
-
 /// `POST /v1/complete` JSON with `n` copies of PERSON18 missing `missing`.
 fn json_body(n: usize, missing: &[usize]) -> Vec<u8> {
     serde_json::to_vec(&json!({ "poses": vec![pose_json(missing); n] })).unwrap()
@@ -112,35 +96,6 @@ fn raw_request(body: &[u8]) -> Vec<u8> {
     .into_bytes();
     req.extend_from_slice(body);
     req
-}
-
-/// PERSON18 with `missing` sent as OpenPose does (0, 0, 0).
-fn pb_pose(missing: &[usize]) -> pb::Pose {
-    pb::Pose {
-        keypoints: common::person18_missing(missing)
-            .into_iter()
-            .map(|k| {
-                let [x, y, c] = k.unwrap_or([0.0; 3]);
-                pb::Keypoint { x, y, c }
-            })
-            .collect(),
-    }
-}
-
-fn pb_request(n: usize, missing: &[usize]) -> pb::CompleteRequest {
-    pb::CompleteRequest {
-        layout: pb::Layout::Openpose18 as i32,
-        min_confidence: 0.0,
-        poses: vec![pb_pose(missing); n],
-    }
-}
-
-async fn channel(addr: std::net::SocketAddr) -> Channel {
-    Channel::from_shared(format!("http://{addr}"))
-        .unwrap()
-        .connect()
-        .await
-        .expect("gRPC connect")
 }
 
 /// What a bare gRPC unary call came back with.
@@ -255,53 +210,6 @@ fn ms(d: Duration) -> f64 {
 
 fn mib(kib: u64) -> f64 {
     kib as f64 / 1024.0
-}
-
-/// Polls the metrics at `addr` until `done` holds (the text is returned) or `timeout`.
-async fn metrics_until(
-    addr: std::net::SocketAddr,
-    timeout: Duration,
-    what: &str,
-    done: impl Fn(&str) -> bool,
-) -> String {
-    let until = Instant::now() + timeout;
-    loop {
-        let text = scrape(addr).await;
-        if done(&text) {
-            return text;
-        }
-        assert!(
-            Instant::now() < until,
-            "timed out after {timeout:?} waiting for {what}:\n{text}"
-        );
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
-}
-
-/// Polls `series` until it has not changed for `quiet` (the value), within `timeout`.
-async fn metric_settles(
-    addr: std::net::SocketAddr,
-    series: &str,
-    quiet: Duration,
-    timeout: Duration,
-) -> f64 {
-    let until = Instant::now() + timeout;
-    let mut last = metric(&scrape(addr).await, series).unwrap_or(0.0);
-    let mut since = Instant::now();
-    loop {
-        tokio::time::sleep(Duration::from_millis(50)).await;
-        let now = metric(&scrape(addr).await, series).unwrap_or(0.0);
-        if now != last {
-            last = now;
-            since = Instant::now();
-        } else if since.elapsed() >= quiet {
-            return now;
-        }
-        assert!(
-            Instant::now() < until,
-            "{series} still changing after {timeout:?} (now {now})"
-        );
-    }
 }
 
 /// The server holds no work: nothing queued, nothing in flight.
@@ -460,8 +368,8 @@ async fn overload_at_three_times_capacity_is_refused_at_once_and_recovers() {
         http: http_client(),
         url: format!("http://{}/v1/complete", server.http),
         body: json_body(POSES, BOTH).into(),
-        grpc: PoseCompletionClient::new(channel(server.grpc).await),
-        request: pb_request(POSES, BOTH),
+        grpc: grpc_client(server.grpc).await,
+        request: pb_copies(POSES, BOTH),
         poses: POSES,
     };
     let mut all = Tally::default();
@@ -777,12 +685,12 @@ async fn sigterm_under_load_answers_admitted_work_then_exits_zero() {
         }));
     }
     for _ in 0..2 {
-        let mut c = PoseCompletionClient::new(channel(server.grpc).await);
+        let mut c = grpc_client(server.grpc).await;
         let signalled = signalled.clone();
         workers.push(tokio::spawn(async move {
             let mut out = Vec::new();
             while !signalled.load(Ordering::Acquire) {
-                let o = match c.complete(pb_request(POSES, BOTH)).await {
+                let o = match c.complete(pb_copies(POSES, BOTH)).await {
                     Ok(r) if r.get_ref().poses.len() == POSES => {
                         DrainOutcome::Answered(Instant::now())
                     }
@@ -801,7 +709,7 @@ async fn sigterm_under_load_answers_admitted_work_then_exits_zero() {
     }
     // A stream with two frames in flight at all times, until the signal.
     let stream_worker = {
-        let mut c = PoseCompletionClient::new(channel(server.grpc).await);
+        let mut c = grpc_client(server.grpc).await;
         let signalled = signalled.clone();
         tokio::spawn(async move {
             let (tx, rx) = mpsc::channel(4);
@@ -812,7 +720,7 @@ async fn sigterm_under_load_answers_admitted_work_then_exits_zero() {
                 .into_inner();
             let frame = |id| CompleteStreamRequest {
                 frame_id: id,
-                request: Some(pb_request(POSES / 4, BOTH)),
+                request: Some(pb_copies(POSES / 4, BOTH)),
             };
             let mut sent = 0u64;
             for _ in 0..2 {
@@ -1040,7 +948,7 @@ async fn stuck_client_cannot_hold_the_exit_past_the_drain_timeout() {
         .await
         .unwrap();
     // An open stream with nothing sent.
-    let mut c = PoseCompletionClient::new(channel(server.grpc).await);
+    let mut c = grpc_client(server.grpc).await;
     let (tx, rx) = mpsc::channel::<CompleteStreamRequest>(1);
     let mut idle_stream = c
         .complete_stream(ReceiverStream::new(rx))
@@ -1174,9 +1082,9 @@ async fn client_that_stops_reading_blocks_nobody() {
         r.bytes().await.unwrap();
         lat.push(t.elapsed());
     }
-    let mut grpc = PoseCompletionClient::new(channel(server.grpc).await);
+    let mut grpc = grpc_client(server.grpc).await;
     let t = Instant::now();
-    grpc.complete(pb_request(8, BOTH)).await.expect("gRPC ok");
+    grpc.complete(pb_copies(8, BOTH)).await.expect("gRPC ok");
     let grpc_lat = t.elapsed();
     let worst = quantile(&mut lat, 1.0);
     println!(
@@ -1218,11 +1126,11 @@ async fn stream_that_stops_reading_is_bounded() {
             yielded.fetch_add(1, Ordering::Relaxed);
             CompleteStreamRequest {
                 frame_id: i,
-                request: Some(pb_request(8, BOTH)),
+                request: Some(pb_copies(8, BOTH)),
             }
         }))
     };
-    let mut c = PoseCompletionClient::new(channel(server.grpc).await);
+    let mut c = grpc_client(server.grpc).await;
     let answers = c
         .complete_stream(frames)
         .await
@@ -1254,9 +1162,9 @@ async fn stream_that_stops_reading_is_bounded() {
     );
     assert_idle(server.http, "while the stream is stalled").await;
 
-    let mut other = PoseCompletionClient::new(channel(server.grpc).await);
+    let mut other = grpc_client(server.grpc).await;
     let t = Instant::now();
-    other.complete(pb_request(8, BOTH)).await.expect("ok");
+    other.complete(pb_copies(8, BOTH)).await.expect("ok");
     let lat = t.elapsed();
     println!("meanwhile another caller: {:.2} ms", ms(lat));
     assert!(lat < Duration::from_secs(2));
@@ -1274,7 +1182,7 @@ async fn stream_that_stops_reading_is_bounded() {
     .await as usize;
     println!("after the stream was dropped: {after} frames computed in all");
     assert!(after < FRAMES / 2, "{after}");
-    other.complete(pb_request(1, BOTH)).await.expect("ok");
+    other.complete(pb_copies(1, BOTH)).await.expect("ok");
     server.stop().await.unwrap();
 }
 
@@ -1312,7 +1220,7 @@ async fn vanished_clients_leave_no_work_behind() {
     let admitted = |t: &str| metric_of(t, PREPROCESSED) as usize;
 
     // The stream's first half: two body-only frames, both answered.
-    let mut sc = PoseCompletionClient::new(channel(server.grpc).await);
+    let mut sc = grpc_client(server.grpc).await;
     let (stream_tx, rx) = mpsc::channel(8);
     let mut stream_rx = sc
         .complete_stream(ReceiverStream::new(rx))
@@ -1323,7 +1231,7 @@ async fn vanished_clients_leave_no_work_behind() {
         stream_tx
             .send(CompleteStreamRequest {
                 frame_id: i,
-                request: Some(pb_request(4, BODY)),
+                request: Some(pb_copies(4, BODY)),
             })
             .await
             .unwrap();
@@ -1378,8 +1286,8 @@ async fn vanished_clients_leave_no_work_behind() {
     drop(v2);
     // Victim 3: a gRPC call, cancelled by its caller.
     let v3 = {
-        let mut c = PoseCompletionClient::new(channel(server.grpc).await);
-        tokio::spawn(async move { c.complete(pb_request(64, HEAD)).await })
+        let mut c = grpc_client(server.grpc).await;
+        tokio::spawn(async move { c.complete(pb_copies(64, HEAD)).await })
     };
     metrics_until(
         server.http,
@@ -1394,7 +1302,7 @@ async fn vanished_clients_leave_no_work_behind() {
         stream_tx
             .send(CompleteStreamRequest {
                 frame_id: i,
-                request: Some(pb_request(64, HEAD)),
+                request: Some(pb_copies(64, HEAD)),
             })
             .await
             .unwrap();
@@ -1481,7 +1389,7 @@ async fn deadline_shorter_than_queue_wait_is_exceeded_and_not_run() {
     let call = |poses: usize, missing: &'static [usize], timeout: Option<Duration>| {
         let mut c = PoseCompletionClient::new(ch.clone());
         tokio::spawn(async move {
-            let mut req = tonic::Request::new(pb_request(poses, missing));
+            let mut req = tonic::Request::new(pb_copies(poses, missing));
             if let Some(t) = timeout {
                 req.set_timeout(t);
             }
@@ -1503,7 +1411,7 @@ async fn deadline_shorter_than_queue_wait_is_exceeded_and_not_run() {
         tokio::spawn(async move {
             raw_grpc_complete(
                 addr,
-                &pb_request(poses, HEAD),
+                &pb_copies(poses, HEAD),
                 Duration::from_millis(timeout_ms),
             )
             .await

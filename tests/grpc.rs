@@ -5,48 +5,21 @@ mod common;
 
 use std::time::{Duration, Instant};
 
-use common::{PERSON18, TestConfig, holding, person18_missing, start};
+use common::{PERSON18, TestConfig, channel, grpc_client, holding, pb_pose, pb_request, start};
 use sdr_gain::grpc::pb::{
     CompleteRequest, CompleteStreamRequest, Keypoint, Layout, PartStatus, Pose,
     complete_stream_response::Result as FrameResult, pose_completion_client::PoseCompletionClient,
 };
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
-use tonic::{Code, Request, transport::Channel};
+use tonic::{Code, Request};
 use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
-
-async fn client(addr: std::net::SocketAddr) -> PoseCompletionClient<Channel> {
-    PoseCompletionClient::connect(format!("http://{addr}"))
-        .await
-        .expect("connect")
-}
-
-/// PERSON18 with `missing` sent as OpenPose does (0, 0, 0).
-fn pose(missing: &[usize]) -> Pose {
-    Pose {
-        keypoints: person18_missing(missing)
-            .into_iter()
-            .map(|k| {
-                let [x, y, c] = k.unwrap_or([0.0; 3]);
-                Keypoint { x, y, c }
-            })
-            .collect(),
-    }
-}
-
-fn request(poses: Vec<Pose>) -> CompleteRequest {
-    CompleteRequest {
-        layout: Layout::Openpose18 as i32,
-        min_confidence: 0.0,
-        poses,
-    }
-}
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn unary_complete() {
     let server = start(TestConfig::default()).await;
-    let mut c = client(server.grpc).await;
-    let mut req = Request::new(request(vec![pose(&[4, 10]), pose(&[])]));
+    let mut c = grpc_client(server.grpc).await;
+    let mut req = Request::new(pb_request(vec![pb_pose(&[4, 10]), pb_pose(&[])]));
     req.metadata_mut()
         .insert("x-request-id", "grpc-test-1".parse().unwrap());
     let resp = c.complete(req).await.expect("ok").into_inner();
@@ -87,61 +60,61 @@ async fn invalid_arguments_name_the_field() {
         ..TestConfig::default()
     };
     let server = start(cfg).await;
-    let mut c = client(server.grpc).await;
-    let mut short = pose(&[]);
+    let mut c = grpc_client(server.grpc).await;
+    let mut short = pb_pose(&[]);
     short.keypoints.pop();
-    let mut nan = pose(&[]);
+    let mut nan = pb_pose(&[]);
     nan.keypoints[2].x = f64::NAN;
-    let mut inf = pose(&[]);
+    let mut inf = pb_pose(&[]);
     inf.keypoints[2].y = f64::INFINITY;
-    let mut negative = pose(&[]);
+    let mut negative = pb_pose(&[]);
     negative.keypoints[7].x = -1.0;
-    let mut absurd = pose(&[]);
+    let mut absurd = pb_pose(&[]);
     absurd.keypoints[6].y = 2.0e6;
     let cases = vec![
         (
-            request(vec![absurd]),
+            pb_request(vec![absurd]),
             "poses[0].keypoints[6][1]: y must be in [0, 1e6] pixels",
         ),
         (
-            request(vec![short]),
+            pb_request(vec![short]),
             "poses[0].keypoints: layout openpose18 needs exactly 18 keypoints, got 17",
         ),
         (
-            request(vec![nan]),
+            pb_request(vec![nan]),
             "poses[0].keypoints[2][0]: x must be a finite number, got NaN",
         ),
         (
-            request(vec![inf]),
+            pb_request(vec![inf]),
             "poses[0].keypoints[2][1]: y must be a finite number, got inf",
         ),
         (
-            request(vec![negative]),
+            pb_request(vec![negative]),
             "poses[0].keypoints[7][0]: x must be in [0, 1e6] pixels",
         ),
-        (request(vec![]), "poses: must contain at least one pose"),
+        (pb_request(vec![]), "poses: must contain at least one pose"),
         (
-            request(vec![pose(&[]); 4]),
+            pb_request(vec![pb_pose(&[]); 4]),
             "poses: at most 3 poses per request, got 4",
         ),
         (
             CompleteRequest {
                 layout: 7,
-                ..request(vec![pose(&[])])
+                ..pb_request(vec![pb_pose(&[])])
             },
             "layout: unknown layout value 7",
         ),
         (
             CompleteRequest {
                 layout: Layout::Body25 as i32,
-                ..request(vec![pose(&[])])
+                ..pb_request(vec![pb_pose(&[])])
             },
             "layout body25 needs exactly 25 keypoints",
         ),
         (
             CompleteRequest {
                 min_confidence: f64::NAN,
-                ..request(vec![pose(&[])])
+                ..pb_request(vec![pb_pose(&[])])
             },
             "min_confidence: must be a finite number",
         ),
@@ -158,7 +131,7 @@ async fn invalid_arguments_name_the_field() {
     // A message over the size limit is refused by tonic's decoder with OUT_OF_RANGE, naming
     // the size and the limit (documented in the proto).
     let cfg_limit = TestConfig::default().max_body_bytes;
-    let huge = request(vec![pose(&[]); cfg_limit / 200]);
+    let huge = pb_request(vec![pb_pose(&[]); cfg_limit / 200]);
     let status = c.complete(huge).await.expect_err("too large");
     assert_eq!(status.code(), Code::OutOfRange, "{status:?}");
     assert!(
@@ -166,26 +139,28 @@ async fn invalid_arguments_name_the_field() {
         "{status:?}"
     );
     // Still serving.
-    c.complete(request(vec![pose(&[3])])).await.expect("ok");
+    c.complete(pb_request(vec![pb_pose(&[3])]))
+        .await
+        .expect("ok");
     server.stop().await.unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn stream_answers_every_frame_in_order() {
     let server = start(TestConfig::default()).await;
-    let mut c = client(server.grpc).await;
+    let mut c = grpc_client(server.grpc).await;
     let frames: Vec<CompleteStreamRequest> = (0..40u64)
         .map(|i| {
             let request = if i % 7 == 3 {
                 // A bad frame: the answer carries the error and the stream goes on.
-                let mut bad = pose(&[]);
+                let mut bad = pb_pose(&[]);
                 bad.keypoints.truncate(5);
-                Some(request(vec![bad]))
+                Some(pb_request(vec![bad]))
             } else if i == 11 {
                 None
             } else {
-                Some(request(vec![
-                    pose(&[(i % 18) as usize]);
+                Some(pb_request(vec![
+                    pb_pose(&[(i % 18) as usize]);
                     1 + (i % 3) as usize
                 ]))
             };
@@ -233,11 +208,7 @@ async fn stream_answers_every_frame_in_order() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn health_and_reflection() {
     let mut server = start(holding(Duration::from_millis(800), 64)).await;
-    let channel = Channel::from_shared(format!("http://{}", server.grpc))
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
+    let channel = channel(server.grpc).await;
     let mut health = HealthClient::new(channel.clone());
     for service in ["", sdr_gain::grpc::SERVICE_NAME] {
         let r = health
@@ -280,7 +251,7 @@ async fn health_and_reflection() {
 
     // While draining (work held in flight), health turns NOT_SERVING.
     let mut c = PoseCompletionClient::new(channel.clone());
-    let held = tokio::spawn(async move { c.complete(request(vec![pose(&[3])])).await });
+    let held = tokio::spawn(async move { c.complete(pb_request(vec![pb_pose(&[3])])).await });
     tokio::time::sleep(Duration::from_millis(150)).await;
     server.begin_shutdown();
     tokio::time::sleep(Duration::from_millis(100)).await;
@@ -294,7 +265,7 @@ async fn health_and_reflection() {
     assert_eq!(r.status, 2, "NOT_SERVING while draining");
     let mut c2 = PoseCompletionClient::new(channel);
     let refused = c2
-        .complete(request(vec![pose(&[3])]))
+        .complete(pb_request(vec![pb_pose(&[3])]))
         .await
         .expect_err("refused");
     assert_eq!(refused.code(), Code::Unavailable, "{refused:?}");
@@ -311,13 +282,13 @@ async fn health_and_reflection() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn overload_is_resource_exhausted() {
     let server = start(holding(Duration::from_millis(700), 1)).await;
-    let mut c1 = client(server.grpc).await;
-    let mut c2 = client(server.grpc).await;
-    let first = tokio::spawn(async move { c1.complete(request(vec![pose(&[3])])).await });
+    let mut c1 = grpc_client(server.grpc).await;
+    let mut c2 = grpc_client(server.grpc).await;
+    let first = tokio::spawn(async move { c1.complete(pb_request(vec![pb_pose(&[3])])).await });
     tokio::time::sleep(Duration::from_millis(150)).await;
     let t = Instant::now();
     let e = c2
-        .complete(request(vec![pose(&[3])]))
+        .complete(pb_request(vec![pb_pose(&[3])]))
         .await
         .expect_err("overloaded");
     assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
@@ -330,7 +301,7 @@ async fn overload_is_resource_exhausted() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shutdown_answers_in_flight_frames_then_ends_the_stream() {
     let mut server = start(holding(Duration::from_millis(600), 64)).await;
-    let mut c = client(server.grpc).await;
+    let mut c = grpc_client(server.grpc).await;
     let (tx, rx) = mpsc::channel(8);
     let mut answers = c
         .complete_stream(ReceiverStream::new(rx))
@@ -340,7 +311,7 @@ async fn shutdown_answers_in_flight_frames_then_ends_the_stream() {
     for i in 0..2u64 {
         tx.send(CompleteStreamRequest {
             frame_id: i,
-            request: Some(request(vec![pose(&[3])])),
+            request: Some(pb_request(vec![pb_pose(&[3])])),
         })
         .await
         .unwrap();
@@ -365,7 +336,7 @@ async fn shutdown_answers_in_flight_frames_then_ends_the_stream() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn layouts_over_grpc() {
     let server = start(TestConfig::default()).await;
-    let mut c = client(server.grpc).await;
+    let mut c = grpc_client(server.grpc).await;
     let body25 = Pose {
         keypoints: (0..25)
             .map(|i| Keypoint {

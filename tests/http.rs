@@ -4,23 +4,19 @@ mod common;
 
 use std::time::{Duration, Instant};
 
-use common::{PERSON18, TestConfig, holding, person18_missing, pose_json, start};
+use common::{PERSON18, TestConfig, holding, http_client, person18_missing, pose_json, start};
 use reqwest::{Client, StatusCode};
 use serde_json::{Value, json};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
-fn client() -> Client {
-    Client::builder().no_proxy().build().unwrap()
-}
-
 async fn post(url: &str, body: &Value) -> (StatusCode, Value) {
-    let r = client().post(url).json(body).send().await.unwrap();
+    let r = http_client().post(url).json(body).send().await.unwrap();
     let status = r.status();
     (status, r.json().await.unwrap())
 }
 
 async fn post_raw(url: &str, content_type: Option<&str>, body: Vec<u8>) -> (StatusCode, Value) {
-    let mut req = client().post(url).body(body);
+    let mut req = http_client().post(url).body(body);
     if let Some(ct) = content_type {
         req = req.header("content-type", ct);
     }
@@ -402,7 +398,7 @@ async fn every_bad_input_gets_a_clear_4xx_and_nothing_else_is_disturbed() {
     )
     .await;
     assert_eq!(status, StatusCode::NOT_FOUND, "{v}");
-    let r = client().get(&url).send().await.unwrap();
+    let r = http_client().get(&url).send().await.unwrap();
     assert_eq!(r.status(), StatusCode::METHOD_NOT_ALLOWED);
 
     // A body that stops half-way (the client hangs up) must not hurt anyone either.
@@ -415,7 +411,7 @@ async fn every_bad_input_gets_a_clear_4xx_and_nothing_else_is_disturbed() {
     // The server is still healthy and answers good requests.
     let (status, v) = post(&url, &good).await;
     assert_eq!(status, StatusCode::OK, "{v}");
-    let metrics = client()
+    let metrics = http_client()
         .get(server.url("/metrics"))
         .send()
         .await
@@ -435,7 +431,7 @@ async fn every_bad_input_gets_a_clear_4xx_and_nothing_else_is_disturbed() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn health_readiness_models_openapi_and_metrics() {
     let server = start(TestConfig::default()).await;
-    let c = client();
+    let c = http_client();
     let r = c.get(server.url("/healthz")).send().await.unwrap();
     assert_eq!(r.status(), StatusCode::OK);
     let r = c.get(server.url("/readyz")).send().await.unwrap();
@@ -565,7 +561,7 @@ async fn callers_that_go_away_are_dropped_from_the_queue() {
         .unwrap();
     assert!(impatient.post(&url).json(&body).send().await.is_err());
     tokio::time::sleep(Duration::from_millis(700)).await;
-    let text = client()
+    let text = http_client()
         .get(server.url("/metrics"))
         .send()
         .await
@@ -598,7 +594,11 @@ async fn graceful_shutdown_answers_admitted_work_and_refuses_new_work() {
     tokio::time::sleep(Duration::from_millis(100)).await;
 
     // Draining: not ready, new work refused with 503, liveness still fine.
-    let r = client().get(server.url("/readyz")).send().await.unwrap();
+    let r = http_client()
+        .get(server.url("/readyz"))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), StatusCode::SERVICE_UNAVAILABLE);
     let (status, v) = post(&url, &body).await;
     assert_eq!(status, StatusCode::SERVICE_UNAVAILABLE, "{v}");
@@ -629,7 +629,7 @@ async fn drain_timeout_bounds_shutdown() {
     let url = server.url("/v1/complete");
     let held = tokio::spawn(async move {
         let body = json!({"poses": [pose_json(&[3])]});
-        client().post(&url).json(&body).send().await
+        http_client().post(&url).json(&body).send().await
     });
     tokio::time::sleep(Duration::from_millis(100)).await;
     let t = Instant::now();
@@ -694,14 +694,14 @@ async fn metrics_can_have_their_own_port() {
     })
     .await;
     let addr = server.metrics.expect("metrics port");
-    let r = client()
+    let r = http_client()
         .get(format!("http://{addr}/metrics"))
         .send()
         .await
         .unwrap();
     assert_eq!(r.status(), StatusCode::OK);
     assert!(r.text().await.unwrap().contains("sdr_gain_build_info"));
-    let r = client()
+    let r = http_client()
         .post(format!("http://{addr}/v1/complete"))
         .send()
         .await

@@ -1,7 +1,7 @@
 //! gRPC `Complete` and `CompleteStream`: raw message bytes → prost decode of
-//! `sdrgain.v1.CompleteRequest` and of `sdrgain.v1.CompleteStreamRequest` → `grpc::from_pb` /
-//! `grpc::from_pb_frame` → `core::validate` → the core's pipeline with a stand-in model →
-//! `grpc::to_pb` → encode → decode.
+//! `sdrgain.v1.CompleteRequest` and of `sdrgain.v1.CompleteStreamRequest` →
+//! `grpc::convert::from_pb` / `grpc::convert::from_pb_frame` → `core::validate` → the core's
+//! pipeline with a stand-in model → `grpc::convert::to_pb` → encode → decode.
 //!
 //! Checks: no panic; conversion and validation reject with INVALID_ARGUMENT only; a validated
 //! request passes every pipeline invariant; the encoded answer carries the observed keypoints
@@ -13,7 +13,10 @@ use prost::Message;
 use sdr_gain::{
     core::{self, CompleteRequest},
     error::Error,
-    grpc::{from_pb, from_pb_frame, pb, to_pb},
+    grpc::{
+        convert::{from_pb, from_pb_frame, to_pb},
+        pb,
+    },
 };
 use sdr_gain_fuzz::{FakeModel, MAX_POSES, check_pipeline, response, shipped_specs};
 

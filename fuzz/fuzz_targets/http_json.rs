@@ -1,4 +1,4 @@
-//! `POST /v1/complete` (and `sdr-gain complete`): raw body bytes → `http::parse_json` →
+//! `POST /v1/complete` (and `sdr-gain complete`): raw body bytes → `json::parse_json` →
 //! `core::validate` → the core's per-pose pipeline with a stand-in model → the JSON answer.
 //!
 //! Checks: no panic; a rejected body is `invalid_json` (400) or `invalid_argument` (422),
@@ -11,7 +11,7 @@ use libfuzzer_sys::fuzz_target;
 use sdr_gain::{
     core::{self, CompleteRequest},
     error::Error,
-    http::parse_json,
+    json::parse_json,
 };
 use sdr_gain_fuzz::{FakeModel, MAX_POSES, check_pipeline, response, shipped_specs};
 use serde_json::Value;

@@ -1,6 +1,6 @@
-//! `POST /v1/openpose`: raw body bytes → `http::parse_json` (a JSON value) →
-//! `http::openpose_request` for each layout → `core::validate` → the core's pipeline with a
-//! stand-in model → `http::merge_openpose`.
+//! `POST /v1/openpose`: raw body bytes → `json::parse_json` (a JSON value) →
+//! `http::openpose::openpose_request` for each layout → `core::validate` → the core's
+//! pipeline with a stand-in model → `http::openpose::merge_openpose`.
 //!
 //! Checks: no panic; rejections are `invalid_json` / `invalid_argument`; a request read from
 //! the document has the layout's keypoint count; the merged document differs from the sent one
@@ -11,7 +11,8 @@ use libfuzzer_sys::fuzz_target;
 use sdr_gain::{
     core,
     error::Error,
-    http::{merge_openpose, openpose_request, parse_json},
+    http::openpose::{merge_openpose, openpose_request},
+    json::parse_json,
     layout::Layout,
 };
 use sdr_gain_fuzz::{FakeModel, MAX_POSES, check_pipeline, response, shipped_specs};

@@ -9,6 +9,19 @@ use std::{
     time::{Duration, Instant},
 };
 
+/// The `sdr-gain` binary, run from the crate root (where `./.venv` and `models/` are), with
+/// none of the test's own `SDR_GAIN_*` variables.
+pub fn sdr_gain() -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_sdr-gain"));
+    cmd.current_dir(env!("CARGO_MANIFEST_DIR"));
+    for (key, _) in std::env::vars_os() {
+        if key.to_string_lossy().starts_with("SDR_GAIN_") {
+            cmd.env_remove(&key);
+        }
+    }
+    cmd
+}
+
 /// A running `sdr-gain serve`. Killed (SIGKILL) on drop if it is still running, so a failed
 /// test leaves no process behind.
 pub struct Spawned {
@@ -34,13 +47,7 @@ impl Spawned {
     /// on top, and waits until it is serving. ONNX Runtime is found as the server finds it
     /// (./.venv of the crate, or `ORT_DYLIB_PATH`); no other `SDR_GAIN_*` variable leaks in.
     pub fn start(args: &[&str]) -> Spawned {
-        let mut cmd = Command::new(env!("CARGO_BIN_EXE_sdr-gain"));
-        cmd.current_dir(env!("CARGO_MANIFEST_DIR"));
-        for (key, _) in std::env::vars_os() {
-            if key.to_string_lossy().starts_with("SDR_GAIN_") {
-                cmd.env_remove(&key);
-            }
-        }
+        let mut cmd = sdr_gain();
         cmd.args([
             "serve",
             "--http-addr",

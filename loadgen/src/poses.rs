@@ -7,19 +7,22 @@ use std::path::{Path, PathBuf};
 
 use sdr_gain::{
     CompleteRequest,
-    http::parse_json,
+    json::parse_json,
     layout::{Keypoint, Layout},
 };
 use serde::Deserialize;
 
 /// Where the fixtures are when `--poses` is not given: the working directory's copy, else
-/// the one in the crate this binary was built from.
+/// the one in the repository this binary was built from.
 pub fn default_path() -> Option<PathBuf> {
     let relative = Path::new("tests/fixtures/golden.json");
     if relative.is_file() {
         return Some(relative.to_path_buf());
     }
-    let built = Path::new(env!("CARGO_MANIFEST_DIR")).join(relative);
+    // This package is `loadgen/` of the repository.
+    let built = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("..")
+        .join(relative);
     built.is_file().then_some(built)
 }
 

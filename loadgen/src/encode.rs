@@ -131,7 +131,7 @@ pub fn encode(set: &PoseSet, k: usize, protocol: Protocol) -> Result<Bodies, Str
 #[cfg(test)]
 mod tests {
     use super::*;
-    use sdr_gain::{CompleteRequest, http::parse_json};
+    use sdr_gain::{CompleteRequest, json::parse_json};
 
     fn set(n: usize) -> PoseSet {
         PoseSet {

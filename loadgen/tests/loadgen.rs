@@ -3,7 +3,13 @@
 //! errors counted by kind (requests the server refuses, a server that is not there), the
 //! memory sampler, soak windows, a poses file in the service's request format, bad flags.
 
-mod common;
+// The service's in-process test server and test poses (`tests/common` of the repository).
+#[allow(dead_code)]
+#[path = "../../tests/common/poses.rs"]
+mod poses;
+#[allow(dead_code)]
+#[path = "../../tests/common/server.rs"]
+mod server;
 
 use std::{
     net::SocketAddr,
@@ -11,12 +17,16 @@ use std::{
     process::{Command, Output},
 };
 
-use common::{TestConfig, TestServer, start};
+use poses::pose_json;
 use serde_json::Value;
+use server::{TestConfig, TestServer, holding, repo_root, start};
 
 /// The fixtures the generator sends by default.
 fn golden() -> String {
-    format!("{}/tests/fixtures/golden.json", env!("CARGO_MANIFEST_DIR"))
+    repo_root()
+        .join("tests/fixtures/golden.json")
+        .display()
+        .to_string()
 }
 
 /// A fresh path for a JSON report.
@@ -269,7 +279,7 @@ async fn request_format_poses_file() {
     let body = serde_json::json!({
         "layout": "openpose18",
         "min_confidence": 0.1,
-        "poses": [common::pose_json(&[4, 10]), common::pose_json(&[16, 17])],
+        "poses": [pose_json(&[4, 10]), pose_json(&[16, 17])],
     });
     std::fs::write(&file, body.to_string()).unwrap();
     let url = format!("http://{}", server.http);
@@ -291,9 +301,9 @@ async fn request_format_poses_file() {
 /// which still sends every request on schedule, while the closed loop just sends fewer.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_slow_server_is_latency_in_the_open_loop_not_a_lower_rate() {
-    let server = start(common::holding(std::time::Duration::from_millis(100), 1024)).await;
+    let server = start(holding(std::time::Duration::from_millis(100), 1024)).await;
     let file = out_path("slow-poses");
-    let body = serde_json::json!({"poses": [common::pose_json(&[4, 10])]});
+    let body = serde_json::json!({"poses": [pose_json(&[4, 10])]});
     std::fs::write(&file, body.to_string()).unwrap();
     let (url, poses) = (
         format!("http://{}", server.http),

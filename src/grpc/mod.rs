@@ -1,0 +1,176 @@
+//! gRPC front end (tonic): `sdrgain.v1.PoseCompletion` (unary `Complete` and bidirectional
+//! `CompleteStream`), `grpc.health.v1` and server reflection.
+//!
+//! [`convert`] maps the protobuf messages to the core's types and back, [`stream`] runs
+//! `CompleteStream`, [`codec`] is the protobuf codec the generated code uses. Here: the
+//! service, the call metadata (request id, deadline) and the one failure path ([`failed`]).
+
+pub mod codec;
+pub mod convert;
+mod stream;
+
+use std::{
+    sync::Arc,
+    time::{Duration, Instant},
+};
+
+use tonic::{Request, Response, Status, Streaming};
+use tracing::Instrument;
+
+use crate::{core::Core, error::Error, metrics::RouteMetrics, request_id};
+
+/// Generated protobuf types and service stubs for `sdrgain.v1`.
+#[allow(missing_docs, clippy::all)]
+pub mod pb {
+    tonic::include_proto!("sdrgain.v1");
+
+    /// Encoded descriptor set of `sdrgain.v1`, for server reflection.
+    pub const FILE_DESCRIPTOR_SET: &[u8] =
+        tonic::include_file_descriptor_set!("sdrgain_descriptor");
+}
+
+use pb::pose_completion_server::{PoseCompletion, PoseCompletionServer};
+
+/// The fully qualified service name (health status is reported under it).
+pub const SERVICE_NAME: &str = "sdrgain.v1.PoseCompletion";
+
+/// The `PoseCompletion` service.
+#[derive(Clone)]
+pub struct Service {
+    /// The inference core.
+    core: Core,
+    /// Metrics of `Complete`.
+    unary: RouteMetrics,
+    /// Metrics of `CompleteStream` (per frame).
+    stream: RouteMetrics,
+}
+
+impl Service {
+    /// A service on `core`.
+    pub fn new(core: Core) -> Service {
+        let unary = core.metrics().route("grpc", "Complete");
+        let stream = core.metrics().route("grpc", "CompleteStream");
+        Service {
+            core,
+            unary,
+            stream,
+        }
+    }
+
+    /// The tonic server for this service, with the message size limit.
+    pub fn into_server(self, max_message_bytes: usize) -> PoseCompletionServer<Service> {
+        PoseCompletionServer::new(self)
+            .max_decoding_message_size(max_message_bytes)
+            .max_encoding_message_size(usize::MAX)
+    }
+}
+
+/// Deadline from the `grpc-timeout` header, answered a little early (5 ms, or a tenth of a
+/// short timeout; timers have millisecond resolution) so the caller gets DEADLINE_EXCEEDED
+/// from us before its own timer fires.
+fn deadline_of<T>(req: &Request<T>) -> Option<Instant> {
+    let raw = req.metadata().get("grpc-timeout")?.to_str().ok()?;
+    let (digits, unit) = raw.split_at(raw.len().checked_sub(1)?);
+    let n: u64 = digits.parse().ok()?;
+    let timeout = match unit {
+        "H" => Duration::from_secs(n.saturating_mul(3600)),
+        "M" => Duration::from_secs(n.saturating_mul(60)),
+        "S" => Duration::from_secs(n),
+        "m" => Duration::from_millis(n),
+        "u" => Duration::from_micros(n),
+        "n" => Duration::from_nanos(n),
+        _ => return None,
+    };
+    let margin = (timeout / 10).min(Duration::from_millis(5));
+    Instant::now().checked_add(timeout.saturating_sub(margin))
+}
+
+/// Request id from `x-request-id` metadata, or a new one.
+fn id_of<T>(req: &Request<T>) -> Arc<str> {
+    let sent = req
+        .metadata()
+        .get(request_id::HEADER)
+        .and_then(|v| v.to_str().ok());
+    request_id::from_caller(sent)
+}
+
+/// Records an answered call or stream frame.
+fn answered(metrics: &RouteMetrics, started: Instant) {
+    metrics.record(started.elapsed(), "ok");
+}
+
+/// The failure path of the gRPC front end, for a call or a stream frame: logs one line with
+/// the cause and records the outcome of the typed error.
+fn failed(metrics: &RouteMetrics, started: Instant, e: &Error) {
+    if e.is_server_fault() {
+        tracing::error!(code = e.code(), error = %e, "request failed");
+    } else {
+        tracing::warn!(code = e.code(), grpc = ?e.grpc_code(), error = %e, "request rejected");
+    }
+    metrics.record(started.elapsed(), e.outcome());
+}
+
+#[tonic::async_trait]
+impl PoseCompletion for Service {
+    async fn complete(
+        &self,
+        request: Request<pb::CompleteRequest>,
+    ) -> Result<Response<pb::CompleteResponse>, Status> {
+        let started = Instant::now();
+        let id = id_of(&request);
+        let deadline = deadline_of(&request);
+        let span = tracing::info_span!("grpc", request_id = %id, method = "Complete");
+        let result = async {
+            let req = convert::from_pb(request.into_inner())?;
+            self.core.complete_with_deadline(&req, deadline).await
+        }
+        .instrument(span.clone())
+        .await;
+        match result {
+            Ok(resp) => {
+                answered(&self.unary, started);
+                Ok(Response::new(convert::to_pb(resp)))
+            }
+            Err(e) => {
+                span.in_scope(|| failed(&self.unary, started, &e));
+                Err(e.into())
+            }
+        }
+    }
+
+    type CompleteStreamStream = stream::Answers;
+
+    async fn complete_stream(
+        &self,
+        request: Request<Streaming<pb::CompleteStreamRequest>>,
+    ) -> Result<Response<Self::CompleteStreamStream>, Status> {
+        let id = id_of(&request);
+        let span = tracing::info_span!("grpc", request_id = %id, method = "CompleteStream");
+        let answers = stream::start(
+            self.core.clone(),
+            self.stream.clone(),
+            request.into_inner(),
+            span,
+        );
+        Ok(Response::new(answers))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn grpc_timeout_parsing() {
+        let mut req = Request::new(());
+        assert!(deadline_of(&req).is_none());
+        req.metadata_mut()
+            .insert("grpc-timeout", "100m".parse().unwrap());
+        let d = deadline_of(&req).unwrap();
+        let left = d - Instant::now();
+        assert!(left <= Duration::from_millis(95) && left > Duration::from_millis(85));
+        req.metadata_mut()
+            .insert("grpc-timeout", "bogus".parse().unwrap());
+        assert!(deadline_of(&req).is_none());
+    }
+}

@@ -1,0 +1,175 @@
+//! `CompleteStream`: frames are read in arrival order and each is started at once
+//! (pipelined, at most [`STREAM_WINDOW`] unanswered); a writer answers them strictly in the
+//! order they were read. A bad frame gets an answer with an error and the stream goes on; on
+//! shutdown, the frames read are answered and the stream ends with UNAVAILABLE; a caller
+//! that goes away takes its queued frames with it.
+
+use std::time::Instant;
+
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Status, Streaming};
+use tracing::{Instrument, Span};
+
+use super::{
+    answered,
+    convert::{error_pb, from_pb_frame, to_pb},
+    failed, pb,
+};
+use crate::{
+    core::{CompleteResponse, Core},
+    error::Error,
+    metrics::RouteMetrics,
+};
+
+/// Frames of one stream being processed at once (pipelining depth); the stream reads no
+/// further frames while this many are unanswered.
+const STREAM_WINDOW: usize = 32;
+
+/// What the stream answers with.
+pub type Answers = ReceiverStream<Result<pb::CompleteStreamResponse, Status>>;
+
+/// Starts the reader and the writer of one stream (in `span`) and returns its answers.
+pub fn start(
+    core: Core,
+    metrics: RouteMetrics,
+    inbound: Streaming<pb::CompleteStreamRequest>,
+    span: Span,
+) -> Answers {
+    let (order_tx, order_rx) = mpsc::channel::<Ordered>(STREAM_WINDOW);
+    let (out_tx, out_rx) = mpsc::channel(STREAM_WINDOW);
+    tokio::spawn(read_frames(core, inbound, order_tx).instrument(span.clone()));
+    tokio::spawn(answer_in_order(order_rx, out_tx, metrics).instrument(span));
+    ReceiverStream::new(out_rx)
+}
+
+/// A frame's task, aborted when dropped unanswered (the caller went away), so its poses leave
+/// the queue instead of being computed for nobody.
+struct FrameTask(tokio::task::JoinHandle<Result<CompleteResponse, Error>>);
+
+impl Drop for FrameTask {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
+}
+
+/// One item for the stream's ordered writer.
+enum Ordered {
+    /// A frame being processed.
+    Frame {
+        /// The caller's frame id.
+        frame_id: u64,
+        /// When it was read.
+        started: Instant,
+        /// Its answer, when ready.
+        task: FrameTask,
+    },
+    /// End the stream with this status after the frames before it.
+    End(Status),
+}
+
+/// The reader: takes frames in arrival order and starts each at once, until the caller ends
+/// the stream, the writer is gone, or the server drains (then the stream ends with
+/// UNAVAILABLE after the frames read).
+async fn read_frames(
+    core: Core,
+    mut inbound: Streaming<pb::CompleteStreamRequest>,
+    order: mpsc::Sender<Ordered>,
+) {
+    let mut draining = core.drain_signal();
+    loop {
+        let next = tokio::select! {
+            biased;
+            // The guard `wait_for` returns is not Send: drop it inside.
+            _ = async { let _ = draining.wait_for(|d| *d).await; } => None,
+            _ = order.closed() => break,
+            next = inbound.message() => Some(next),
+        };
+        let item = match next {
+            // Draining: answer what was read, then end with UNAVAILABLE.
+            None => Ordered::End(Status::unavailable(Error::ShuttingDown.to_string())),
+            Some(Ok(Some(frame))) => start_frame(&core, frame),
+            Some(Ok(None)) => break,
+            Some(Err(status)) => Ordered::End(status),
+        };
+        let end = matches!(item, Ordered::End(_));
+        if order.send(item).await.is_err() || end {
+            break;
+        }
+    }
+}
+
+/// Starts one frame's completion on its own task.
+fn start_frame(core: &Core, frame: pb::CompleteStreamRequest) -> Ordered {
+    let core = core.clone();
+    let started = Instant::now();
+    let frame_id = frame.frame_id;
+    let task = FrameTask(tokio::spawn(
+        async move {
+            let req = from_pb_frame(frame)?;
+            core.complete(&req).await
+        }
+        .in_current_span(),
+    ));
+    Ordered::Frame {
+        frame_id,
+        started,
+        task,
+    }
+}
+
+/// The writer: answers frames strictly in the order they were read, until the end item, or
+/// the caller goes away (then every frame task of the stream is dropped, so queued frames
+/// leave the batcher instead of being computed for nobody; dropping `order` stops the
+/// reader).
+async fn answer_in_order(
+    mut order: mpsc::Receiver<Ordered>,
+    out: mpsc::Sender<Result<pb::CompleteStreamResponse, Status>>,
+    metrics: RouteMetrics,
+) {
+    while let Some(item) = order.recv().await {
+        let (frame_id, started, mut task) = match item {
+            Ordered::Frame {
+                frame_id,
+                started,
+                task,
+            } => (frame_id, started, task),
+            Ordered::End(status) => {
+                let _ = out.send(Err(status)).await;
+                break;
+            }
+        };
+        // Waiting for the oldest frame, watch for the caller going away too.
+        let joined = tokio::select! {
+            r = &mut task.0 => r,
+            _ = out.closed() => break,
+        };
+        let result =
+            joined.unwrap_or_else(|e| Err(Error::Internal(format!("frame task failed: {e}"))));
+        let answer = pb::CompleteStreamResponse {
+            frame_id,
+            result: Some(frame_result(result, started, &metrics)),
+        };
+        if out.send(Ok(answer)).await.is_err() {
+            break;
+        }
+    }
+}
+
+/// A frame's answer (its response or its error), recorded in the stream's metrics.
+fn frame_result(
+    result: Result<CompleteResponse, Error>,
+    started: Instant,
+    metrics: &RouteMetrics,
+) -> pb::complete_stream_response::Result {
+    match result {
+        Ok(resp) => {
+            answered(metrics, started);
+            pb::complete_stream_response::Result::Response(to_pb(resp))
+        }
+        Err(e) => {
+            failed(metrics, started, &e);
+            pb::complete_stream_response::Result::Error(error_pb(&e))
+        }
+    }
+}

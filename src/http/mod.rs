@@ -1,0 +1,197 @@
+//! HTTP front end (axum): the JSON API, health, readiness, metrics and the OpenAPI document.
+//!
+//! [`handlers`] answers the routes, [`openpose`] adapts OpenPose documents, [`openapi`] serves
+//! the API description. Here: the router, the request-id and metrics middleware, and the one
+//! failure path ([`fail`]) that every error response goes through.
+
+mod handlers;
+pub mod openapi;
+pub mod openpose;
+
+use std::{collections::HashMap, sync::Arc, time::Instant};
+
+use axum::{
+    Router,
+    extract::{DefaultBodyLimit, MatchedPath, Request, State},
+    http::{HeaderValue, header},
+    middleware::{self, Next},
+    response::{IntoResponse, Response},
+    routing::{get, post},
+};
+use serde::Serialize;
+use tracing::Instrument;
+
+use crate::{core::Core, error::Error, metrics::RouteMetrics, request_id};
+
+/// Every route of the API (each one is in `docs/openapi.json`); their latency and outcomes
+/// are recorded.
+pub const ROUTES: [&str; 8] = [
+    "/v1/complete",
+    "/v1/openpose",
+    "/v1/models",
+    "/healthz",
+    "/readyz",
+    "/metrics",
+    "/openapi.json",
+    "/",
+];
+
+/// Shared state of the HTTP handlers.
+#[derive(Clone)]
+struct AppState {
+    /// The inference core.
+    core: Core,
+    /// Body size limit (also enforced by `DefaultBodyLimit`).
+    max_body_bytes: usize,
+    /// Per-route request metrics, resolved once.
+    routes: Arc<HashMap<&'static str, RouteMetrics>>,
+}
+
+/// The API router: `/v1/complete`, `/v1/openpose`, `/v1/models`, `/healthz`, `/readyz`,
+/// `/metrics`, `/openapi.json`.
+pub fn router(core: Core, max_body_bytes: usize) -> Router {
+    let routes: HashMap<&'static str, RouteMetrics> = ROUTES
+        .iter()
+        .map(|r| (*r, core.metrics().route("http", r)))
+        .collect();
+    let state = AppState {
+        core,
+        max_body_bytes,
+        routes: Arc::new(routes),
+    };
+    Router::new()
+        .route("/v1/complete", post(handlers::complete))
+        .route("/v1/openpose", post(handlers::openpose))
+        .route("/v1/models", get(handlers::models))
+        .route("/healthz", get(handlers::healthz))
+        .route("/readyz", get(handlers::readyz))
+        .route("/metrics", get(handlers::metrics))
+        .route("/openapi.json", get(handlers::openapi_json))
+        .route("/", get(handlers::index))
+        .route_layer(middleware::from_fn_with_state(state.clone(), track))
+        .fallback(handlers::not_found)
+        .method_not_allowed_fallback(handlers::method_not_allowed)
+        .layer(DefaultBodyLimit::max(max_body_bytes))
+        .layer(middleware::from_fn(with_request_id))
+        .with_state(state)
+}
+
+/// A router with only `/metrics`, for a separate metrics port.
+pub fn metrics_router(core: Core) -> Router {
+    let state = AppState {
+        core,
+        max_body_bytes: 0,
+        routes: Arc::new(HashMap::new()),
+    };
+    Router::new()
+        .route("/metrics", get(handlers::metrics))
+        .fallback(handlers::not_found)
+        .with_state(state)
+}
+
+/// Takes `x-request-id` from the request (if sane) or makes one, runs the request in a span
+/// carrying it, and echoes it in the response.
+async fn with_request_id(req: Request, next: Next) -> Response {
+    let sent = req
+        .headers()
+        .get(request_id::HEADER)
+        .and_then(|v| v.to_str().ok());
+    let id = request_id::from_caller(sent);
+    let span = tracing::info_span!("http", request_id = %id, method = %req.method(), path = %req.uri().path());
+    let mut response = next.run(req).instrument(span).await;
+    if let Ok(v) = HeaderValue::from_str(&id) {
+        response.headers_mut().insert(request_id::HEADER, v);
+    }
+    response
+}
+
+/// The metrics outcome label of a response, set where the response is made: by [`fail`],
+/// from the typed error. A response without one was answered (`ok`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct Outcome(&'static str);
+
+impl Outcome {
+    /// The outcome of a request that failed with `e`.
+    fn of(e: &Error) -> Outcome {
+        Outcome(e.outcome())
+    }
+
+    /// The outcome a response carries.
+    fn in_response(response: &Response) -> &'static str {
+        response.extensions().get::<Outcome>().map_or("ok", |o| o.0)
+    }
+}
+
+/// Records latency and outcome per matched route.
+async fn track(State(state): State<AppState>, req: Request, next: Next) -> Response {
+    let started = Instant::now();
+    let route = req
+        .extensions()
+        .get::<MatchedPath>()
+        .map(|m| m.as_str().to_owned());
+    let response = next.run(req).await;
+    if let Some(m) = route.as_deref().and_then(|r| state.routes.get(r)) {
+        m.record(started.elapsed(), Outcome::in_response(&response));
+    }
+    response
+}
+
+/// The failure path of the HTTP front end: logs one line for the failed request (with its
+/// cause), renders the error body and marks the response with the error's outcome.
+fn fail(e: Error) -> Response {
+    if e.is_server_fault() {
+        tracing::error!(code = e.code(), error = %e, "request failed");
+    } else {
+        tracing::warn!(code = e.code(), status = e.http_status().as_u16(), error = %e, "request rejected");
+    }
+    let outcome = Outcome::of(&e);
+    let mut response = e.into_response();
+    response.extensions_mut().insert(outcome);
+    response
+}
+
+/// A 200 JSON response.
+fn json<T: Serialize>(value: &T) -> Response {
+    match serde_json::to_vec(value) {
+        Ok(body) => ([(header::CONTENT_TYPE, "application/json")], body).into_response(),
+        Err(e) => fail(Error::Internal(format!("cannot encode the response: {e}"))),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use axum::http::StatusCode;
+
+    use super::*;
+
+    #[test]
+    fn outcomes() {
+        assert_eq!(Outcome::in_response(&json(&"fine")), "ok");
+        for (e, status, outcome) in [
+            (
+                Error::PayloadTooLarge { limit: 1 },
+                StatusCode::PAYLOAD_TOO_LARGE,
+                "invalid",
+            ),
+            (
+                Error::Overloaded { capacity: 1 },
+                StatusCode::TOO_MANY_REQUESTS,
+                "overloaded",
+            ),
+            (
+                Error::ShuttingDown,
+                StatusCode::SERVICE_UNAVAILABLE,
+                "shutting_down",
+            ),
+            (
+                Error::Internal("x".into()),
+                StatusCode::INTERNAL_SERVER_ERROR,
+                "internal",
+            ),
+        ] {
+            let response = fail(e);
+            assert_eq!(response.status(), status);
+            assert_eq!(Outcome::in_response(&response), outcome, "{status}");
+        }
+    }
+}
