@@ -156,45 +156,14 @@ impl Manifest {
         Manifest::validate(raw, dir, path)
     }
 
-    /// Checks a parsed manifest against the contract.
+    /// Checks a parsed manifest against the contract: the header ([`check_header`]), then
+    /// each part ([`validate_part`]).
     pub fn validate(raw: RawManifest, dir: &Path, path: &Path) -> Result<Manifest, StartupError> {
         let fail = |reason: String| StartupError::Manifest {
             path: path.to_path_buf(),
             reason,
         };
-        if raw.schema_version != SCHEMA_VERSION {
-            return Err(fail(format!(
-                "schema_version {} is not supported (this server reads {SCHEMA_VERSION})",
-                raw.schema_version
-            )));
-        }
-        if raw.layout != "openpose18" {
-            return Err(fail(format!(
-                "layout must be \"openpose18\", got {:?}",
-                raw.layout
-            )));
-        }
-        if let Some(names) = &raw.keypoints
-            && names
-                .iter()
-                .map(String::as_str)
-                .ne(OPENPOSE18.iter().copied())
-        {
-            return Err(fail(format!(
-                "keypoints must be the OpenPose-18 names in order, got {names:?}"
-            )));
-        }
-        if raw.normalization.mode != "observed" {
-            return Err(fail(format!(
-                "normalization.mode must be \"observed\" (the served mode), got {:?}",
-                raw.normalization.mode
-            )));
-        }
-        if raw.model.name.is_empty() || raw.model.version.is_empty() {
-            return Err(fail(
-                "model.name and model.version must not be empty".into(),
-            ));
-        }
+        check_header(&raw).map_err(fail)?;
         let contract = contract_parts();
         if raw.parts.len() != contract.len() {
             return Err(fail(format!(
@@ -202,113 +171,18 @@ impl Manifest {
                 raw.parts.len()
             )));
         }
-        let mut parts = Vec::with_capacity(raw.parts.len());
+        let mut parts: Vec<Part> = Vec::with_capacity(raw.parts.len());
         for (i, rp) in raw.parts.iter().enumerate() {
             let at = format!("parts[{i}] ({:?})", rp.name);
             let expected = contract
                 .iter()
                 .find(|c| c.name == rp.name)
                 .ok_or_else(|| fail(format!("{at}: unknown part; expected head or body")))?;
-            if parts.iter().any(|p: &Part| p.spec.name == expected.name) {
+            if parts.iter().any(|p| p.spec.name == expected.name) {
                 return Err(fail(format!("{at}: part listed twice")));
             }
-            if rp.indices != expected.indices {
-                return Err(fail(format!(
-                    "{at}: indices must be {:?} (CONTRACT section 2), got {:?}",
-                    expected.indices, rp.indices
-                )));
-            }
-            let anchors = (
-                expected.indices[expected.anchors.0],
-                expected.indices[expected.anchors.1],
-            );
-            if (rp.anchors[0], rp.anchors[1]) != anchors {
-                return Err(fail(format!(
-                    "{at}: anchors must be {:?} (OpenPose-18 indices), got {:?}",
-                    [anchors.0, anchors.1],
-                    rp.anchors
-                )));
-            }
-            if !(1.0..=MAX_SPAN).contains(&rp.span) {
-                return Err(fail(format!(
-                    "{at}: span must be a number in [1, {MAX_SPAN}], got {}",
-                    rp.span
-                )));
-            }
-            if rp.min_observed < 1 || rp.min_observed > expected.n() {
-                return Err(fail(format!(
-                    "{at}: min_observed must be in 1..={}, got {}",
-                    expected.n(),
-                    rp.min_observed
-                )));
-            }
-            if !(rp.min_extent_px.is_finite() && rp.min_extent_px > 0.0) {
-                return Err(fail(format!(
-                    "{at}: min_extent_px must be a finite number > 0, got {}",
-                    rp.min_extent_px
-                )));
-            }
-            let file = Path::new(&rp.file);
-            if rp.file.is_empty()
-                || file.is_absolute()
-                || file.components().count() != 1
-                || rp.file.contains("..")
-            {
-                return Err(fail(format!(
-                    "{at}: file must be a plain file name inside the model directory, got {:?}",
-                    rp.file
-                )));
-            }
-            if rp.sha256.len() != 64 || !rp.sha256.bytes().all(|b| b.is_ascii_hexdigit()) {
-                return Err(fail(format!(
-                    "{at}: sha256 must be 64 hex digits, got {:?}",
-                    rp.sha256
-                )));
-            }
-            let d = Some(expected.d() as i64);
-            let want_inputs = [
-                TensorDecl {
-                    name: "values".into(),
-                    dtype: "float32".into(),
-                    shape: vec![None, d],
-                },
-                TensorDecl {
-                    name: "mask".into(),
-                    dtype: "float32".into(),
-                    shape: vec![None, d],
-                },
-            ];
-            let want_outputs = [TensorDecl {
-                name: "imputed".into(),
-                dtype: "float32".into(),
-                shape: vec![None, d],
-            }];
-            if rp.inputs != want_inputs {
-                return Err(fail(format!(
-                    "{at}: inputs must be values and mask, float32 [null, {}] (CONTRACT section 5), got {:?}",
-                    expected.d(),
-                    rp.inputs
-                )));
-            }
-            if rp.outputs != want_outputs {
-                return Err(fail(format!(
-                    "{at}: outputs must be imputed, float32 [null, {}] (CONTRACT section 5), got {:?}",
-                    expected.d(),
-                    rp.outputs
-                )));
-            }
-            parts.push(Part {
-                spec: PartSpec {
-                    name: expected.name,
-                    indices: expected.indices.clone(),
-                    anchors: expected.anchors,
-                    span: rp.span,
-                    min_observed: rp.min_observed,
-                    min_extent_px: rp.min_extent_px,
-                },
-                path: dir.join(&rp.file),
-                sha256: rp.sha256.to_ascii_lowercase(),
-            });
+            let part = validate_part(rp, expected, dir).map_err(|e| fail(format!("{at}: {e}")))?;
+            parts.push(part);
         }
         Ok(Manifest {
             path: path.to_path_buf(),
@@ -318,6 +192,155 @@ impl Manifest {
             parts,
         })
     }
+}
+
+/// The manifest's own fields: schema version, layout, keypoint names, normalization mode and
+/// model identity.
+fn check_header(raw: &RawManifest) -> Result<(), String> {
+    if raw.schema_version != SCHEMA_VERSION {
+        return Err(format!(
+            "schema_version {} is not supported (this server reads {SCHEMA_VERSION})",
+            raw.schema_version
+        ));
+    }
+    if raw.layout != "openpose18" {
+        return Err(format!(
+            "layout must be \"openpose18\", got {:?}",
+            raw.layout
+        ));
+    }
+    if let Some(names) = &raw.keypoints
+        && names
+            .iter()
+            .map(String::as_str)
+            .ne(OPENPOSE18.iter().copied())
+    {
+        return Err(format!(
+            "keypoints must be the OpenPose-18 names in order, got {names:?}"
+        ));
+    }
+    if raw.normalization.mode != "observed" {
+        return Err(format!(
+            "normalization.mode must be \"observed\" (the served mode), got {:?}",
+            raw.normalization.mode
+        ));
+    }
+    if raw.model.name.is_empty() || raw.model.version.is_empty() {
+        return Err("model.name and model.version must not be empty".into());
+    }
+    Ok(())
+}
+
+/// One part against its contract constants (`expected`): keypoints and anchors, the
+/// numbers, the file and the tensors.
+fn validate_part(rp: &RawPart, expected: &PartSpec, dir: &Path) -> Result<Part, String> {
+    check_keypoints(rp, expected)?;
+    check_numbers(rp, expected)?;
+    check_file(rp)?;
+    check_tensors(rp, expected)?;
+    Ok(Part {
+        spec: PartSpec {
+            name: expected.name,
+            indices: expected.indices.clone(),
+            anchors: expected.anchors,
+            span: rp.span,
+            min_observed: rp.min_observed,
+            min_extent_px: rp.min_extent_px,
+        },
+        path: dir.join(&rp.file),
+        sha256: rp.sha256.to_ascii_lowercase(),
+    })
+}
+
+/// The part's indices and anchors are the contract's (CONTRACT section 2).
+fn check_keypoints(rp: &RawPart, expected: &PartSpec) -> Result<(), String> {
+    if rp.indices != expected.indices {
+        return Err(format!(
+            "indices must be {:?} (CONTRACT section 2), got {:?}",
+            expected.indices, rp.indices
+        ));
+    }
+    let anchors = (
+        expected.indices[expected.anchors.0],
+        expected.indices[expected.anchors.1],
+    );
+    if (rp.anchors[0], rp.anchors[1]) != anchors {
+        return Err(format!(
+            "anchors must be {:?} (OpenPose-18 indices), got {:?}",
+            [anchors.0, anchors.1],
+            rp.anchors
+        ));
+    }
+    Ok(())
+}
+
+/// Span, minimum observed keypoints and minimum extent are in range.
+fn check_numbers(rp: &RawPart, expected: &PartSpec) -> Result<(), String> {
+    if !(1.0..=MAX_SPAN).contains(&rp.span) {
+        return Err(format!(
+            "span must be a number in [1, {MAX_SPAN}], got {}",
+            rp.span
+        ));
+    }
+    if rp.min_observed < 1 || rp.min_observed > expected.n() {
+        return Err(format!(
+            "min_observed must be in 1..={}, got {}",
+            expected.n(),
+            rp.min_observed
+        ));
+    }
+    if !(rp.min_extent_px.is_finite() && rp.min_extent_px > 0.0) {
+        return Err(format!(
+            "min_extent_px must be a finite number > 0, got {}",
+            rp.min_extent_px
+        ));
+    }
+    Ok(())
+}
+
+/// The ONNX file is a plain name inside the model directory, with a well-formed digest.
+fn check_file(rp: &RawPart) -> Result<(), String> {
+    let file = Path::new(&rp.file);
+    if rp.file.is_empty()
+        || file.is_absolute()
+        || file.components().count() != 1
+        || rp.file.contains("..")
+    {
+        return Err(format!(
+            "file must be a plain file name inside the model directory, got {:?}",
+            rp.file
+        ));
+    }
+    if rp.sha256.len() != 64 || !rp.sha256.bytes().all(|b| b.is_ascii_hexdigit()) {
+        return Err(format!("sha256 must be 64 hex digits, got {:?}", rp.sha256));
+    }
+    Ok(())
+}
+
+/// The declared tensors are the contract's: inputs values and mask, output imputed, each
+/// float32 [null, d] (CONTRACT section 5).
+fn check_tensors(rp: &RawPart, expected: &PartSpec) -> Result<(), String> {
+    let d = Some(expected.d() as i64);
+    let tensor = |name: &str| TensorDecl {
+        name: name.into(),
+        dtype: "float32".into(),
+        shape: vec![None, d],
+    };
+    if rp.inputs != [tensor("values"), tensor("mask")] {
+        return Err(format!(
+            "inputs must be values and mask, float32 [null, {}] (CONTRACT section 5), got {:?}",
+            expected.d(),
+            rp.inputs
+        ));
+    }
+    if rp.outputs != [tensor("imputed")] {
+        return Err(format!(
+            "outputs must be imputed, float32 [null, {}] (CONTRACT section 5), got {:?}",
+            expected.d(),
+            rp.outputs
+        ));
+    }
+    Ok(())
 }
 
 /// Reads a part's ONNX file and checks its digest against the manifest; returns the bytes.

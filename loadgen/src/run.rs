@@ -11,7 +11,8 @@ use std::{
 };
 
 use bytes::Bytes;
-use tokio::sync::mpsc;
+use tokio::{sync::mpsc, task::JoinHandle};
+use tonic::transport::Channel;
 
 use crate::{
     cli::{Mode, Protocol, Settings},
@@ -19,7 +20,7 @@ use crate::{
     grpc_client::{self, UnaryTarget},
     http_client::HttpTarget,
     poses::PoseSet,
-    record::{self, Recorder, Shared},
+    record::{self, Recorder, Shared as RecShared},
     report::{
         Achieved, Concurrency, Drift, Report, Requests, ScheduleReport, SettingsReport, window_line,
     },
@@ -41,155 +42,225 @@ pub struct Inputs {
     pub bodies: Bodies,
 }
 
+/// What the drivers of a run share.
+struct Shared {
+    /// The run's phases.
+    tl: Timeline,
+    /// The open-loop schedule (none in the closed loop).
+    schedule: Option<Schedule>,
+    /// The pre-encoded bodies.
+    bodies: Arc<[Bytes]>,
+    /// Answers and errors.
+    rec: RecShared,
+    /// Requests in flight.
+    flight: Arc<InFlight>,
+    /// Connections opened.
+    opened: Arc<AtomicU64>,
+}
+
+impl Shared {
+    /// Starts the open-loop ticker feeding `lanes` (one per driver).
+    fn start_ticker(
+        &self,
+        lanes: Vec<mpsc::UnboundedSender<schedule::Tick>>,
+    ) -> Result<(), String> {
+        let sch = self
+            .schedule
+            .ok_or("internal: no schedule in the closed loop")?;
+        schedule::spawn_ticker(sch, self.tl.measure_end, lanes)
+            .map(drop)
+            .map_err(|e| format!("cannot start the schedule timer: {e}"))
+    }
+}
+
 /// Runs the load and returns its report.
 pub async fn run(settings: Settings, inputs: Inputs) -> Result<Report, String> {
     let s = &settings;
-    let bodies: Arc<[Bytes]> = inputs.bodies.list.clone().into();
-    let t0 = Instant::now() + LEAD;
-    let tl = Timeline::new(t0, s.warmup, s.duration, s.timeout);
-    let rec: Shared = Arc::new(Mutex::new(Recorder::new(tl, s.report_interval.is_some())));
-    let flight = Arc::new(InFlight::default());
-    let opened = Arc::new(AtomicU64::new(0));
-
-    let samples = Arc::new(Mutex::new(Samples::default()));
-    let sampler = s.pid.map(|pid| {
-        lock(&samples).add(rss::read_kib(pid));
-        tokio::spawn(rss::sample_every_second(pid, samples.clone()))
-    });
-    let reporter = s.report_interval.map(|interval| {
-        println!(
-            "sdr-gain-load: soak windows every {} s after {} s of warm-up (requests counted when answered)",
-            interval.as_secs_f64(),
-            s.warmup.as_secs_f64()
-        );
-        tokio::spawn(windows(rec.clone(), tl, interval, s.pid))
-    });
-
-    let schedule = match s.mode {
-        Mode::Open { rate, .. } => Some(Schedule::new(tl.t0, rate)),
-        Mode::Closed { .. } => None,
+    let tl = Timeline::new(Instant::now() + LEAD, s.warmup, s.duration, s.timeout);
+    let shared = Shared {
+        tl,
+        schedule: match s.mode {
+            Mode::Open { rate, .. } => Some(Schedule::new(tl.t0, rate)),
+            Mode::Closed { .. } => None,
+        },
+        bodies: inputs.bodies.list.clone().into(),
+        rec: Arc::new(Mutex::new(Recorder::new(tl, s.report_interval.is_some()))),
+        flight: Arc::new(InFlight::default()),
+        opened: Arc::new(AtomicU64::new(0)),
     };
-    let start_ticker = |lanes: Vec<mpsc::UnboundedSender<schedule::Tick>>| -> Result<(), String> {
-        let sch = schedule.ok_or("internal: no schedule in the closed loop")?;
-        schedule::spawn_ticker(sch, tl.measure_end, lanes)
-            .map(drop)
-            .map_err(|e| format!("cannot start the schedule timer: {e}"))
-    };
+    let monitors = Monitors::start(s, &shared);
+    drive(s, &shared).await?;
+    let rss = monitors.finish(s, &shared).await;
+    Ok(report(s, &inputs, &shared, rss))
+}
 
-    match (s.protocol, s.mode) {
-        (Protocol::Http, mode) => {
+/// The memory sampler and the soak-window reporter of a run.
+struct Monitors {
+    /// VmRSS samples of the server.
+    samples: Arc<Mutex<Samples>>,
+    /// The sampler task (with `--pid`).
+    sampler: Option<JoinHandle<()>>,
+    /// The window reporter task (with `--report-interval`).
+    reporter: Option<JoinHandle<()>>,
+}
+
+impl Monitors {
+    /// Starts sampling the server's memory (`--pid`) and closing soak windows
+    /// (`--report-interval`).
+    fn start(s: &Settings, shared: &Shared) -> Monitors {
+        let samples = Arc::new(Mutex::new(Samples::default()));
+        let sampler = s.pid.map(|pid| {
+            lock(&samples).add(rss::read_kib(pid));
+            tokio::spawn(rss::sample_every_second(pid, samples.clone()))
+        });
+        let reporter = s.report_interval.map(|interval| {
+            println!(
+                "sdr-gain-load: soak windows every {} s after {} s of warm-up (requests counted when answered)",
+                interval.as_secs_f64(),
+                s.warmup.as_secs_f64()
+            );
+            tokio::spawn(windows(shared.rec.clone(), shared.tl, interval, s.pid))
+        });
+        Monitors {
+            samples,
+            sampler,
+            reporter,
+        }
+    }
+
+    /// After the load: closes the last soak window, takes the last memory sample and stops
+    /// sampling; the memory report (with `--pid`).
+    async fn finish(self, s: &Settings, shared: &Shared) -> Option<RssReport> {
+        if let Some(r) = self.reporter {
+            let _ = r.await;
+        }
+        let end_rss = s.pid.map(rss::read_kib);
+        if let Some(interval) = s.report_interval {
+            let mut r = record::lock(&shared.rec);
+            let at = r
+                .window_started()
+                .map_or(shared.tl.measure_end, |w| w.max(shared.tl.measure_end));
+            r.finish_windows(
+                at,
+                interval / 2,
+                end_rss.as_ref().and_then(|x| x.clone().ok()).map(rss::mib),
+            );
+        }
+        if let Some(task) = self.sampler {
+            task.abort();
+        }
+        if let Some(sample) = end_rss {
+            lock(&self.samples).add(sample);
+        }
+        s.pid.map(|pid| RssReport::of(pid, &lock(&self.samples)))
+    }
+}
+
+/// Drives the chosen protocol in the chosen loop until the run is over.
+async fn drive(s: &Settings, shared: &Shared) -> Result<(), String> {
+    let connections = connections(s.mode);
+    match s.protocol {
+        Protocol::Http => {
             let url = s.http.clone().ok_or("internal: no HTTP target")?;
-            let limit = connections(mode);
-            let target = Arc::new(HttpTarget::new(
+            let target = HttpTarget::new(
                 url,
-                bodies,
-                limit,
+                shared.bodies.clone(),
+                connections,
                 s.timeout,
-                opened.clone(),
-            )?);
-            drive_unary(
-                target,
-                s,
-                mode,
-                rec.clone(),
-                flight.clone(),
-                tl,
-                start_ticker,
-            )
-            .await?;
-        }
-        (Protocol::Grpc, mode) => {
-            let (addr, authority) = s.grpc.clone().ok_or("internal: no gRPC target")?;
-            let channels = grpc_client::channels(
-                addr,
-                &authority,
-                connections(mode),
-                s.timeout,
-                opened.clone(),
+                shared.opened.clone(),
             )?;
-            let target = Arc::new(UnaryTarget::new(channels, bodies)?);
-            drive_unary(
-                target,
-                s,
-                mode,
-                rec.clone(),
-                flight.clone(),
-                tl,
-                start_ticker,
-            )
-            .await?;
+            drive_unary(Arc::new(target), s, shared).await
         }
-        (Protocol::GrpcStream, mode) => {
-            let (addr, authority) = s.grpc.clone().ok_or("internal: no gRPC target")?;
-            let channels = grpc_client::channels(
-                addr,
-                &authority,
-                connections(mode),
-                s.timeout,
-                opened.clone(),
-            )?;
-            let mut lanes = Vec::new();
-            let mut tasks = Vec::new();
-            for (i, channel) in channels.into_iter().enumerate() {
-                let feed = match mode {
-                    Mode::Open { .. } => {
-                        let (tx, rx) = mpsc::unbounded_channel();
-                        lanes.push(tx);
-                        Feed::Open(rx)
-                    }
-                    Mode::Closed { depth, .. } => Feed::Closed(depth),
-                };
-                let conn = StreamConn {
-                    channel,
-                    bodies: bodies.clone(),
-                    first_body: i,
-                    body_stride: connections(mode),
-                    rec: rec.clone(),
-                    timeline: tl,
-                    timeout: s.timeout,
-                    flight: flight.clone(),
-                };
-                tasks.push(tokio::spawn(stream::run(conn, feed)));
-            }
-            if matches!(mode, Mode::Open { .. }) {
-                start_ticker(lanes)?;
-            }
-            for t in tasks {
-                if let Err(e) = t.await {
-                    eprintln!("sdr-gain-load: a stream task failed: {e}");
-                }
-            }
+        Protocol::Grpc => {
+            let channels = grpc_channels(s, shared)?;
+            let target = UnaryTarget::new(channels, shared.bodies.clone())?;
+            drive_unary(Arc::new(target), s, shared).await
+        }
+        Protocol::GrpcStream => drive_streams(grpc_channels(s, shared)?, s, shared).await,
+    }
+}
+
+/// One gRPC channel per connection of the run.
+fn grpc_channels(s: &Settings, shared: &Shared) -> Result<Vec<Channel>, String> {
+    let (addr, authority) = s.grpc.clone().ok_or("internal: no gRPC target")?;
+    grpc_client::channels(
+        addr,
+        &authority,
+        connections(s.mode),
+        s.timeout,
+        shared.opened.clone(),
+    )
+}
+
+/// Open or closed loop for a one-answer-per-request protocol.
+async fn drive_unary<T: unary::Unary>(
+    target: Arc<T>,
+    s: &Settings,
+    shared: &Shared,
+) -> Result<(), String> {
+    let (rec, flight, tl) = (shared.rec.clone(), shared.flight.clone(), shared.tl);
+    match s.mode {
+        Mode::Open { .. } => {
+            let (tx, rx) = mpsc::unbounded_channel();
+            shared.start_ticker(vec![tx])?;
+            unary::open_loop(target, rx, rec, s.timeout, flight, tl).await;
+        }
+        Mode::Closed { connections, depth } => {
+            unary::closed_loop(target, connections, depth, rec, s.timeout, flight, tl).await;
         }
     }
+    Ok(())
+}
 
-    if let Some(r) = reporter {
-        let _ = r.await;
+/// One pipelined stream per channel, fed by the schedule (open loop) or kept `depth` deep
+/// (closed loop).
+async fn drive_streams(
+    channels: Vec<Channel>,
+    s: &Settings,
+    shared: &Shared,
+) -> Result<(), String> {
+    let mut lanes = Vec::new();
+    let mut tasks = Vec::new();
+    for (i, channel) in channels.into_iter().enumerate() {
+        let feed = match s.mode {
+            Mode::Open { .. } => {
+                let (tx, rx) = mpsc::unbounded_channel();
+                lanes.push(tx);
+                Feed::Open(rx)
+            }
+            Mode::Closed { depth, .. } => Feed::Closed(depth),
+        };
+        let conn = StreamConn {
+            channel,
+            bodies: shared.bodies.clone(),
+            first_body: i,
+            body_stride: connections(s.mode),
+            rec: shared.rec.clone(),
+            timeline: shared.tl,
+            timeout: s.timeout,
+            flight: shared.flight.clone(),
+        };
+        tasks.push(tokio::spawn(stream::run(conn, feed)));
     }
-    let end_rss = s.pid.map(rss::read_kib);
-    if let Some(interval) = s.report_interval {
-        let mut r = record::lock(&rec);
-        let at = r
-            .window_started()
-            .map_or(tl.measure_end, |w| w.max(tl.measure_end));
-        r.finish_windows(
-            at,
-            interval / 2,
-            end_rss.as_ref().and_then(|x| x.clone().ok()).map(rss::mib),
-        );
+    if matches!(s.mode, Mode::Open { .. }) {
+        shared.start_ticker(lanes)?;
     }
-    if let Some(task) = sampler {
-        task.abort();
+    for t in tasks {
+        if let Err(e) = t.await {
+            eprintln!("sdr-gain-load: a stream task failed: {e}");
+        }
     }
-    if let Some(sample) = end_rss {
-        lock(&samples).add(sample);
-    }
+    Ok(())
+}
 
-    let totals = record::lock(&rec).totals();
+/// The report of a finished run.
+fn report(s: &Settings, inputs: &Inputs, shared: &Shared, rss_report: Option<RssReport>) -> Report {
+    let tl = shared.tl;
+    let totals = record::lock(&shared.rec).totals();
     let errors: u64 = totals.errors.values().sum();
     let sent = totals.ok + errors;
     let seconds = s.duration.as_secs_f64();
     let k = inputs.bodies.poses_per_request;
-    let rss_report = s.pid.map(|pid| RssReport::of(pid, &lock(&samples)));
     let drift = Drift::of(&totals.windows, rss_report.as_ref().and_then(|r| r.growth));
     let (rate, connections, depth) = match s.mode {
         Mode::Open { rate, connections } => (Some(rate), connections, None),
@@ -200,7 +271,7 @@ pub async fn run(settings: Settings, inputs: Inputs) -> Result<Report, String> {
         (None, Some((_, authority))) => format!("grpc://{authority}"),
         (None, None) => String::new(),
     };
-    Ok(Report {
+    Report {
         label: s.label.clone(),
         settings: SettingsReport {
             protocol: s.protocol,
@@ -223,7 +294,8 @@ pub async fn run(settings: Settings, inputs: Inputs) -> Result<Report, String> {
             report_interval_s: s.report_interval.map(|d| d.as_secs_f64()),
         },
         requests: Requests {
-            scheduled: schedule
+            scheduled: shared
+                .schedule
                 .map(|sch| sch.count_before(tl.measure_end) - sch.count_before(tl.measure_start)),
             sent,
             ok: totals.ok,
@@ -239,19 +311,19 @@ pub async fn run(settings: Settings, inputs: Inputs) -> Result<Report, String> {
         },
         latency_us: totals.latency,
         latency_all_us: totals.all_latency,
-        schedule: schedule.map(|_| ScheduleReport {
+        schedule: shared.schedule.map(|_| ScheduleReport {
             fell_behind: totals.late * 100 > totals.lag.count,
             lag_us: totals.lag,
             late_over_1ms: totals.late,
         }),
         concurrency: Concurrency {
-            peak_in_flight: flight.peak(),
-            connections_opened: opened.load(Ordering::Relaxed),
+            peak_in_flight: shared.flight.peak(),
+            connections_opened: shared.opened.load(Ordering::Relaxed),
         },
         rss_mib: rss_report,
         windows: totals.windows,
         drift,
-    })
+    }
 }
 
 fn round1(v: f64) -> f64 {
@@ -262,31 +334,8 @@ fn lock(samples: &Mutex<Samples>) -> std::sync::MutexGuard<'_, Samples> {
     samples.lock().unwrap_or_else(|p| p.into_inner())
 }
 
-/// Open or closed loop for a one-answer-per-request protocol.
-async fn drive_unary<T: unary::Unary>(
-    target: Arc<T>,
-    s: &Settings,
-    mode: Mode,
-    rec: Shared,
-    flight: Arc<InFlight>,
-    tl: Timeline,
-    start_ticker: impl FnOnce(Vec<mpsc::UnboundedSender<schedule::Tick>>) -> Result<(), String>,
-) -> Result<(), String> {
-    match mode {
-        Mode::Open { .. } => {
-            let (tx, rx) = mpsc::unbounded_channel();
-            start_ticker(vec![tx])?;
-            unary::open_loop(target, rx, rec, s.timeout, flight, tl).await;
-        }
-        Mode::Closed { connections, depth } => {
-            unary::closed_loop(target, connections, depth, rec, s.timeout, flight, tl).await;
-        }
-    }
-    Ok(())
-}
-
 /// Soak mode: closes a window every `interval` of the measurement and prints it.
-async fn windows(rec: Shared, tl: Timeline, interval: Duration, pid: Option<u32>) {
+async fn windows(rec: RecShared, tl: Timeline, interval: Duration, pid: Option<u32>) {
     let mut k = 1u32;
     loop {
         let at = tl.measure_start + interval * k;
