@@ -617,169 +617,153 @@ enum DrainOutcome {
     Lost(String),
 }
 
-/// SIGTERM while HTTP, gRPC unary and gRPC stream callers keep the queue full: every admitted
-/// request is answered, readiness (HTTP and gRPC health) goes false while the listener still
-/// accepts, new work is refused with 503 / UNAVAILABLE, and the process exits 0 well within
-/// the drain timeout.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn sigterm_under_load_answers_admitted_work_then_exits_zero() {
-    let _serial = SERIAL.lock().await;
-    const POSES: usize = 512;
-    const DRAIN_TIMEOUT: Duration = Duration::from_secs(5);
-    // One pose per session run: a request is ~1000 session runs, so work is really queued
-    // and in flight when the signal comes.
-    let mut server = Spawned::start(&[
-        "--max-batch",
-        "1",
-        "--drain-timeout-ms",
-        &DRAIN_TIMEOUT.as_millis().to_string(),
-    ]);
-    let url = format!("http://{}/v1/complete", server.http);
-    let signalled = Arc::new(AtomicBool::new(false));
-    let body = Bytes::from(json_body(POSES, BOTH));
+/// Poses per request of the drain load.
+const DRAIN_POSES: usize = 512;
 
-    // Four HTTP callers and two gRPC unary callers, closed loop; each stops at its first
-    // refusal or once the signal has been sent.
-    let mut workers: Vec<JoinHandle<Vec<DrainOutcome>>> = Vec::new();
-    for _ in 0..4 {
-        let (client, url, body, signalled) =
-            (http_client(), url.clone(), body.clone(), signalled.clone());
-        workers.push(tokio::spawn(async move {
-            let mut out = Vec::new();
-            while !signalled.load(Ordering::Acquire) {
-                let r = client
-                    .post(&url)
-                    .header("content-type", "application/json")
-                    .body(body.clone())
-                    .send()
-                    .await;
-                let o = match r {
-                    Err(e) => DrainOutcome::Lost(format!("HTTP: {e}")),
-                    Ok(r) => {
-                        let status = r.status();
-                        match r.json::<Value>().await {
-                            Err(e) => DrainOutcome::Lost(format!("HTTP {status} body: {e}")),
-                            Ok(v)
-                                if status == StatusCode::OK
-                                    && v["poses"].as_array().map(Vec::len) == Some(POSES) =>
-                            {
-                                DrainOutcome::Answered(Instant::now())
-                            }
-                            Ok(v)
-                                if status == StatusCode::SERVICE_UNAVAILABLE
-                                    && v["error"]["code"] == "shutting_down" =>
-                            {
-                                DrainOutcome::Refused
-                            }
-                            Ok(v) => DrainOutcome::Lost(format!("HTTP {status}: {v:.200}")),
-                        }
-                    }
-                };
-                let stop = !matches!(o, DrainOutcome::Answered(_));
-                out.push(o);
-                if stop {
-                    break;
-                }
-            }
-            out
-        }));
+/// Runs `call` in a closed loop until the signal has been sent or its first outcome other
+/// than an answer; every outcome.
+async fn drain_caller<F: Future<Output = DrainOutcome>>(
+    signalled: Arc<AtomicBool>,
+    mut call: impl FnMut() -> F,
+) -> Vec<DrainOutcome> {
+    let mut out = Vec::new();
+    while !signalled.load(Ordering::Acquire) {
+        let o = call().await;
+        let stop = !matches!(o, DrainOutcome::Answered(_));
+        out.push(o);
+        if stop {
+            break;
+        }
     }
-    for _ in 0..2 {
-        let mut c = grpc_client(server.grpc).await;
-        let signalled = signalled.clone();
-        workers.push(tokio::spawn(async move {
-            let mut out = Vec::new();
-            while !signalled.load(Ordering::Acquire) {
-                let o = match c.complete(pb_copies(POSES, BOTH)).await {
-                    Ok(r) if r.get_ref().poses.len() == POSES => {
-                        DrainOutcome::Answered(Instant::now())
-                    }
-                    Ok(r) => DrainOutcome::Lost(format!("{} poses", r.get_ref().poses.len())),
-                    Err(s) if s.code() == Code::Unavailable => DrainOutcome::Refused,
-                    Err(s) => DrainOutcome::Lost(format!("gRPC: {s:?}")),
-                };
-                let stop = !matches!(o, DrainOutcome::Answered(_));
-                out.push(o);
-                if stop {
-                    break;
-                }
-            }
-            out
-        }));
-    }
-    // A stream with two frames in flight at all times, until the signal.
-    let stream_worker = {
-        let mut c = grpc_client(server.grpc).await;
-        let signalled = signalled.clone();
-        tokio::spawn(async move {
-            let (tx, rx) = mpsc::channel(4);
-            let mut answers = c
-                .complete_stream(ReceiverStream::new(rx))
-                .await
-                .expect("stream")
-                .into_inner();
-            let frame = |id| CompleteStreamRequest {
-                frame_id: id,
-                request: Some(pb_copies(POSES / 4, BOTH)),
-            };
-            let mut sent = 0u64;
-            for _ in 0..2 {
-                tx.send(frame(sent)).await.unwrap();
-                sent += 1;
-            }
-            let mut got: Vec<(u64, Result<(), i32>, Instant)> = Vec::new();
-            let end = loop {
-                match answers.message().await {
-                    Ok(Some(a)) => {
-                        let r = match a.result {
-                            Some(FrameResult::Response(r)) if r.poses.len() == POSES / 4 => Ok(()),
-                            Some(FrameResult::Error(e)) => Err(e.code),
-                            other => panic!("frame {}: {other:?}", a.frame_id),
-                        };
-                        got.push((a.frame_id, r, Instant::now()));
-                        if !signalled.load(Ordering::Acquire) && tx.send(frame(sent)).await.is_ok()
-                        {
-                            sent += 1;
-                        }
-                    }
-                    Ok(None) => break Ok(()),
-                    Err(s) => break Err(s),
-                }
-            };
-            drop(tx);
-            (sent, got, end)
-        })
+    out
+}
+
+/// One `POST /v1/complete` of the drain load.
+async fn drain_http_call(client: &Client, url: &str, body: Bytes) -> DrainOutcome {
+    let r = client
+        .post(url)
+        .header("content-type", "application/json")
+        .body(body)
+        .send()
+        .await;
+    let r = match r {
+        Err(e) => return DrainOutcome::Lost(format!("HTTP: {e}")),
+        Ok(r) => r,
     };
-
-    // A readiness / refusal probe on fresh connections, plus gRPC health on one channel.
-    let mut health = HealthClient::new(channel(server.grpc).await);
-
-    // Let the load run, then signal while at least four requests' poses are admitted.
-    tokio::time::sleep(Duration::from_millis(500)).await;
-    metrics_until(
-        server.http,
-        Duration::from_secs(10),
-        "queued work before the signal",
-        |t| metric_of(t, QUEUE_DEPTH) >= (4 * POSES) as f64,
-    )
-    .await;
-    let rss = server.rss_kib();
-    signalled.store(true, Ordering::Release);
-    let killed = Instant::now();
-    server.sigterm();
-
-    #[derive(Debug, PartialEq, Clone, Copy)]
-    enum Probe {
-        Ready,
-        Draining,
-        Closed,
-        Other,
+    let status = r.status();
+    match r.json::<Value>().await {
+        Err(e) => DrainOutcome::Lost(format!("HTTP {status} body: {e}")),
+        Ok(v)
+            if status == StatusCode::OK
+                && v["poses"].as_array().map(Vec::len) == Some(DRAIN_POSES) =>
+        {
+            DrainOutcome::Answered(Instant::now())
+        }
+        Ok(v)
+            if status == StatusCode::SERVICE_UNAVAILABLE
+                && v["error"]["code"] == "shutting_down" =>
+        {
+            DrainOutcome::Refused
+        }
+        Ok(v) => DrainOutcome::Lost(format!("HTTP {status}: {v:.200}")),
     }
+}
+
+/// One unary `Complete` of the drain load.
+async fn drain_grpc_call(c: &mut PoseCompletionClient<Channel>) -> DrainOutcome {
+    match c.complete(pb_copies(DRAIN_POSES, BOTH)).await {
+        Ok(r) if r.get_ref().poses.len() == DRAIN_POSES => DrainOutcome::Answered(Instant::now()),
+        Ok(r) => DrainOutcome::Lost(format!("{} poses", r.get_ref().poses.len())),
+        Err(s) if s.code() == Code::Unavailable => DrainOutcome::Refused,
+        Err(s) => DrainOutcome::Lost(format!("gRPC: {s:?}")),
+    }
+}
+
+/// What the stream of the drain load saw: frames sent, the answers (frame id, result or
+/// error code, when) and how the stream ended.
+type StreamSeen = (
+    u64,
+    Vec<(u64, Result<(), i32>, Instant)>,
+    Result<(), tonic::Status>,
+);
+
+/// A stream with two frames in flight at all times, until the signal.
+async fn drain_stream(
+    mut c: PoseCompletionClient<Channel>,
+    signalled: Arc<AtomicBool>,
+) -> StreamSeen {
+    let (tx, rx) = mpsc::channel(4);
+    let mut answers = c
+        .complete_stream(ReceiverStream::new(rx))
+        .await
+        .expect("stream")
+        .into_inner();
+    let frame = |id| CompleteStreamRequest {
+        frame_id: id,
+        request: Some(pb_copies(DRAIN_POSES / 4, BOTH)),
+    };
+    let mut sent = 0u64;
+    for _ in 0..2 {
+        tx.send(frame(sent)).await.unwrap();
+        sent += 1;
+    }
+    let mut got: Vec<(u64, Result<(), i32>, Instant)> = Vec::new();
+    let end = loop {
+        match answers.message().await {
+            Ok(Some(a)) => {
+                let r = match a.result {
+                    Some(FrameResult::Response(r)) if r.poses.len() == DRAIN_POSES / 4 => Ok(()),
+                    Some(FrameResult::Error(e)) => Err(e.code),
+                    other => panic!("frame {}: {other:?}", a.frame_id),
+                };
+                got.push((a.frame_id, r, Instant::now()));
+                if !signalled.load(Ordering::Acquire) && tx.send(frame(sent)).await.is_ok() {
+                    sent += 1;
+                }
+            }
+            Ok(None) => break Ok(()),
+            Err(s) => break Err(s),
+        }
+    };
+    drop(tx);
+    (sent, got, end)
+}
+
+/// What the readiness probe saw.
+#[derive(Debug, PartialEq, Clone, Copy)]
+enum Probe {
+    Ready,
+    Draining,
+    Closed,
+    Other,
+}
+
+/// What was seen from outside while the server drained.
+struct DrainProbes {
+    /// Each readiness probe and when (after the signal).
+    probes: Vec<(Probe, Duration)>,
+    /// New requests refused with 503 while draining.
+    posts_refused: usize,
+    /// gRPC health checks answered NOT_SERVING while draining.
+    health_not_serving: usize,
+}
+
+/// From the signal until the HTTP listener closes: readiness on fresh connections and, while
+/// draining, a new request and gRPC health.
+async fn probe_drain(
+    server: &Spawned,
+    health: &mut HealthClient<Channel>,
+    killed: Instant,
+    drain_timeout: Duration,
+) -> DrainProbes {
     let probe_client = fresh_connection_client();
+    let url = format!("http://{}/v1/complete", server.http);
     let small = json_body(1, BOTH);
-    let mut probes: Vec<(Probe, Duration)> = Vec::new();
-    let mut posts_refused = 0;
-    let mut health_not_serving = 0;
+    let mut seen = DrainProbes {
+        probes: Vec::new(),
+        posts_refused: 0,
+        health_not_serving: 0,
+    };
     loop {
         let p = match probe_client
             .get(format!("http://{}/readyz", server.http))
@@ -792,9 +776,9 @@ async fn sigterm_under_load_answers_admitted_work_then_exits_zero() {
             Err(e) if e.is_connect() => Probe::Closed,
             Err(_) => Probe::Other,
         };
-        probes.push((p, killed.elapsed()));
+        seen.probes.push((p, killed.elapsed()));
         if p == Probe::Closed {
-            break;
+            return seen;
         }
         if p == Probe::Draining {
             if let Ok(r) = probe_client
@@ -805,7 +789,7 @@ async fn sigterm_under_load_answers_admitted_work_then_exits_zero() {
                 .await
                 && r.status() == StatusCode::SERVICE_UNAVAILABLE
             {
-                posts_refused += 1;
+                seen.posts_refused += 1;
             }
             if let Ok(r) = health
                 .check(HealthCheckRequest {
@@ -814,75 +798,48 @@ async fn sigterm_under_load_answers_admitted_work_then_exits_zero() {
                 .await
                 && r.get_ref().status == 2
             {
-                health_not_serving += 1;
+                seen.health_not_serving += 1;
             }
         }
         assert!(
-            killed.elapsed() < DRAIN_TIMEOUT + Duration::from_secs(5),
+            killed.elapsed() < drain_timeout + Duration::from_secs(5),
             "the HTTP listener is still open {:?} after SIGTERM",
             killed.elapsed()
         );
     }
-    let status = server
-        .wait_exit(DRAIN_TIMEOUT + Duration::from_secs(5))
-        .await;
-    let exited = killed.elapsed();
+}
 
-    let mut answered_after_signal = 0;
-    let mut answered = 0;
-    let mut refused = 0;
-    let mut lost = Vec::new();
+/// The unary callers' outcomes, counted.
+#[derive(Default)]
+struct UnaryTally {
+    answered: usize,
+    answered_after_signal: usize,
+    refused: usize,
+    lost: Vec<String>,
+}
+
+async fn tally_unary(workers: Vec<JoinHandle<Vec<DrainOutcome>>>, killed: Instant) -> UnaryTally {
+    let mut t = UnaryTally::default();
     for w in workers {
         for o in w.await.unwrap() {
             match o {
                 DrainOutcome::Answered(at) => {
-                    answered += 1;
+                    t.answered += 1;
                     if at > killed {
-                        answered_after_signal += 1;
+                        t.answered_after_signal += 1;
                     }
                 }
-                DrainOutcome::Refused => refused += 1,
-                DrainOutcome::Lost(e) => lost.push(e),
+                DrainOutcome::Refused => t.refused += 1,
+                DrainOutcome::Lost(e) => t.lost.push(e),
             }
         }
     }
-    let (sent, frames, end) = stream_worker.await.unwrap();
-    let first_draining = probes.iter().find(|p| p.0 == Probe::Draining).map(|p| p.1);
-    let first_closed = probes.iter().find(|p| p.0 == Probe::Closed).map(|p| p.1);
-    let drained_in_ms = server
-        .logs()
-        .iter()
-        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
-        .find(|v| v["message"] == "stopped")
-        .and_then(|v| v["drained_in_ms"].as_u64());
-    println!(
-        "SIGTERM with ≥ {} poses queued (server VmRSS {:.1} MiB): unary {answered} answered \
-         ({answered_after_signal} of them after the signal), {refused} refused; stream {} of \
-         {sent} frames answered, ended with {:?}",
-        4 * POSES,
-        mib(rss),
-        frames.len(),
-        end.as_ref().map_err(|s| s.code())
-    );
-    println!(
-        "readiness 503 first seen {:.1} ms after SIGTERM, listener closed at {:.1} ms; \
-         {} readiness probes ({} draining), {posts_refused} new requests refused with 503, gRPC \
-         health NOT_SERVING {health_not_serving}×; exit {status:?} {:.1} ms after SIGTERM \
-         (server: drained in {drained_in_ms:?} ms; drain timeout {DRAIN_TIMEOUT:?})",
-        first_draining.map(ms).unwrap_or(f64::NAN),
-        first_closed.map(ms).unwrap_or(f64::NAN),
-        probes.len(),
-        probes.iter().filter(|p| p.0 == Probe::Draining).count(),
-        ms(exited)
-    );
+    t
+}
 
-    assert!(lost.is_empty(), "admitted requests lost: {lost:?}");
-    assert!(
-        answered_after_signal >= 1,
-        "work admitted before the signal was answered after it"
-    );
-    // The stream: every frame read is answered in order (with its result, or UNAVAILABLE
-    // when read after the drain began), then the stream ends with UNAVAILABLE.
+/// The stream: every frame read is answered in order (with its result, or UNAVAILABLE when
+/// read after the drain began), then the stream ends with UNAVAILABLE.
+fn assert_stream_drained((sent, frames, end): &StreamSeen) {
     for (i, (id, r, _)) in frames.iter().enumerate() {
         assert_eq!(*id, i as u64, "stream answers in order, none skipped");
         assert!(
@@ -891,15 +848,22 @@ async fn sigterm_under_load_answers_admitted_work_then_exits_zero() {
         );
     }
     assert!(
-        frames.len() as u64 + 2 >= sent,
+        frames.len() as u64 + 2 >= *sent,
         "only the (at most two) frames in flight may go unread: {} of {sent} answered",
         frames.len()
     );
-    match &end {
+    match end {
         Err(s) => assert_eq!(s.code(), Code::Unavailable, "{s:?}"),
         Ok(()) => panic!("the stream ends with UNAVAILABLE, not OK"),
     }
-    // Readiness goes false before the listener closes, and never comes back.
+}
+
+/// Readiness goes false before the listener closes, and never comes back; new work and gRPC
+/// health see the drain.
+fn assert_readiness_drained(seen: &DrainProbes) {
+    let probes = &seen.probes;
+    let first_draining = probes.iter().find(|p| p.0 == Probe::Draining).map(|p| p.1);
+    let first_closed = probes.iter().find(|p| p.0 == Probe::Closed).map(|p| p.1);
     let (Some(d), Some(c)) = (first_draining, first_closed) else {
         panic!("readiness never seen draining before the listener closed: {probes:?}")
     };
@@ -911,13 +875,128 @@ async fn sigterm_under_load_answers_admitted_work_then_exits_zero() {
     );
     assert_eq!(probes[flipped].0, Probe::Draining, "{probes:?}");
     assert!(
-        posts_refused >= 1,
+        seen.posts_refused >= 1,
         "new work was refused with 503 while draining"
     );
     assert!(
-        health_not_serving >= 1,
+        seen.health_not_serving >= 1,
         "gRPC health was NOT_SERVING while draining"
     );
+}
+
+/// SIGTERM while HTTP, gRPC unary and gRPC stream callers keep the queue full: every admitted
+/// request is answered, readiness (HTTP and gRPC health) goes false while the listener still
+/// accepts, new work is refused with 503 / UNAVAILABLE, and the process exits 0 well within
+/// the drain timeout.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_under_load_answers_admitted_work_then_exits_zero() {
+    let _serial = SERIAL.lock().await;
+    const DRAIN_TIMEOUT: Duration = Duration::from_secs(5);
+    // One pose per session run: a request is ~1000 session runs, so work is really queued
+    // and in flight when the signal comes.
+    let mut server = Spawned::start(&[
+        "--max-batch",
+        "1",
+        "--drain-timeout-ms",
+        &DRAIN_TIMEOUT.as_millis().to_string(),
+    ]);
+    let url = format!("http://{}/v1/complete", server.http);
+    let signalled = Arc::new(AtomicBool::new(false));
+    let body = Bytes::from(json_body(DRAIN_POSES, BOTH));
+
+    // Four HTTP callers and two gRPC unary callers, closed loop; each stops at its first
+    // refusal or once the signal has been sent.
+    let mut workers: Vec<JoinHandle<Vec<DrainOutcome>>> = Vec::new();
+    for _ in 0..4 {
+        let (client, url, body) = (http_client(), url.clone(), body.clone());
+        workers.push(tokio::spawn(drain_caller(signalled.clone(), move || {
+            let (client, url, body) = (client.clone(), url.clone(), body.clone());
+            async move { drain_http_call(&client, &url, body).await }
+        })));
+    }
+    for _ in 0..2 {
+        let c = grpc_client(server.grpc).await;
+        workers.push(tokio::spawn(drain_caller(signalled.clone(), move || {
+            let mut c = c.clone();
+            async move { drain_grpc_call(&mut c).await }
+        })));
+    }
+    let stream_worker = tokio::spawn(drain_stream(
+        grpc_client(server.grpc).await,
+        signalled.clone(),
+    ));
+    // gRPC health on one channel, for the probe.
+    let mut health = HealthClient::new(channel(server.grpc).await);
+
+    // Let the load run, then signal while at least four requests' poses are admitted.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    metrics_until(
+        server.http,
+        Duration::from_secs(10),
+        "queued work before the signal",
+        |t| metric_of(t, QUEUE_DEPTH) >= (4 * DRAIN_POSES) as f64,
+    )
+    .await;
+    let rss = server.rss_kib();
+    signalled.store(true, Ordering::Release);
+    let killed = Instant::now();
+    server.sigterm();
+
+    let seen = probe_drain(&server, &mut health, killed, DRAIN_TIMEOUT).await;
+    let status = server
+        .wait_exit(DRAIN_TIMEOUT + Duration::from_secs(5))
+        .await;
+    let exited = killed.elapsed();
+    let unary = tally_unary(workers, killed).await;
+    let stream = stream_worker.await.unwrap();
+
+    let probes = &seen.probes;
+    let first_draining = probes.iter().find(|p| p.0 == Probe::Draining).map(|p| p.1);
+    let first_closed = probes.iter().find(|p| p.0 == Probe::Closed).map(|p| p.1);
+    let drained_in_ms = server
+        .logs()
+        .iter()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .find(|v| v["message"] == "stopped")
+        .and_then(|v| v["drained_in_ms"].as_u64());
+    println!(
+        "SIGTERM with ≥ {} poses queued (server VmRSS {:.1} MiB): unary {} answered \
+         ({} of them after the signal), {} refused; stream {} of \
+         {} frames answered, ended with {:?}",
+        4 * DRAIN_POSES,
+        mib(rss),
+        unary.answered,
+        unary.answered_after_signal,
+        unary.refused,
+        stream.1.len(),
+        stream.0,
+        stream.2.as_ref().map_err(|s| s.code())
+    );
+    println!(
+        "readiness 503 first seen {:.1} ms after SIGTERM, listener closed at {:.1} ms; \
+         {} readiness probes ({} draining), {} new requests refused with 503, gRPC \
+         health NOT_SERVING {}×; exit {status:?} {:.1} ms after SIGTERM \
+         (server: drained in {drained_in_ms:?} ms; drain timeout {DRAIN_TIMEOUT:?})",
+        first_draining.map(ms).unwrap_or(f64::NAN),
+        first_closed.map(ms).unwrap_or(f64::NAN),
+        probes.len(),
+        probes.iter().filter(|p| p.0 == Probe::Draining).count(),
+        seen.posts_refused,
+        seen.health_not_serving,
+        ms(exited)
+    );
+
+    assert!(
+        unary.lost.is_empty(),
+        "admitted requests lost: {:?}",
+        unary.lost
+    );
+    assert!(
+        unary.answered_after_signal >= 1,
+        "work admitted before the signal was answered after it"
+    );
+    assert_stream_drained(&stream);
+    assert_readiness_drained(&seen);
     let status = status.unwrap_or_else(|| panic!("still running {exited:?} after SIGTERM"));
     assert_eq!(status.code(), Some(0), "exit status {status}");
     assert!(exited < DRAIN_TIMEOUT, "exited {exited:?} after SIGTERM");
