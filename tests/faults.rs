@@ -347,6 +347,112 @@ impl Tally {
     }
 }
 
+/// Closed loop for `secs`: four callers (three HTTP, one gRPC) back to back.
+async fn closed_loop(target: &Target, secs: f64) -> Tally {
+    let workers: Vec<JoinHandle<Tally>> = (0..4)
+        .map(|w| {
+            let target = target.clone();
+            tokio::spawn(async move {
+                let mut tally = Tally::default();
+                let t = Instant::now();
+                let mut i = w;
+                while t.elapsed().as_secs_f64() < secs {
+                    let (grpc, o) = target.call(i).await;
+                    tally.add(grpc, o);
+                    i += 4;
+                }
+                tally
+            })
+        })
+        .collect();
+    let mut tally = Tally::default();
+    for w in workers {
+        tally.merge(w.await.unwrap());
+    }
+    tally
+}
+
+/// Open loop at `rate` for `secs`: requests are started on schedule whether or not earlier
+/// ones are answered. The requests (to be awaited) and how long offering them took.
+async fn open_loop(
+    target: &Target,
+    rate: f64,
+    secs: f64,
+) -> (Vec<JoinHandle<(bool, Outcome)>>, f64) {
+    let total = (rate * secs).round() as usize;
+    let mut offered: Vec<JoinHandle<(bool, Outcome)>> = Vec::with_capacity(total);
+    let started = Instant::now();
+    while offered.len() < total {
+        let due = ((started.elapsed().as_secs_f64() * rate) as usize).clamp(1, total);
+        while offered.len() < due {
+            let target = target.clone();
+            let i = offered.len();
+            offered.push(tokio::spawn(async move { target.call(i).await }));
+        }
+        tokio::time::sleep(Duration::from_millis(1)).await;
+    }
+    (offered, started.elapsed().as_secs_f64())
+}
+
+/// After the load has dropped the service must be back at once: sequential requests until
+/// the first success (the tail of the burst may still fill the queue for a moment), then
+/// every one of 20 more must succeed promptly. The requests until the first success, when it
+/// came (after `load_stopped`), and the latencies of the 20.
+async fn recover(target: &Target, load_stopped: Instant) -> (Tally, Duration, Vec<Duration>) {
+    let mut recovery = Tally::default();
+    let recovered_after = loop {
+        let o = target.http().await;
+        let ok = matches!(o, Outcome::Ok(_));
+        recovery.add(false, o);
+        if ok {
+            break load_stopped.elapsed();
+        }
+        assert!(
+            load_stopped.elapsed() < Duration::from_secs(5),
+            "not recovered 5 s after the load stopped: {recovery:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    };
+    let mut after = Vec::new();
+    for i in 0..20 {
+        match target.call(i).await.1 {
+            Outcome::Ok(d) => after.push(d),
+            other => panic!("after recovery, request {i}: {other:?}"),
+        }
+    }
+    (recovery, recovered_after, after)
+}
+
+/// The peak VmRSS of a process, sampled every 50 ms until stopped.
+struct RssPeak {
+    sampling: Arc<AtomicBool>,
+    task: JoinHandle<u64>,
+}
+
+impl RssPeak {
+    fn start(pid: u32) -> RssPeak {
+        let sampling = Arc::new(AtomicBool::new(true));
+        let task = {
+            let sampling = sampling.clone();
+            tokio::spawn(async move {
+                let mut peak = 0;
+                while sampling.load(Ordering::Acquire) {
+                    peak = peak.max(common::process::rss_kib(pid));
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                }
+                peak
+            })
+        };
+        RssPeak { sampling, task }
+    }
+
+    /// Stops sampling; the peak (KiB).
+    async fn stop(self) -> u64 {
+        self.sampling.store(false, Ordering::Release);
+        self.task.await.unwrap()
+    }
+}
+
 /// Offer 3× the capacity measured just before: the excess is refused at once, what is admitted
 /// is answered with bounded latency, memory stays bounded, and the service is back to normal as
 /// soon as the load stops. The server (real binary) runs one pose per session run on one
@@ -374,36 +480,10 @@ async fn overload_at_three_times_capacity_is_refused_at_once_and_recovers() {
     };
     let mut all = Tally::default();
 
-    // Closed loop: four callers (three HTTP, one gRPC) back to back. The first 300 ms warm
-    // up (connections, allocator) and are not counted.
-    let closed_loop = |secs: f64| {
-        let workers: Vec<JoinHandle<Tally>> = (0..4)
-            .map(|w| {
-                let target = target.clone();
-                tokio::spawn(async move {
-                    let mut tally = Tally::default();
-                    let t = Instant::now();
-                    let mut i = w;
-                    while t.elapsed().as_secs_f64() < secs {
-                        let (grpc, o) = target.call(i).await;
-                        tally.add(grpc, o);
-                        i += 4;
-                    }
-                    tally
-                })
-            })
-            .collect();
-        async move {
-            let mut tally = Tally::default();
-            for w in workers {
-                tally.merge(w.await.unwrap());
-            }
-            tally
-        }
-    };
-    all.merge(closed_loop(0.3).await);
+    // Closed loop. The first 300 ms warm up (connections, allocator) and are not counted.
+    all.merge(closed_loop(&target, 0.3).await);
     let measured = Instant::now();
-    let capacity_phase = closed_loop(1.5).await;
+    let capacity_phase = closed_loop(&target, 1.5).await;
     let capacity = capacity_phase.ok.len() as f64 / measured.elapsed().as_secs_f64();
     let mut closed_lat = capacity_phase.ok.clone();
     println!(
@@ -420,71 +500,20 @@ async fn overload_at_three_times_capacity_is_refused_at_once_and_recovers() {
         "capacity {capacity:.1}/s is implausibly low"
     );
 
-    // Open loop at 3× for 3 s: requests are started on schedule whether or not earlier ones
-    // are answered. VmRSS is sampled meanwhile.
+    // Open loop at 3× for 3 s, VmRSS sampled meanwhile; then the recovery.
     let rss_before = server.rss_kib();
-    let pid = server.pid();
-    let sampling = Arc::new(AtomicBool::new(true));
-    let sampler = {
-        let sampling = sampling.clone();
-        tokio::spawn(async move {
-            let mut peak = 0;
-            while sampling.load(Ordering::Acquire) {
-                peak = peak.max(common::process::rss_kib(pid));
-                tokio::time::sleep(Duration::from_millis(50)).await;
-            }
-            peak
-        })
-    };
-    let rate = 3.0 * capacity;
-    let secs = 3.0;
-    let total = (rate * secs).round() as usize;
-    let mut offered: Vec<JoinHandle<(bool, Outcome)>> = Vec::with_capacity(total);
-    let started = Instant::now();
-    while offered.len() < total {
-        let due = ((started.elapsed().as_secs_f64() * rate) as usize).clamp(1, total);
-        while offered.len() < due {
-            let target = target.clone();
-            let i = offered.len();
-            offered.push(tokio::spawn(async move { target.call(i).await }));
-        }
-        tokio::time::sleep(Duration::from_millis(1)).await;
-    }
-    let offer_secs = started.elapsed().as_secs_f64();
+    let sampler = RssPeak::start(server.pid());
+    let (offered, offer_secs) = open_loop(&target, 3.0 * capacity, 3.0).await;
     let load_stopped = Instant::now();
 
-    // Load has dropped: the service must be back at once. Sequential requests until the
-    // first success (the tail of the burst may still fill the queue for a moment), then
-    // every one of 20 more must succeed promptly.
-    let mut recovery = Tally::default();
-    let recovered_after = loop {
-        let o = target.http().await;
-        let ok = matches!(o, Outcome::Ok(_));
-        recovery.add(false, o);
-        if ok {
-            break load_stopped.elapsed();
-        }
-        assert!(
-            load_stopped.elapsed() < Duration::from_secs(5),
-            "not recovered 5 s after the load stopped: {recovery:?}"
-        );
-        tokio::time::sleep(Duration::from_millis(2)).await;
-    };
-    let mut after = Vec::new();
-    for i in 0..20 {
-        match target.call(i).await.1 {
-            Outcome::Ok(d) => after.push(d),
-            other => panic!("after recovery, request {i}: {other:?}"),
-        }
-    }
+    let (recovery, recovered_after, mut after) = recover(&target, load_stopped).await;
 
     let mut overload = Tally::default();
     for h in offered {
         let (grpc, o) = h.await.unwrap();
         overload.add(grpc, o);
     }
-    sampling.store(false, Ordering::Release);
-    let rss_peak = sampler.await.unwrap().max(rss_before);
+    let rss_peak = sampler.stop().await.max(rss_before);
     let rss_after = server.rss_kib();
 
     let n = overload.ok.len() + overload.refused.len() + overload.failed.len();
