@@ -2,17 +2,53 @@
 
 mod common;
 
-use std::time::{Duration, Instant};
+use std::{
+    collections::BTreeSet,
+    sync::OnceLock,
+    time::{Duration, Instant},
+};
 
-use common::{PERSON18, TestConfig, holding, http_client, person18_missing, pose_json, start};
+use common::{
+    PERSON18, TestConfig, holding, http_client, openapi::OpenApi, person18_missing, pose_json,
+    start,
+};
 use reqwest::{Client, StatusCode};
 use serde_json::{Value, json};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
+/// The OpenAPI document that every answer of these tests to a documented route is checked
+/// against.
+fn api() -> &'static OpenApi {
+    static API: OnceLock<OpenApi> = OnceLock::new();
+    API.get_or_init(OpenApi::load)
+}
+
+/// The route of `url` (`http://host:port/route?query`), if it is one of the API's.
+fn route_of(url: &str) -> Option<&'static str> {
+    let path = url
+        .splitn(4, '/')
+        .nth(3)
+        .map_or("", |p| p.split('?').next().unwrap_or(""));
+    sdr_gain::http::ROUTES
+        .into_iter()
+        .find(|r| r.strip_prefix('/') == Some(path))
+}
+
+/// Status and body of an answer to `method url`, checked against the document (when the
+/// route is one of the API's).
+async fn answer(method: &str, url: &str, r: reqwest::Response) -> (StatusCode, Vec<u8>) {
+    let status = r.status();
+    let body = match route_of(url) {
+        Some(route) => api().check_response(method, route, r).await.1,
+        None => r.bytes().await.unwrap().to_vec(),
+    };
+    (status, body)
+}
+
 async fn post(url: &str, body: &Value) -> (StatusCode, Value) {
     let r = http_client().post(url).json(body).send().await.unwrap();
-    let status = r.status();
-    (status, r.json().await.unwrap())
+    let (status, body) = answer("POST", url, r).await;
+    (status, serde_json::from_slice(&body).unwrap())
 }
 
 async fn post_raw(url: &str, content_type: Option<&str>, body: Vec<u8>) -> (StatusCode, Value) {
@@ -21,10 +57,16 @@ async fn post_raw(url: &str, content_type: Option<&str>, body: Vec<u8>) -> (Stat
         req = req.header("content-type", ct);
     }
     let r = req.send().await.unwrap();
-    let status = r.status();
-    let text = r.text().await.unwrap();
+    let (status, body) = answer("POST", url, r).await;
+    let text = String::from_utf8_lossy(&body);
     let v = serde_json::from_str(&text).unwrap_or_else(|_| panic!("not JSON: {text:?}"));
     (status, v)
+}
+
+/// GET `url`, checked against the document.
+async fn get(url: &str) -> (StatusCode, Vec<u8>) {
+    let r = http_client().get(url).send().await.unwrap();
+    answer("GET", url, r).await
 }
 
 fn error_of(v: &Value) -> (&str, &str) {
@@ -513,6 +555,115 @@ async fn health_readiness_models_openapi_and_metrics() {
         assert!(text.contains(needle), "metrics lack {needle}:\n{text}");
     }
     server.stop().await.unwrap();
+}
+
+/// The OpenAPI document (`docs/openapi.json`) names every route of the API and no other, is
+/// served with the package's version, and every answer it documents is checked against a
+/// live one (status, content type, body schema): 200, 400, 413, 415 and 422 on an idle
+/// server, 429 and 503 on one that holds its only admitted pose and then drains. Only 500
+/// cannot be provoked from outside.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn openapi_document_matches_every_route() {
+    let documented: BTreeSet<&str> = api().doc()["paths"]
+        .as_object()
+        .unwrap()
+        .keys()
+        .map(String::as_str)
+        .collect();
+    let routes: BTreeSet<&str> = sdr_gain::http::ROUTES.into_iter().collect();
+    assert_eq!(documented, routes, "docs/openapi.json paths vs the router");
+
+    let server = start(TestConfig::default()).await;
+    for route in [
+        "/v1/models",
+        "/healthz",
+        "/readyz",
+        "/metrics",
+        "/openapi.json",
+        "/",
+    ] {
+        let (status, _) = get(&server.url(route)).await;
+        assert_eq!(status, StatusCode::OK, "{route}");
+    }
+    let (_, served) = get(&server.url("/openapi.json")).await;
+    let served: Value = serde_json::from_slice(&served).unwrap();
+    assert_eq!(served["info"]["version"], env!("CARGO_PKG_VERSION"));
+
+    let mut flat = Vec::new();
+    for (j, k) in PERSON18.iter().enumerate() {
+        flat.extend(if j == 3 { [0.0; 3] } else { *k });
+    }
+    let good = [
+        ("/v1/complete", json!({"poses": [pose_json(&[3])]})),
+        (
+            "/v1/openpose",
+            json!({"version": 1.3, "people": [{"pose_keypoints_2d": flat}]}),
+        ),
+    ];
+    let invalid = [
+        (
+            "/v1/complete",
+            json!({"poses": [{"keypoints": [[1, 2, 0.5]]}]}),
+        ),
+        (
+            "/v1/openpose",
+            json!({"people": [{"pose_keypoints_2d": [1, 2, 0.5]}]}),
+        ),
+    ];
+    let too_large = vec![b' '; 300 * 1024];
+    for ((route, good), (_, invalid)) in good.iter().zip(&invalid) {
+        let url = server.url(route);
+        let json = Some("application/json");
+        let good = serde_json::to_vec(good).unwrap();
+        for (content_type, body, want) in [
+            (json, good.clone(), StatusCode::OK),
+            (json, b"{".to_vec(), StatusCode::BAD_REQUEST),
+            (json, too_large.clone(), StatusCode::PAYLOAD_TOO_LARGE),
+            (Some("text/plain"), good, StatusCode::UNSUPPORTED_MEDIA_TYPE),
+            (
+                json,
+                serde_json::to_vec(invalid).unwrap(),
+                StatusCode::UNPROCESSABLE_ENTITY,
+            ),
+        ] {
+            let (status, v) = post_raw(&url, content_type, body).await;
+            assert_eq!(status, want, "{route}: {v}");
+        }
+    }
+    server.stop().await.unwrap();
+
+    // Capacity 1 pose, and the inference thread holds the first job for a second.
+    let mut server = start(holding(Duration::from_millis(1000), 1)).await;
+    let held = tokio::spawn({
+        let url = server.url("/v1/complete");
+        async move { post(&url, &json!({"poses": [pose_json(&[3])]})).await }
+    });
+    tokio::time::sleep(Duration::from_millis(150)).await;
+    for (route, body) in &good {
+        let (status, v) = post(&server.url(route), body).await;
+        assert_eq!(status, StatusCode::TOO_MANY_REQUESTS, "{route}: {v}");
+    }
+    server.begin_shutdown();
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let (status, _) = get(&server.url("/readyz")).await;
+    assert_eq!(status, StatusCode::SERVICE_UNAVAILABLE);
+    for (route, body) in &good {
+        let (status, v) = post(&server.url(route), body).await;
+        assert_eq!(status, StatusCode::SERVICE_UNAVAILABLE, "{route}: {v}");
+    }
+    let (status, v) = held.await.unwrap();
+    assert_eq!(status, StatusCode::OK, "{v}");
+
+    let unchecked: Vec<_> = api()
+        .documented()
+        .difference(&api().checked())
+        .filter(|(_, _, status)| status != "500")
+        .cloned()
+        .collect();
+    assert!(
+        unchecked.is_empty(),
+        "documented answers never checked: {unchecked:?}"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
