@@ -574,15 +574,12 @@ async fn openapi_document_matches_every_route() {
     assert_eq!(documented, routes, "docs/openapi.json paths vs the router");
 
     let server = start(TestConfig::default()).await;
-    for route in [
-        "/v1/models",
-        "/healthz",
-        "/readyz",
-        "/metrics",
-        "/openapi.json",
-        "/",
-    ] {
-        let (status, _) = get(&server.url(route)).await;
+    for (_, route, _) in api()
+        .documented()
+        .into_iter()
+        .filter(|(method, _, status)| method == "GET" && status == "200")
+    {
+        let (status, _) = get(&server.url(&route)).await;
         assert_eq!(status, StatusCode::OK, "{route}");
     }
     let (_, served) = get(&server.url("/openapi.json")).await;
