@@ -156,8 +156,8 @@ impl Manifest {
         Manifest::validate(raw, dir, path)
     }
 
-    /// Checks a parsed manifest against the contract: the header ([`check_header`]), then
-    /// each part ([`validate_part`]).
+    /// Checks a parsed manifest against the contract: the header (`check_header`), then
+    /// each part (`validate_part`).
     pub fn validate(raw: RawManifest, dir: &Path, path: &Path) -> Result<Manifest, StartupError> {
         let fail = |reason: String| StartupError::Manifest {
             path: path.to_path_buf(),

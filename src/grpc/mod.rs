@@ -1,9 +1,9 @@
 //! gRPC front end (tonic): `sdrgain.v1.PoseCompletion` (unary `Complete` and bidirectional
 //! `CompleteStream`), `grpc.health.v1` and server reflection.
 //!
-//! [`convert`] maps the protobuf messages to the core's types and back, [`stream`] runs
+//! [`convert`] maps the protobuf messages to the core's types and back, `stream` runs
 //! `CompleteStream`, [`codec`] is the protobuf codec the generated code uses. Here: the
-//! service, the call metadata (request id, deadline) and the one failure path ([`failed`]).
+//! service, the call metadata (request id, deadline) and the one failure path (`failed`).
 
 pub mod codec;
 pub mod convert;

@@ -1,8 +1,8 @@
 //! HTTP front end (axum): the JSON API, health, readiness, metrics and the OpenAPI document.
 //!
-//! [`handlers`] answers the routes, [`openpose`] adapts OpenPose documents, [`openapi`] serves
+//! `handlers` answers the routes, [`openpose`] adapts OpenPose documents, [`openapi`] serves
 //! the API description. Here: the router, the request-id and metrics middleware, and the one
-//! failure path ([`fail`]) that every error response goes through.
+//! failure path (`fail`) that every error response goes through.
 
 mod handlers;
 pub mod openapi;
