@@ -1038,6 +1038,23 @@ async fn sigterm_under_load_answers_admitted_work_then_exits_zero() {
     );
 }
 
+/// SIGTERM as soon as the server says it is serving (its "serving" log line) starts the
+/// drain: the signal handlers are in place before the listeners answer, so the process exits
+/// 0 instead of dying of the signal.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_right_after_serving_drains_and_exits_zero() {
+    let _serial = SERIAL.lock().await;
+    for _ in 0..5 {
+        let mut server = Spawned::start(&["--drain-timeout-ms", "1000"]);
+        server.sigterm();
+        let status = server
+            .wait_exit(Duration::from_secs(6))
+            .await
+            .expect("exits after SIGTERM");
+        assert_eq!(status.code(), Some(0), "exit status {status}");
+    }
+}
+
 /// A connection stuck half-way through its request body cannot be finished by a graceful
 /// drain: the process still exits 0 at the drain timeout (cutting it), and an idle stream is
 /// ended with UNAVAILABLE at once rather than holding the drain.
