@@ -1,7 +1,8 @@
 //! In-process stage benchmark: validation, preprocessing, inference, postprocessing and a
 //! whole completion, at 1, 8, 64, 512 and 4096 poses a call, on real held-out poses.
 //!
-//! Run: `cargo bench --bench pipeline` (add `-- --quick` for a short pass, `-- --json PATH`
+//! Run: `cargo bench --bench pipeline` (add `-- --quick` for a short pass, `-- --model
+//! models/sdr-gain-paper` for the paper model instead of the default one, `-- --json PATH`
 //! for the result file, default `target/bench/pipeline.json`). Prints the settings and one
 //! table: per call and per pose, median and p99, and poses per second at the median.
 
@@ -45,10 +46,16 @@ struct PartCase {
     status: String,
 }
 
-/// Real test poses (OpenPose-18) for which both parts need the model: the worst case, two
-/// session runs over every pose.
-fn poses() -> Vec<Pose> {
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/golden.json");
+/// Real test poses (OpenPose-18) for which every part of the model needs to run (the worst
+/// case: one session run per part over every pose).
+fn poses(model_dir: &std::path::Path) -> Vec<Pose> {
+    // the fixture file of that model (tests/golden.rs)
+    let file = if model_dir.ends_with("sdr-gain-paper") {
+        "tests/fixtures/golden-paper.json"
+    } else {
+        "tests/fixtures/golden.json"
+    };
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(file);
     let text = std::fs::read_to_string(&path)
         .unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
     let golden: Golden = serde_json::from_str(&text).expect("golden fixture file");
@@ -60,7 +67,7 @@ fn poses() -> Vec<Pose> {
             keypoints: c.keypoints,
         })
         .collect();
-    assert!(!poses.is_empty(), "no fixture case with both parts imputed");
+    assert!(!poses.is_empty(), "no fixture case with every part imputed");
     poses
 }
 
@@ -103,7 +110,7 @@ fn measure(budget: Duration, min_iters: usize, mut f: impl FnMut()) -> Vec<Durat
     times
 }
 
-fn core(inline_max_poses: usize) -> Core {
+fn core(model_dir: &std::path::Path, inline_max_poses: usize) -> Core {
     let config = CoreConfig {
         batcher: BatcherConfig {
             inline_max_poses,
@@ -111,7 +118,12 @@ fn core(inline_max_poses: usize) -> Core {
         },
         max_poses_per_request: 4096,
     };
-    Core::new(common::load_model(), config, Metrics::new()).expect("core")
+    Core::new(
+        common::load_model_from(model_dir.to_path_buf()),
+        config,
+        Metrics::new(),
+    )
+    .expect("core")
 }
 
 fn main() {
@@ -126,12 +138,19 @@ fn main() {
             PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("target/bench/pipeline.json")
         });
     let budget = Duration::from_millis(if quick { 150 } else { 1000 });
+    // --model DIR: another shipped model (default: the default model, models/sdr-gain-coco)
+    let model_dir = args
+        .iter()
+        .position(|a| a == "--model")
+        .and_then(|i| args.get(i + 1))
+        .map(|d| common::repo_root().join(d))
+        .unwrap_or_else(common::model_dir);
 
-    let poses = poses();
-    let batched = core(BatcherConfig::default().inline_max_poses);
-    let queued = core(0);
+    let poses = poses(&model_dir);
+    let batched = core(&model_dir, BatcherConfig::default().inline_max_poses);
+    let queued = core(&model_dir, 0);
     let defaults = BatcherConfig::default();
-    let model = common::load_model();
+    let model = common::load_model_from(model_dir.clone());
     let mut sessions = model.sessions().expect("sessions");
     let cpus = std::thread::available_parallelism().map_or(0, |n| n.get());
     println!("sdr-gain in-process pipeline benchmark");
@@ -143,7 +162,7 @@ fn main() {
     );
     println!(
         "  intra-op threads 1, inter-op threads 1, inference threads {}, max batch {}, \
-         inline up to {} poses, {} CPUs; {} real held-out poses with both parts imputed",
+         inline up to {} poses, {} CPUs; {} real held-out poses with every part imputed",
         defaults.threads,
         defaults.max_batch,
         defaults.inline_max_poses,
@@ -171,7 +190,7 @@ fn main() {
         let prepared = batched.preprocess(&req);
         let mut outputs: Vec<Vec<f32>> = vec![Vec::new(); sessions.parts.len()];
         cells.push(Cell {
-            stage: "inference (1 thread, both parts)",
+            stage: "inference (1 thread, every part)",
             batch: n,
             times: measure(budget, min, || {
                 for ((s, rows), out) in sessions
@@ -265,11 +284,18 @@ fn main() {
             verdict(us <= 20.0)
         );
     }
-    if let Some(d) = find("inference (1 thread, both parts)", 512) {
+    if let Some(d) = find("inference (1 thread, every part)", 512) {
+        // The serving budgets: the default model (whole pose, 256 × 4) ≥ 250 k poses/s; the
+        // paper model's small generators ≥ 1 M.
+        let want = if model_dir.ends_with("sdr-gain-paper") {
+            1e6
+        } else {
+            2.5e5
+        };
         let rate = 512.0 / d.as_secs_f64();
         println!(
-            "target: one inference thread at 512 poses a batch ≥ 1,000,000 poses/s: {rate:.0} ({})",
-            verdict(rate >= 1e6)
+            "target: one inference thread at 512 poses a batch ≥ {want:.0} poses/s: {rate:.0} ({})",
+            verdict(rate >= want)
         );
     }
     let report = json!({

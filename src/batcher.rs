@@ -5,7 +5,8 @@
 //! admitted and not yet answered; over `queue_capacity` a job is refused at once
 //! ([`Error::Overloaded`]) instead of queueing without bound. Jobs whose caller went away
 //! (receiver dropped) are skipped before inference. Each inference thread owns its own ONNX
-//! Runtime sessions; head and body run as separate session runs.
+//! Runtime sessions; each part of the model (the whole pose, or the paper model's head and
+//! body) is a session run of its own.
 //!
 //! A small job that arrives while nothing is admitted runs inline, on the caller's thread, on
 //! a session set kept for that. With nothing to batch it with, handing it to an inference
@@ -71,7 +72,8 @@ pub struct PartRows {
     pub rows: usize,
 }
 
-/// The model outputs of one job: per part `rows × d` values, in the job's row order.
+/// The model outputs of one job: per part `rows × out_width` values (each row its `imputed`
+/// then its `radius` values, [`crate::transforms::PartSpec::out_width`]), in the job's row order.
 #[derive(Debug, Default)]
 pub struct JobOutput {
     /// Per part, manifest order.
@@ -517,11 +519,12 @@ impl Runner {
             self.run_part(p, Input::Packed(batch))?;
         }
         let outputs = &self.buffers.outputs;
+        let widths: Vec<usize> = self.sessions.parts.iter().map(|s| s.out_width()).collect();
         let mut offsets = vec![0usize; outputs.len()];
         for job in batch.drain(..) {
             let mut parts = Vec::with_capacity(offsets.len());
             for (p, off) in offsets.iter_mut().enumerate() {
-                let n = job.parts[p].values.len();
+                let n = job.parts[p].rows * widths[p];
                 parts.push(outputs[p][*off..*off + n].to_vec());
                 *off += n;
             }

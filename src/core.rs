@@ -57,6 +57,10 @@ pub struct CompleteResponse {
     pub model: Arc<str>,
     /// Layout of the keypoints (the request's).
     pub layout: Layout,
+    /// Probabilities of the uncertainty radii of every pose's `radius` (e.g. [0.5, 0.9]);
+    /// absent when the model gives no radii.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub radius_levels: Option<Arc<[f64]>>,
     /// One completed pose per request pose, in order.
     pub poses: Vec<CompletedPose>,
 }
@@ -71,6 +75,33 @@ pub struct CompletedPose {
     pub imputed: Vec<bool>,
     /// Per part (manifest order), what happened to it; serialized as an object by name.
     pub parts: Parts,
+    /// Per keypoint: for an imputed one, its uncertainty radii in pixels, one per level of
+    /// the response's `radius_levels` (the true position lies within the radius with that
+    /// probability); null for every other keypoint. Absent when the model gives no radii.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub radius: Option<Vec<Option<Radius>>>,
+}
+
+/// The radii of one imputed keypoint (pixels), serialized as an array of the model's levels.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Radius {
+    /// The radii; the first `levels` are meaningful.
+    pub values: transforms::Radii,
+    /// How many levels the model has.
+    pub levels: u8,
+}
+
+impl Radius {
+    /// The meaningful radii, one per level.
+    pub fn as_slice(&self) -> &[f64] {
+        &self.values[..usize::from(self.levels)]
+    }
+}
+
+impl Serialize for Radius {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_seq(self.as_slice())
+    }
 }
 
 /// Part outcomes of one pose, serialized as `{"head": {"status": ...}, "body": {...}}`.
@@ -206,6 +237,8 @@ pub struct PartInfo {
     pub min_observed: usize,
     /// Minimum observed extent in pixels.
     pub min_extent_px: f64,
+    /// Probabilities of the part's uncertainty radii (empty without radii).
+    pub radius_levels: Vec<f64>,
 }
 
 /// Batching settings in [`ModelInfo`].
@@ -233,6 +266,8 @@ struct Inner {
     specs: Vec<PartSpec>,
     /// Part names, manifest order.
     names: Vec<&'static str>,
+    /// The radius levels of the parts that have radii (the manifest makes them agree).
+    radius_levels: Option<Arc<[f64]>>,
     /// Queue and inference threads.
     batcher: Batcher,
     /// Metrics.
@@ -314,6 +349,10 @@ impl Core {
         }
         let specs = model.specs();
         let names: Vec<&'static str> = specs.iter().map(|s| s.name).collect();
+        let radius_levels = specs
+            .iter()
+            .find(|s| !s.radius_levels.is_empty())
+            .map(|s| Arc::from(s.radius_levels.as_slice()));
         let manifest = &model.manifest;
         let model_id: Arc<str> = manifest.model_id().into();
         metrics.describe_model(
@@ -339,6 +378,7 @@ impl Core {
                     span: s.span,
                     min_observed: s.min_observed,
                     min_extent_px: s.min_extent_px,
+                    radius_levels: s.radius_levels.clone(),
                 })
                 .collect(),
             batching: BatchingInfo {
@@ -369,6 +409,7 @@ impl Core {
                 info,
                 specs,
                 names,
+                radius_levels,
                 batcher,
                 metrics,
                 max_poses: config.max_poses_per_request,
@@ -599,10 +640,12 @@ impl Core {
         let mut tally = Tally::new(&self.inner.names);
         let mut poses = Vec::with_capacity(req.poses.len());
         let mut statuses: Vec<(Status, u64)> = Vec::with_capacity(np);
+        let levels = self.inner.radius_levels.as_ref().map_or(0, |l| l.len());
         for (i, pose) in req.poses.iter().enumerate() {
             let c = &prepared.canonical[i];
             let mut completed = [[0.0f64; 2]; OP18_LEN];
             let mut imputed = [false; OP18_LEN];
+            let mut radii: [Option<transforms::Radii>; OP18_LEN] = [None; OP18_LEN];
             let mut parts = Vec::with_capacity(np);
             statuses.clear();
             for (p, spec) in specs.iter().enumerate() {
@@ -610,16 +653,17 @@ impl Core {
                 let row = prepared.rows[i * np + p];
                 let mut filled = 0u64;
                 if row != u32::MAX {
-                    let d = spec.d();
-                    let start = row as usize * d;
-                    let Some(slice) = outputs.get(p).and_then(|o| o.get(start..start + d)) else {
+                    let (d, w) = (spec.d(), spec.out_width());
+                    let start = row as usize * w;
+                    let Some(slice) = outputs.get(p).and_then(|o| o.get(start..start + w)) else {
                         return Err(Error::Internal(format!(
                             "no model output for part {} of pose {i} (this is a bug)",
                             spec.name
                         )));
                     };
+                    let (point, radius) = slice.split_at(d);
                     let before = imputed.iter().filter(|f| **f).count();
-                    transforms::inverse_into(c, spec, frame, slice, &mut completed, &mut imputed);
+                    transforms::inverse_into(c, spec, frame, point, &mut completed, &mut imputed);
                     filled = (imputed.iter().filter(|f| **f).count() - before) as u64;
                     let missing = spec.indices.iter().filter(|&&k| !c.observed[k]).count();
                     if filled != missing as u64 {
@@ -629,17 +673,30 @@ impl Core {
                             spec.name
                         )));
                     }
+                    transforms::radii_into(spec, frame, &imputed, radius, &mut radii);
                 }
                 parts.push((spec.name, frame.status));
                 statuses.push((frame.status, filled));
             }
             let (keypoints, flags) =
                 layout::from_openpose18(req.layout, &pose.keypoints, &completed, &imputed);
+            let radius = (levels > 0).then(|| {
+                layout::to_layout(req.layout, pose.keypoints.len(), &radii)
+                    .into_iter()
+                    .map(|r| {
+                        r.map(|values| Radius {
+                            values,
+                            levels: levels as u8,
+                        })
+                    })
+                    .collect()
+            });
             tally.add_pose(statuses.iter().copied());
             poses.push(CompletedPose {
                 keypoints,
                 imputed: flags,
                 parts: Parts(parts),
+                radius,
             });
         }
         self.inner.metrics.tally(&tally);
@@ -649,6 +706,7 @@ impl Core {
         Ok(CompleteResponse {
             model: self.inner.model_id.clone(),
             layout: req.layout,
+            radius_levels: self.inner.radius_levels.clone(),
             poses,
         })
     }

@@ -300,6 +300,22 @@ pub fn from_openpose18(
     (out, flags)
 }
 
+/// Per-keypoint values of the canonical pose (OpenPose-18) in `layout`'s order, for a pose of
+/// `len` keypoints: `None` at keypoints the model does not have (BODY_25's mid_hip and feet).
+pub fn to_layout<T: Copy>(
+    layout: Layout,
+    len: usize,
+    values: &[Option<T>; OP18_LEN],
+) -> Vec<Option<T>> {
+    let mut out = vec![None; len];
+    for (i, src) in layout.source().iter().enumerate() {
+        if let Some(s) = src {
+            out[*s] = values[i];
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -8,12 +8,15 @@ use sha2::{Digest, Sha256};
 
 use crate::{
     error::StartupError,
-    layout::OPENPOSE18,
-    transforms::{PartSpec, contract_parts},
+    layout::{OP18_LEN, OPENPOSE18},
+    transforms::{MAX_LEVELS, PartSpec, intern},
 };
 
-/// The only manifest schema this server reads.
-pub const SCHEMA_VERSION: u64 = 1;
+/// The manifest schema this server writes about (2: parts declared by the manifest, optional
+/// radius output); 1, the earlier form without radii, reads the same way.
+pub const SCHEMA_VERSION: u64 = 2;
+/// Every schema version this server reads.
+pub const SCHEMA_VERSIONS: [u64; 2] = [1, 2];
 
 /// Largest accepted normalization span. The observed keypoints land in a box 1/span wide at
 /// the float32 model input, so a much larger span leaves them no resolution; and a huge one
@@ -64,7 +67,7 @@ pub struct Normalization {
 /// One part as written in the manifest.
 #[derive(Debug, Clone, Deserialize)]
 pub struct RawPart {
-    /// "head" or "body".
+    /// Part name, unique in the manifest ("pose"; "head", "body").
     pub name: String,
     /// OpenPose-18 indices in vector order.
     pub indices: Vec<usize>,
@@ -84,6 +87,9 @@ pub struct RawPart {
     pub inputs: Vec<TensorDecl>,
     /// Declared output tensors.
     pub outputs: Vec<TensorDecl>,
+    /// Probabilities of the `radius` output's levels (present with that output only).
+    #[serde(default)]
+    pub radius_levels: Vec<f64>,
 }
 
 /// A declared tensor: name, dtype and shape (`null` = dynamic).
@@ -119,7 +125,7 @@ pub struct Manifest {
     pub version: String,
     /// Creation time, if given.
     pub created: Option<String>,
-    /// Parts in manifest order (head and body, each exactly once).
+    /// Parts in manifest order (disjoint keypoint sets).
     pub parts: Vec<Part>,
 }
 
@@ -157,31 +163,46 @@ impl Manifest {
     }
 
     /// Checks a parsed manifest against the contract: the header (`check_header`), then
-    /// each part (`validate_part`).
+    /// each part (`validate_part`), which must have a unique name and keypoints no other part has.
     pub fn validate(raw: RawManifest, dir: &Path, path: &Path) -> Result<Manifest, StartupError> {
         let fail = |reason: String| StartupError::Manifest {
             path: path.to_path_buf(),
             reason,
         };
         check_header(&raw).map_err(fail)?;
-        let contract = contract_parts();
-        if raw.parts.len() != contract.len() {
-            return Err(fail(format!(
-                "parts must be exactly head and body, got {} parts",
-                raw.parts.len()
-            )));
+        if raw.parts.is_empty() {
+            return Err(fail("parts must list at least one part".into()));
         }
         let mut parts: Vec<Part> = Vec::with_capacity(raw.parts.len());
+        let mut owner: [Option<usize>; OP18_LEN] = [None; OP18_LEN];
         for (i, rp) in raw.parts.iter().enumerate() {
             let at = format!("parts[{i}] ({:?})", rp.name);
-            let expected = contract
-                .iter()
-                .find(|c| c.name == rp.name)
-                .ok_or_else(|| fail(format!("{at}: unknown part; expected head or body")))?;
-            if parts.iter().any(|p| p.spec.name == expected.name) {
+            if rp.name.is_empty() {
+                return Err(fail(format!("{at}: name must not be empty")));
+            }
+            if parts.iter().any(|p| p.spec.name == rp.name) {
                 return Err(fail(format!("{at}: part listed twice")));
             }
-            let part = validate_part(rp, expected, dir).map_err(|e| fail(format!("{at}: {e}")))?;
+            let part = validate_part(rp, dir).map_err(|e| fail(format!("{at}: {e}")))?;
+            if let Some(other) = parts.iter().find(|p| !p.spec.radius_levels.is_empty())
+                && !part.spec.radius_levels.is_empty()
+                && other.spec.radius_levels != part.spec.radius_levels
+            {
+                return Err(fail(format!(
+                    "{at}: radius_levels {:?} differ from part {:?}'s {:?}; every part with radii \
+                     must have the same levels",
+                    part.spec.radius_levels, other.spec.name, other.spec.radius_levels
+                )));
+            }
+            for &k in &part.spec.indices {
+                if let Some(other) = owner[k] {
+                    return Err(fail(format!(
+                        "{at}: keypoint {} ({k}) is already in parts[{other}]; parts must be disjoint",
+                        OPENPOSE18[k]
+                    )));
+                }
+                owner[k] = Some(i);
+            }
             parts.push(part);
         }
         Ok(Manifest {
@@ -197,9 +218,9 @@ impl Manifest {
 /// The manifest's own fields: schema version, layout, keypoint names, normalization mode and
 /// model identity.
 fn check_header(raw: &RawManifest) -> Result<(), String> {
-    if raw.schema_version != SCHEMA_VERSION {
+    if !SCHEMA_VERSIONS.contains(&raw.schema_version) {
         return Err(format!(
-            "schema_version {} is not supported (this server reads {SCHEMA_VERSION})",
+            "schema_version {} is not supported (this server reads {SCHEMA_VERSIONS:?})",
             raw.schema_version
         ));
     }
@@ -231,61 +252,66 @@ fn check_header(raw: &RawManifest) -> Result<(), String> {
     Ok(())
 }
 
-/// One part against its contract constants (`expected`): keypoints and anchors, the
-/// numbers, the file and the tensors.
-fn validate_part(rp: &RawPart, expected: &PartSpec, dir: &Path) -> Result<Part, String> {
-    check_keypoints(rp, expected)?;
-    check_numbers(rp, expected)?;
+/// One part: keypoints and anchors, the numbers, the file and the tensors.
+fn validate_part(rp: &RawPart, dir: &Path) -> Result<Part, String> {
+    let anchors = check_keypoints(rp)?;
+    check_numbers(rp)?;
     check_file(rp)?;
-    check_tensors(rp, expected)?;
+    check_tensors(rp)?;
     Ok(Part {
         spec: PartSpec {
-            name: expected.name,
-            indices: expected.indices.clone(),
-            anchors: expected.anchors,
+            name: intern(&rp.name),
+            indices: rp.indices.clone(),
+            anchors,
             span: rp.span,
             min_observed: rp.min_observed,
             min_extent_px: rp.min_extent_px,
+            radius_levels: rp.radius_levels.clone(),
         },
         path: dir.join(&rp.file),
         sha256: rp.sha256.to_ascii_lowercase(),
     })
 }
 
-/// The part's indices and anchors are the contract's (CONTRACT section 2).
-fn check_keypoints(rp: &RawPart, expected: &PartSpec) -> Result<(), String> {
-    if rp.indices != expected.indices {
-        return Err(format!(
-            "indices must be {:?} (CONTRACT section 2), got {:?}",
-            expected.indices, rp.indices
-        ));
+/// The indices are distinct OpenPose-18 keypoints; the anchors two distinct ones of them.
+/// Returns the anchors as positions inside the part.
+fn check_keypoints(rp: &RawPart) -> Result<(usize, usize), String> {
+    if rp.indices.is_empty() {
+        return Err("indices must list at least one keypoint".into());
     }
-    let anchors = (
-        expected.indices[expected.anchors.0],
-        expected.indices[expected.anchors.1],
-    );
-    if (rp.anchors[0], rp.anchors[1]) != anchors {
-        return Err(format!(
-            "anchors must be {:?} (OpenPose-18 indices), got {:?}",
-            [anchors.0, anchors.1],
-            rp.anchors
-        ));
+    let mut seen = [false; OP18_LEN];
+    for &k in &rp.indices {
+        if k >= OP18_LEN {
+            return Err(format!(
+                "indices must be OpenPose-18 indices (0..{OP18_LEN}), got {k}"
+            ));
+        }
+        if std::mem::replace(&mut seen[k], true) {
+            return Err(format!("indices list keypoint {k} twice"));
+        }
     }
-    Ok(())
+    let position = |k: usize| rp.indices.iter().position(|&i| i == k);
+    match (position(rp.anchors[0]), position(rp.anchors[1])) {
+        (Some(c), Some(o)) if c != o => Ok((c, o)),
+        _ => Err(format!(
+            "anchors must be two distinct keypoints of the part (OpenPose-18 indices in {:?}), got {:?}",
+            rp.indices, rp.anchors
+        )),
+    }
 }
 
 /// Span, minimum observed keypoints and minimum extent are in range.
-fn check_numbers(rp: &RawPart, expected: &PartSpec) -> Result<(), String> {
+fn check_numbers(rp: &RawPart) -> Result<(), String> {
+    let n = rp.indices.len();
     if !(1.0..=MAX_SPAN).contains(&rp.span) {
         return Err(format!(
             "span must be a number in [1, {MAX_SPAN}], got {}",
             rp.span
         ));
     }
-    if rp.min_observed < 1 || rp.min_observed > expected.n() {
+    if rp.min_observed < 1 || rp.min_observed > n {
         return Err(format!(
-            "min_observed must be in 1..={}, got {}",
-            expected.n(),
+            "min_observed must be in 1..={n}, got {}",
             rp.min_observed
         ));
     }
@@ -317,26 +343,45 @@ fn check_file(rp: &RawPart) -> Result<(), String> {
     Ok(())
 }
 
-/// The declared tensors are the contract's: inputs values and mask, output imputed, each
-/// float32 [null, d] (CONTRACT section 5).
-fn check_tensors(rp: &RawPart, expected: &PartSpec) -> Result<(), String> {
-    let d = Some(expected.d() as i64);
-    let tensor = |name: &str| TensorDecl {
+/// The declared tensors are the contract's (CONTRACT section 5): inputs values and mask,
+/// output imputed, each float32 [null, d]; and, with `radius_levels`, a second output radius
+/// float32 [null, levels × n] (levels strictly increasing in (0, 1)).
+fn check_tensors(rp: &RawPart) -> Result<(), String> {
+    let n = rp.indices.len();
+    let d = 2 * n;
+    let tensor = |name: &str, width: usize| TensorDecl {
         name: name.into(),
         dtype: "float32".into(),
-        shape: vec![None, d],
+        shape: vec![None, Some(width as i64)],
     };
-    if rp.inputs != [tensor("values"), tensor("mask")] {
+    if rp.inputs != [tensor("values", d), tensor("mask", d)] {
         return Err(format!(
-            "inputs must be values and mask, float32 [null, {}] (CONTRACT section 5), got {:?}",
-            expected.d(),
+            "inputs must be values and mask, float32 [null, {d}] (CONTRACT section 5), got {:?}",
             rp.inputs
         ));
     }
-    if rp.outputs != [tensor("imputed")] {
+    let levels = &rp.radius_levels;
+    if levels.len() > MAX_LEVELS
+        || levels.iter().any(|l| !(*l > 0.0 && *l < 1.0))
+        || levels.windows(2).any(|w| w[0] >= w[1])
+    {
         return Err(format!(
-            "outputs must be imputed, float32 [null, {}] (CONTRACT section 5), got {:?}",
-            expected.d(),
+            "radius_levels must be at most {MAX_LEVELS} probabilities in (0, 1), strictly              increasing, got {levels:?}"
+        ));
+    }
+    let want: Vec<TensorDecl> = if levels.is_empty() {
+        vec![tensor("imputed", d)]
+    } else {
+        vec![tensor("imputed", d), tensor("radius", levels.len() * n)]
+    };
+    if rp.outputs != want {
+        return Err(format!(
+            "outputs must be imputed, float32 [null, {d}]{} (CONTRACT section 5), got {:?}",
+            if levels.is_empty() {
+                " (a radius output needs radius_levels)".to_string()
+            } else {
+                format!(", then radius, float32 [null, {}]", levels.len() * n)
+            },
             rp.outputs
         ));
     }
@@ -396,6 +441,22 @@ mod tests {
         Manifest::validate(raw, Path::new("/m"), Path::new("/m/manifest.json"))
     }
 
+    /// The default model's form: one whole-pose part with a radius output.
+    fn whole_json() -> serde_json::Value {
+        let mut v = manifest_json();
+        v["schema_version"] = 2.into();
+        v["parts"] = serde_json::json!([{
+            "name": "pose", "indices": (0..18).collect::<Vec<_>>(), "anchors": [2, 5], "span": 1.0,
+            "min_observed": 3, "min_extent_px": 1.0, "file": "pose.onnx", "sha256": "cd".repeat(32),
+            "inputs": [{"name": "values", "dtype": "float32", "shape": [null, 36]},
+                       {"name": "mask", "dtype": "float32", "shape": [null, 36]}],
+            "outputs": [{"name": "imputed", "dtype": "float32", "shape": [null, 36]},
+                        {"name": "radius", "dtype": "float32", "shape": [null, 36]}],
+            "radius_levels": [0.5, 0.9]
+        }]);
+        v
+    }
+
     #[test]
     fn valid_manifest() {
         let m = check(manifest_json()).unwrap();
@@ -404,10 +465,44 @@ mod tests {
         assert_eq!(m.parts[0].spec.anchors, (3, 4));
         assert_eq!(m.parts[1].spec.anchors, (1, 4));
         assert_eq!(m.parts[1].path, Path::new("/m/body.onnx"));
+        assert!(m.parts[0].spec.radius_levels.is_empty());
+        assert_eq!(m.parts[1].spec.out_width(), 26);
+    }
+
+    #[test]
+    fn valid_whole_pose_manifest_with_radii() {
+        let m = check(whole_json()).unwrap();
+        assert_eq!(m.parts.len(), 1);
+        let spec = &m.parts[0].spec;
+        assert_eq!((spec.name, spec.n(), spec.anchors), ("pose", 18, (2, 5)));
+        assert_eq!(spec.radius_levels, [0.5, 0.9]);
+        assert_eq!((spec.radius_width(), spec.out_width()), (36, 72));
+        assert_eq!(spec, &crate::transforms::whole_pose_part());
+        // any disjoint parts are a model: e.g. the legs alone
+        let mut v = manifest_json();
+        v["parts"] = serde_json::json!([{
+            "name": "legs", "indices": [8, 9, 10, 11, 12, 13], "anchors": [8, 11], "span": 2.0,
+            "min_observed": 2, "min_extent_px": 1.0, "file": "legs.onnx", "sha256": "ef".repeat(32),
+            "inputs": [{"name": "values", "dtype": "float32", "shape": [null, 12]},
+                       {"name": "mask", "dtype": "float32", "shape": [null, 12]}],
+            "outputs": [{"name": "imputed", "dtype": "float32", "shape": [null, 12]}]
+        }]);
+        let m = check(v).unwrap();
+        assert_eq!(
+            (m.parts[0].spec.name, m.parts[0].spec.anchors),
+            ("legs", (0, 3))
+        );
     }
 
     fn rejects(mutate: impl Fn(&mut serde_json::Value), needle: &str) {
-        let mut v = manifest_json();
+        rejects_from(manifest_json(), mutate, needle)
+    }
+
+    fn rejects_from(
+        mut v: serde_json::Value,
+        mutate: impl Fn(&mut serde_json::Value),
+        needle: &str,
+    ) {
         mutate(&mut v);
         let err = check(v).unwrap_err().to_string();
         assert!(err.contains(needle), "{err:?} should mention {needle:?}");
@@ -415,18 +510,33 @@ mod tests {
 
     #[test]
     fn invalid_manifests() {
-        rejects(|v| v["schema_version"] = 2.into(), "schema_version 2");
+        rejects(|v| v["schema_version"] = 3.into(), "schema_version 3");
         rejects(|v| v["layout"] = "coco17".into(), "layout");
         rejects(|v| v["normalization"]["mode"] = "paper".into(), "observed");
         rejects(
-            |v| v["parts"][0]["indices"] = serde_json::json!([0, 14, 15, 17, 16]),
-            "indices",
+            |v| v["parts"][0]["indices"] = serde_json::json!([0, 14, 15, 15, 16]),
+            "twice",
         );
         rejects(
-            |v| v["parts"][1]["anchors"] = serde_json::json!([5, 2]),
-            "anchors",
+            |v| v["parts"][0]["indices"] = serde_json::json!([0, 14, 15, 16, 18]),
+            "OpenPose-18 indices",
         );
-        rejects(|v| v["parts"][0]["name"] = "tail".into(), "unknown part");
+        rejects(
+            |v| v["parts"][1]["anchors"] = serde_json::json!([5, 5]),
+            "anchors must be two distinct keypoints",
+        );
+        rejects(
+            |v| v["parts"][1]["anchors"] = serde_json::json!([2, 16]),
+            "anchors must be two distinct keypoints",
+        );
+        rejects(
+            |v| v["parts"][1]["indices"] = serde_json::json!((0..13).collect::<Vec<_>>()),
+            "already in parts[0]",
+        );
+        rejects(
+            |v| v["parts"][0]["name"] = "".into(),
+            "name must not be empty",
+        );
         rejects(|v| v["parts"][1]["name"] = "head".into(), "twice");
         rejects(|v| v["parts"][0]["file"] = "../x.onnx".into(), "plain file");
         rejects(|v| v["parts"][0]["sha256"] = "xyz".into(), "sha256");
@@ -439,17 +549,42 @@ mod tests {
             "outputs must be",
         );
         rejects(|v| v["parts"][1]["min_observed"] = 0.into(), "min_observed");
+        rejects(
+            |v| v["parts"][1]["min_observed"] = 14.into(),
+            "min_observed must be in 1..=13",
+        );
         rejects(|v| v["parts"][1]["span"] = 0.5.into(), "span");
         rejects(
             |v| v["parts"][1]["span"] = 1000.5.into(),
             "span must be a number in [1, 1000]",
         );
         rejects(|v| v["parts"][0]["span"] = f64::MAX.into(), "span");
+        rejects(|v| v["parts"] = serde_json::json!([]), "at least one part");
+        // radius output and levels must agree
+        let whole = whole_json;
+        rejects_from(
+            whole(),
+            |v| v["parts"][0]["radius_levels"] = serde_json::json!([]),
+            "needs radius_levels",
+        );
+        rejects_from(
+            whole(),
+            |v| v["parts"][0]["radius_levels"] = serde_json::json!([0.9, 0.5]),
+            "increasing",
+        );
+        rejects_from(
+            whole(),
+            |v| v["parts"][0]["radius_levels"] = serde_json::json!([0.5, 1.0]),
+            "(0, 1)",
+        );
+        rejects_from(
+            whole(),
+            |v| v["parts"][0]["radius_levels"] = serde_json::json!([0.5, 0.8, 0.9]),
+            "radius, float32 [null, 54]",
+        );
         rejects(
-            |v| {
-                v["parts"].as_array_mut().unwrap().pop();
-            },
-            "exactly head and body",
+            |v| v["parts"][0]["radius_levels"] = serde_json::json!([0.5]),
+            "then radius, float32 [null, 5]",
         );
     }
 
@@ -505,7 +640,7 @@ mod tests {
         let path = dir.join("x.onnx");
         std::fs::write(&path, b"hello").unwrap();
         let mut part = Part {
-            spec: contract_parts()[0].clone(),
+            spec: crate::transforms::contract_parts()[0].clone(),
             path: path.clone(),
             sha256: "00".repeat(32),
         };

@@ -359,30 +359,37 @@ fn check_provider(provider: Provider) -> Result<(), StartupError> {
     }
 }
 
-/// One part's session, with its input order resolved.
+/// One part's session, with its input and output order resolved.
 pub struct PartSession {
     /// The ONNX Runtime session.
     session: Session,
     /// Vector length d.
     d: usize,
+    /// Width of the `radius` output per row (0: the model has none).
+    radius_width: usize,
     /// Whether the session's first input is `values` (else `mask` comes first).
     values_first: bool,
+    /// Position of `imputed` among the session's outputs (and of `radius`, the other one).
+    imputed_at: usize,
 }
 
 impl PartSession {
-    /// Checks the session's tensors against the contract (names, float32, [N, d] with dynamic N).
+    /// Checks the session's tensors against the contract (names, float32, [N, width] with
+    /// dynamic N): inputs values and mask, outputs imputed and, when the manifest declares
+    /// radius levels, radius.
     fn new(session: Session, spec: &PartSpec) -> Result<PartSession, String> {
         let d = spec.d();
+        let radius_width = spec.radius_width();
         let describe = |ty: &ValueType| format!("{ty:?}");
-        let check = |what: &str, ty: &ValueType| -> Result<(), String> {
+        let check = |what: &str, width: usize, ty: &ValueType| -> Result<(), String> {
             match ty {
                 ValueType::Tensor {
                     ty: TensorElementType::Float32,
                     shape,
                     ..
-                } if shape.len() == 2 && shape[0] < 0 && shape[1] == d as i64 => Ok(()),
+                } if shape.len() == 2 && shape[0] < 0 && shape[1] == width as i64 => Ok(()),
                 other => Err(format!(
-                    "tensor {what} must be float32 [N, {d}] with a dynamic batch axis \
+                    "tensor {what} must be float32 [N, {width}] with a dynamic batch axis \
                      (CONTRACT section 5), the file has {}",
                     describe(other)
                 )),
@@ -399,19 +406,40 @@ impl PartSession {
             }
         };
         for o in session.inputs() {
-            check(o.name(), o.dtype())?;
+            check(o.name(), d, o.dtype())?;
         }
         let outputs: Vec<&str> = session.outputs().iter().map(|o| o.name()).collect();
-        if outputs != ["imputed"] {
-            return Err(format!(
-                "outputs must be exactly `imputed` (CONTRACT section 5), the file has {outputs:?}"
-            ));
+        let imputed_at = match (outputs.as_slice(), radius_width) {
+            (["imputed"], 0) => 0,
+            (["imputed", "radius"], w) if w > 0 => 0,
+            (["radius", "imputed"], w) if w > 0 => 1,
+            (other, 0) => {
+                return Err(format!(
+                    "outputs must be exactly `imputed` (CONTRACT section 5; the manifest declares \
+                     no radius levels), the file has {other:?}"
+                ));
+            }
+            (other, _) => {
+                return Err(format!(
+                    "outputs must be `imputed` and `radius` (CONTRACT section 5; the manifest \
+                     declares radius levels), the file has {other:?}"
+                ));
+            }
+        };
+        check("imputed", d, session.outputs()[imputed_at].dtype())?;
+        if radius_width > 0 {
+            check(
+                "radius",
+                radius_width,
+                session.outputs()[1 - imputed_at].dtype(),
+            )?;
         }
-        check("imputed", session.outputs()[0].dtype())?;
         Ok(PartSession {
             session,
             d,
+            radius_width,
             values_first,
+            imputed_at,
         })
     }
 
@@ -420,8 +448,13 @@ impl PartSession {
         self.d
     }
 
+    /// Output values per row: `imputed` (d) then `radius` (0 without radii).
+    pub fn out_width(&self) -> usize {
+        self.d + self.radius_width
+    }
+
     /// Runs `rows` rows (`values`, `mask`: `rows × d`, row-major) and appends the
-    /// `rows × d` outputs to `out`.
+    /// `rows × out_width` outputs to `out`, each row its `imputed` then its `radius` values.
     pub fn run(
         &mut self,
         values: &[f32],
@@ -430,6 +463,7 @@ impl PartSession {
         out: &mut Vec<f32>,
     ) -> Result<(), String> {
         let n = rows * self.d;
+        let (d, radius_width, imputed_at) = (self.d, self.radius_width, self.imputed_at);
         if values.len() != n || mask.len() != n {
             return Err(format!(
                 "batch of {rows} rows needs {n} values, got {} values and {} mask entries",
@@ -446,17 +480,32 @@ impl PartSession {
             ort::inputs![m, v]
         };
         let outputs = self.session.run(inputs).map_err(|e| e.to_string())?;
-        let (out_shape, data) = outputs[0]
-            .try_extract_tensor::<f32>()
-            .map_err(|e| e.to_string())?;
-        if out_shape.len() != 2 || data.len() != n {
-            return Err(format!(
-                "model returned shape {:?} for a batch of {rows} × {}",
-                &out_shape[..],
-                self.d
-            ));
+        let extract = |at: usize, width: usize| -> Result<&[f32], String> {
+            let (shape, data) = outputs[at]
+                .try_extract_tensor::<f32>()
+                .map_err(|e| e.to_string())?;
+            if shape.len() != 2 || data.len() != rows * width {
+                return Err(format!(
+                    "model returned shape {:?} for a batch of {rows} × {width}",
+                    &shape[..]
+                ));
+            }
+            Ok(data)
+        };
+        let imputed = extract(imputed_at, d)?;
+        if radius_width == 0 {
+            out.extend_from_slice(imputed);
+            return Ok(());
         }
-        out.extend_from_slice(data);
+        let radius = extract(1 - imputed_at, radius_width)?;
+        out.reserve(rows * (d + radius_width));
+        for (i, r) in imputed
+            .chunks_exact(d)
+            .zip(radius.chunks_exact(radius_width))
+        {
+            out.extend_from_slice(i);
+            out.extend_from_slice(r);
+        }
         Ok(())
     }
 }
@@ -511,7 +560,7 @@ impl Sessions {
                 let values = vec![0.5f32; n];
                 // Alternate observed / missing entries, as real inputs do.
                 let mask: Vec<f32> = (0..n).map(|i| (i % 3 == 0) as u8 as f32).collect();
-                let mut out = Vec::with_capacity(n);
+                let mut out = Vec::with_capacity(rows * part.out_width());
                 part.run(&values, &mask, rows, &mut out)?;
                 if let Some(bad) = out.iter().find(|v| !v.is_finite()) {
                     return Err(format!("warm-up produced a non-finite output {bad}"));

@@ -12,10 +12,10 @@ use crate::layout::{CanonicalPose, OP18_LEN};
 /// Largest part vector length (2 × 18 keypoints); parts are at most the whole pose.
 pub const MAX_D: usize = 2 * OP18_LEN;
 
-/// The constants of one part, from the manifest (validated against CONTRACT section 2).
+/// The constants of one part, from the manifest (validated against CONTRACT sections 2 and 7).
 #[derive(Clone, Debug, PartialEq)]
 pub struct PartSpec {
-    /// Part name ("head" or "body").
+    /// Part name from the manifest ("pose"; "head", "body"), interned for the process.
     pub name: &'static str,
     /// OpenPose-18 indices, in the order of the part's vector.
     pub indices: Vec<usize>,
@@ -27,6 +27,9 @@ pub struct PartSpec {
     pub min_observed: usize,
     /// Observed extent (rotated pixels) below this: the part is not completed.
     pub min_extent_px: f64,
+    /// Probabilities of the model's uncertainty radii (CONTRACT section 5), increasing; empty
+    /// when the model has no `radius` output.
+    pub radius_levels: Vec<f64>,
 }
 
 impl PartSpec {
@@ -39,6 +42,32 @@ impl PartSpec {
     pub fn d(&self) -> usize {
         2 * self.indices.len()
     }
+
+    /// Length of the `radius` output per row (levels × n; 0 without radii).
+    pub fn radius_width(&self) -> usize {
+        self.radius_levels.len() * self.indices.len()
+    }
+
+    /// Model output values per row: `imputed` (d), then `radius` (levels × n) when present.
+    pub fn out_width(&self) -> usize {
+        self.d() + self.radius_width()
+    }
+}
+
+/// A part name for the life of the process: part names come from the manifest but are labels
+/// of metrics and keys of answers everywhere. Each distinct name is leaked once (a few bytes),
+/// however often a manifest is read.
+pub fn intern(name: &str) -> &'static str {
+    use std::{collections::HashSet, sync::Mutex};
+    static NAMES: Mutex<Option<HashSet<&'static str>>> = Mutex::new(None);
+    let mut guard = NAMES.lock().unwrap_or_else(|p| p.into_inner());
+    let set = guard.get_or_insert_with(HashSet::new);
+    if let Some(known) = set.get(name) {
+        return known;
+    }
+    let leaked: &'static str = Box::leak(name.to_owned().into_boxed_str());
+    set.insert(leaked);
+    leaked
 }
 
 /// What happened to a part (CONTRACT section 4).
@@ -232,6 +261,43 @@ pub fn forward(pose: &CanonicalPose, spec: &PartSpec) -> Forward {
     }
 }
 
+/// Most radius levels a part may declare.
+pub const MAX_LEVELS: usize = 4;
+
+/// The pixel radii of one imputed keypoint, one per level of [`PartSpec::radius_levels`].
+pub type Radii = [f64; MAX_LEVELS];
+
+/// Radii (pixels) of every imputed keypoint of a part with a `radius` output (CONTRACT 6):
+/// `radius[l·n + j] · k`. Keypoints that are not imputed, or whose radius is not a finite
+/// positive number, are left as they are (the caller starts from "none").
+pub fn radii_into(
+    spec: &PartSpec,
+    frame: &Frame,
+    imputed: &[bool; OP18_LEN],
+    model_radius: &[f32],
+    radii: &mut [Option<Radii>; OP18_LEN],
+) {
+    let n = spec.n();
+    let levels = spec.radius_levels.len();
+    if levels == 0 || frame.status != Status::Imputed {
+        return;
+    }
+    'keypoints: for (j, &idx) in spec.indices.iter().enumerate() {
+        if !imputed[idx] {
+            continue;
+        }
+        let mut r = [0.0; MAX_LEVELS];
+        for (l, slot) in r.iter_mut().enumerate().take(levels) {
+            let v = f64::from(model_radius[l * n + j]) * frame.scale;
+            if !(v.is_finite() && v >= 0.0) {
+                continue 'keypoints;
+            }
+            *slot = v;
+        }
+        radii[idx] = Some(r);
+    }
+}
+
 /// Inverse and merge (CONTRACT 6) for a part with status `Imputed`: every missing keypoint of
 /// the part gets the model's position in `completed` and its flag set in `imputed`. Observed
 /// keypoints are not touched (the caller copies them from the request).
@@ -279,8 +345,21 @@ pub fn inverse_all(spec: &PartSpec, frame: &Frame, values: &[f64]) -> Vec<[f64; 
         .collect()
 }
 
-/// The contract's two parts (CONTRACT section 2) with the served defaults; the manifest must
-/// agree with these indices and anchors.
+/// The default model's one part (CONTRACT section 2): every keypoint, rotated about the
+/// shoulders, span 1 (linear output), at least 3 observed, radii at 50 % and 90 %.
+pub fn whole_pose_part() -> PartSpec {
+    PartSpec {
+        name: "pose",
+        indices: (0..OP18_LEN).collect(),
+        anchors: (2, 5),
+        span: 1.0,
+        min_observed: 3,
+        min_extent_px: 1.0,
+        radius_levels: vec![0.5, 0.9],
+    }
+}
+
+/// The paper model's two parts (CONTRACT section 2) with its defaults.
 pub fn contract_parts() -> Vec<PartSpec> {
     vec![
         PartSpec {
@@ -290,6 +369,7 @@ pub fn contract_parts() -> Vec<PartSpec> {
             span: 6.0,
             min_observed: 2,
             min_extent_px: 1.0,
+            radius_levels: Vec::new(),
         },
         PartSpec {
             name: "body",
@@ -298,6 +378,7 @@ pub fn contract_parts() -> Vec<PartSpec> {
             span: 6.0,
             min_observed: 3,
             min_extent_px: 1.0,
+            radius_levels: Vec::new(),
         },
     ]
 }

@@ -110,7 +110,7 @@ fn startup_errors_say_what_and_where() {
     // A corrupt ONNX file.
     let dir = temp_dir("corrupt");
     copy_model(&dir);
-    let body = dir.join("body.onnx");
+    let body = dir.join("pose.onnx");
     let mut bytes = std::fs::read(&body).unwrap();
     let mid = bytes.len() / 2;
     bytes[mid] ^= 0xff;
@@ -120,7 +120,7 @@ fn startup_errors_say_what_and_where() {
     let out = run_with_stdin(cmd, &req);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("body.onnx") && err.contains("sha256"), "{err}");
+    assert!(err.contains("pose.onnx") && err.contains("sha256"), "{err}");
 
     // A manifest of an unknown schema.
     let manifest = dir.join("manifest.json");

@@ -12,7 +12,8 @@
 //! metrics: the batch-size histograms (rows that reached ONNX Runtime, per part), the queue
 //! depth and in-flight gauges, the cancelled-jobs counter and the request counters. Work that
 //! must not run uses poses whose missing keypoint is in the head part only, while the work
-//! around it misses body keypoints only, so "the head model never ran" is an exact check.
+//! around it misses body keypoints only, so "the head model never ran" is an exact check (those
+//! tests run the paper-architecture model, whose head and body are separate session runs).
 //!
 //! These are correctness tests, not benchmarks: time bounds are generous (a loaded 2-core CI
 //! machine), and the measured numbers are printed (`--nocapture`). The tests of this file run
@@ -55,6 +56,9 @@ use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
 
 /// The tests of this file run one at a time: each measures what the machine can do.
 static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
+// The head/body constants below address the paper-architecture model (`held_queue`), whose
+// two parts run as separate session runs; the default model is one whole-pose part.
 
 /// Missing l_ear: only the head part goes to the model.
 const HEAD: &[usize] = &[17];
@@ -1326,6 +1330,8 @@ fn held_queue() -> TestConfig {
         },
         max_poses: 1024,
         max_body_bytes: 4 * 1024 * 1024,
+        // two parts, so that "the head model never ran" is an exact check
+        model: common::paper_model_dir(),
         ..TestConfig::default()
     }
 }

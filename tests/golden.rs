@@ -1,6 +1,8 @@
-//! Golden parity with the trainer: every intermediate of the contract (rotation, reduction,
-//! normalization) within 1e-5, the real ONNX Runtime output within 1e-5 of the trainer's,
-//! and the served pipeline's final keypoints within 1e-3 px.
+//! Golden parity with the trainer, for each shipped model (`tests/fixtures/golden.json`: the
+//! default model; `golden-paper.json`: the paper-architecture model): every intermediate of
+//! the contract (rotation, reduction, normalization) within 1e-5, the real ONNX Runtime
+//! outputs (point estimate and radii) within 1e-5 of the trainer's, and the served pipeline's
+//! final keypoints within 1e-3 px and radii within 1e-3 px.
 
 mod common;
 
@@ -36,6 +38,9 @@ struct Case {
     parts: std::collections::HashMap<String, PartCase>,
     completed: Vec<Option<[f64; 2]>>,
     imputed: Vec<bool>,
+    /// Pixel radii per keypoint (null where not imputed); absent for a model without radii.
+    #[serde(default)]
+    radius: Option<Vec<Option<Vec<f64>>>>,
 }
 
 #[derive(Deserialize)]
@@ -49,11 +54,15 @@ struct PartCase {
     mask: Vec<f64>,
     normalized: Vec<f64>,
     model_output: Option<Vec<f64>>,
+    #[serde(default)]
+    model_radius: Option<Vec<f64>>,
 }
 
-fn fixture_path() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/golden.json")
-}
+/// The fixture files, one per shipped model.
+const FIXTURES: [&str; 2] = [
+    "tests/fixtures/golden.json",
+    "tests/fixtures/golden-paper.json",
+];
 
 /// The model directory the fixtures were written for: the manifest path is taken relative to
 /// the crate root (an absolute path from the trainer's machine is re-rooted at `models/`).
@@ -77,18 +86,35 @@ fn model_dir_of(manifest: &str) -> PathBuf {
         .unwrap_or_else(common::model_dir)
 }
 
-fn load() -> Option<Golden> {
-    let path = fixture_path();
-    if !path.exists() {
-        eprintln!(
-            "\n!!!!!!!! SKIPPED: golden fixtures {} are missing; the trainer writes them \
-             (python -m sdrgain ...). This test proves parity with the trainer. !!!!!!!!\n",
-            path.display()
-        );
-        return None;
-    }
-    let text = std::fs::read_to_string(&path).expect("read golden.json");
-    Some(serde_json::from_str(&text).expect("golden.json parses"))
+/// Every fixture file with its name; a missing one fails the test (the trainer writes both).
+fn load_all() -> Vec<(String, Golden)> {
+    FIXTURES
+        .iter()
+        .map(|rel| {
+            let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(rel);
+            let text = std::fs::read_to_string(&path).unwrap_or_else(|e| {
+                panic!(
+                    "golden fixtures {}: {e}; the trainer writes them (python -m sdrgain train / \
+                     train-paper / fixtures)",
+                    path.display()
+                )
+            });
+            let golden: Golden =
+                serde_json::from_str(&text).unwrap_or_else(|e| panic!("{rel} parses: {e}"));
+            (rel.to_string(), golden)
+        })
+        .collect()
+}
+
+fn load_model(golden: &Golden) -> sdr_gain::Model {
+    let dir = model_dir_of(&golden.manifest);
+    sdr_gain::Model::load(&sdr_gain::ModelOptions {
+        dir: dir.clone(),
+        provider: sdr_gain::Provider::Cpu,
+        ort_library: None,
+        intra_op_threads: 1,
+    })
+    .unwrap_or_else(|e| panic!("model {}: {e}", dir.display()))
 }
 
 fn close(a: f64, b: f64, tol: f64) -> bool {
@@ -107,22 +133,21 @@ fn assert_vec(what: &str, got: &[f64], want: &[f64], tol: f64) {
 
 #[test]
 fn intermediates_and_model_outputs_match_the_trainer() {
-    let Some(golden) = load() else { return };
-    assert!(!golden.cases.is_empty(), "fixtures have no cases");
-    let dir = model_dir_of(&golden.manifest);
-    let model = sdr_gain::Model::load(&sdr_gain::ModelOptions {
-        dir: dir.clone(),
-        provider: sdr_gain::Provider::Cpu,
-        ort_library: None,
-        intra_op_threads: 1,
-    })
-    .unwrap_or_else(|e| panic!("model {}: {e}", dir.display()));
+    for (name, golden) in load_all() {
+        intermediates_of(&name, &golden);
+    }
+}
+
+fn intermediates_of(name: &str, golden: &Golden) {
+    assert!(!golden.cases.is_empty(), "{name}: fixtures have no cases");
+    let model = load_model(golden);
     let specs = model.specs();
     let mut sessions = model.sessions().expect("sessions");
     let tol = golden.tolerance.intermediate;
     let mut checked_outputs = 0;
+    let mut checked_radii = 0;
     for case in &golden.cases {
-        let ctx = |part: &str, what: &str| format!("case {} {part} {what}", case.id);
+        let ctx = |part: &str, what: &str| format!("{name} case {} {part} {what}", case.id);
         assert_eq!(case.keypoints.len(), case.layout.len(), "case {}", case.id);
         let pose = layout::to_openpose18(case.layout, &case.keypoints, case.min_confidence);
         for (p, spec) in specs.iter().enumerate() {
@@ -185,31 +210,47 @@ fn intermediates_and_model_outputs_match_the_trainer() {
                         .run(&values, &mask, 1, &mut out)
                         .expect("ORT run");
                     let got: Vec<f64> = out.iter().map(|&v| f64::from(v)).collect();
-                    assert_vec(&ctx(spec.name, "model_output"), &got, expected, tol);
+                    let (point, radius) = got.split_at(spec.d());
+                    assert_vec(&ctx(spec.name, "model_output"), point, expected, tol);
                     checked_outputs += 1;
+                    match &want.model_radius {
+                        Some(r) => {
+                            assert_vec(&ctx(spec.name, "model_radius"), radius, r, tol);
+                            checked_radii += 1;
+                        }
+                        None => assert!(
+                            radius.is_empty(),
+                            "{}: the trainer's model has no radius output",
+                            ctx(spec.name, "model_radius")
+                        ),
+                    }
                 }
             }
         }
     }
-    assert!(checked_outputs > 0, "no case ran the model");
+    assert!(checked_outputs > 0, "{name}: no case ran the model");
+    let with_radii = specs.iter().any(|s| !s.radius_levels.is_empty());
+    assert_eq!(
+        checked_radii > 0,
+        with_radii,
+        "{name}: radii checked iff the model has them"
+    );
     eprintln!(
-        "golden: {} cases, {checked_outputs} model outputs checked against ONNX Runtime",
+        "golden {name}: {} cases, {checked_outputs} model outputs ({checked_radii} with radii) \
+         checked against ONNX Runtime",
         golden.cases.len()
     );
 }
 
 #[test]
 fn served_pipeline_matches_the_trainer() {
-    let Some(golden) = load() else { return };
-    let dir = model_dir_of(&golden.manifest);
-    let model = sdr_gain::Model::load(&sdr_gain::ModelOptions {
-        dir,
-        provider: sdr_gain::Provider::Cpu,
-        ort_library: None,
-        intra_op_threads: 1,
-    })
-    .expect("model");
-    let core = Core::new(model, CoreConfig::default(), Metrics::new()).expect("core");
+    for (_, golden) in load_all() {
+        served_pipeline_of(&golden);
+    }
+}
+
+fn served_pipeline_of(golden: &Golden) {
+    let core = Core::new(load_model(golden), CoreConfig::default(), Metrics::new()).expect("core");
     let tol = golden.tolerance.pixels;
     // One request per case (its own layout and threshold), then all of one kind as a batch.
     for case in &golden.cases {
@@ -250,6 +291,25 @@ fn check_case(case: &Case, pose: &sdr_gain::core::CompletedPose, tol: f64) {
         "case {}: imputed flags",
         case.id
     );
+    match (&case.radius, &pose.radius) {
+        (None, None) => {}
+        (Some(want), Some(got)) => {
+            assert_eq!(want.len(), got.len(), "case {}: radius length", case.id);
+            for (j, (w, g)) in want.iter().zip(got).enumerate() {
+                match (w, g) {
+                    (None, None) => {}
+                    (Some(w), Some(g)) => assert_vec(
+                        &format!("case {} keypoint {j} radius", case.id),
+                        g.as_slice(),
+                        w,
+                        tol,
+                    ),
+                    _ => panic!("case {} keypoint {j}: radius {g:?}, want {w:?}", case.id),
+                }
+            }
+        }
+        (w, g) => panic!("case {}: radius {g:?}, want {w:?}", case.id),
+    }
     for (j, (got, want)) in pose.keypoints.iter().zip(&case.completed).enumerate() {
         let sent = case.keypoints[j];
         let observed = layout::is_observed(&sent, case.min_confidence);

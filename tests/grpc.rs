@@ -44,12 +44,25 @@ async fn unary_complete() {
     let statuses: Vec<(String, i32)> = p.parts.iter().map(|x| (x.name.clone(), x.status)).collect();
     assert_eq!(
         statuses,
-        vec![
-            ("head".to_string(), PartStatus::Complete as i32),
-            ("body".to_string(), PartStatus::Imputed as i32)
-        ]
+        vec![("pose".to_string(), PartStatus::Imputed as i32)]
     );
+    // radii: one entry per keypoint, two radii (50 %, 90 %) where imputed, none elsewhere
+    assert_eq!(resp.radius_levels, vec![0.5, 0.9]);
+    assert_eq!(p.radius.len(), 18);
+    for (j, r) in p.radius.iter().enumerate() {
+        if p.imputed[j] {
+            assert_eq!(r.pixels.len(), 2, "keypoint {j}");
+            assert!(
+                0.0 < r.pixels[0] && r.pixels[0] < r.pixels[1],
+                "keypoint {j}: {:?}",
+                r.pixels
+            );
+        } else {
+            assert!(r.pixels.is_empty(), "keypoint {j}");
+        }
+    }
     assert!(resp.poses[1].imputed.iter().all(|b| !b));
+    assert!(resp.poses[1].radius.iter().all(|r| r.pixels.is_empty()));
     server.stop().await.unwrap();
 }
 

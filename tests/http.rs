@@ -81,7 +81,7 @@ fn error_of(v: &Value) -> (&str, &str) {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn completes_poses_and_keeps_observed_keypoints_exactly() {
     let server = start(TestConfig::default()).await;
-    // r_wrist (4), l_knee (12) and l_ear (17) missing: body and head are completed.
+    // r_wrist (4), l_knee (12) and l_ear (17) missing: the whole-pose part is completed.
     let missing = [4, 12, 17];
     let odd = [[123.456_789_012_345_67, 400.1000000000001, 0.123456789]];
     let mut pose = person18_missing(&missing);
@@ -118,16 +118,78 @@ async fn completes_poses_and_keeps_observed_keypoints_exactly() {
             );
         }
     }
-    assert_eq!(p["parts"]["head"]["status"], "imputed");
-    assert_eq!(p["parts"]["body"]["status"], "imputed");
+    assert_eq!(p["parts"], json!({"pose": {"status": "imputed"}}));
+    // Every imputed keypoint has its radii (pixels, 50 % then 90 %), every other keypoint none.
+    assert_eq!(v["radius_levels"], json!([0.5, 0.9]));
+    let radius = p["radius"].as_array().expect("radius per keypoint");
+    assert_eq!(radius.len(), 18);
+    for (j, r) in radius.iter().enumerate() {
+        if missing.contains(&j) {
+            let r: Vec<f64> = r
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap())
+                .collect();
+            assert_eq!(r.len(), 2, "keypoint {j}");
+            assert!(
+                0.0 < r[0] && r[0] < r[1] && r[1] < 1000.0,
+                "keypoint {j}: {r:?}"
+            );
+        } else {
+            assert!(r.is_null(), "keypoint {j}: observed, no radius");
+        }
+    }
     // The complete pose skips the model and comes back untouched.
     let q = &v["poses"][1];
-    assert_eq!(q["parts"]["head"]["status"], "complete");
-    assert_eq!(q["parts"]["body"]["status"], "complete");
+    assert_eq!(q["parts"], json!({"pose": {"status": "complete"}}));
     assert!(q["imputed"].as_array().unwrap().iter().all(|b| b == false));
+    assert!(q["radius"].as_array().unwrap().iter().all(Value::is_null));
     let want: Vec<Value> = PERSON18.iter().map(|k| json!(k)).collect();
     assert_eq!(q["keypoints"].as_array().unwrap(), &want);
     server.stop().await.unwrap();
+}
+
+/// A fully hidden head is placed from the body by the whole-pose model; the paper model,
+/// whose head part sees head keypoints only, reports it as not completed (and gives no radii).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn hidden_head_comes_from_the_body_with_the_default_model_only() {
+    let head = [0, 14, 15, 16, 17];
+    let body = json!({"poses": [pose_json(&head)]});
+    let server = start(TestConfig::default()).await;
+    let (status, v) = post(&server.url("/v1/complete"), &body).await;
+    assert_eq!(status, StatusCode::OK, "{v}");
+    let p = &v["poses"][0];
+    assert_eq!(p["parts"]["pose"]["status"], "imputed");
+    for j in head {
+        assert_eq!(p["imputed"][j], true, "keypoint {j}");
+        let kp = &p["keypoints"][j];
+        // above the shoulders (image y grows downwards) and near the body
+        let (x, y) = (kp[0].as_f64().unwrap(), kp[1].as_f64().unwrap());
+        let (sx, sy) = (PERSON18[2][0], PERSON18[2][1]);
+        assert!(
+            y < sy && (x - sx).abs() < 200.0,
+            "keypoint {j} at ({x}, {y}), r_shoulder ({sx}, {sy})"
+        );
+    }
+    server.stop().await.unwrap();
+
+    let paper = start(TestConfig {
+        model: common::paper_model_dir(),
+        ..TestConfig::default()
+    })
+    .await;
+    let (status, v) = post(&paper.url("/v1/complete"), &body).await;
+    assert_eq!(status, StatusCode::OK, "{v}");
+    let p = &v["poses"][0];
+    assert_eq!(p["parts"]["head"]["status"], "too_few_observed");
+    assert_eq!(p["parts"]["body"]["status"], "complete");
+    assert!(p["imputed"].as_array().unwrap().iter().all(|b| b == false));
+    assert!(
+        p.get("radius").is_none() && v.get("radius_levels").is_none(),
+        "{v}"
+    );
+    paper.stop().await.unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -225,6 +287,23 @@ async fn openpose_documents_are_completed_in_place() {
         "r_knee x filled: {person}"
     );
     assert_eq!(out[29], json!(0), "imputed confidence is the sent one");
+    // radii, flat like the keypoints: (r50, r90) per keypoint, 0 where not imputed
+    assert_eq!(v["pose_keypoints_2d_radius_levels"], json!([0.5, 0.9]));
+    let radius: Vec<f64> = person["pose_keypoints_2d_radius"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    assert_eq!(radius.len(), 36);
+    for j in 0..18 {
+        let (r50, r90) = (radius[2 * j], radius[2 * j + 1]);
+        if flags[j] {
+            assert!(0.0 < r50 && r50 < r90, "keypoint {j}: {r50} {r90}");
+        } else {
+            assert_eq!((r50, r90), (0.0, 0.0), "keypoint {j}");
+        }
+    }
 
     // No people: a normal OpenPose frame, returned as is.
     let empty = json!({"version": 1.3, "people": []});
@@ -472,7 +551,12 @@ async fn every_bad_input_gets_a_clear_4xx_and_nothing_else_is_disturbed() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn health_readiness_models_openapi_and_metrics() {
-    let server = start(TestConfig::default()).await;
+    // The paper model: its two parts make the per-part metrics distinguishable.
+    let server = start(TestConfig {
+        model: common::paper_model_dir(),
+        ..TestConfig::default()
+    })
+    .await;
     let c = http_client();
     let r = c.get(server.url("/healthz")).send().await.unwrap();
     assert_eq!(r.status(), StatusCode::OK);

@@ -207,9 +207,19 @@ proptest! {
             if layout == Layout::Body25 {
                 prop_assert!(!got.imputed[8] && got.imputed[19..].iter().all(|f| !f));
             }
-            // A part that was not imputed has no imputed keypoint.
+            // One status per part of the model.
             let statuses: Vec<Status> = got.parts.0.iter().map(|(_, s)| *s).collect();
-            prop_assert_eq!(statuses.len(), 2);
+            prop_assert_eq!(statuses.len(), core().info().parts.len());
+            // Radii exactly for the imputed keypoints, finite, positive and increasing.
+            let radius = got.radius.as_ref().expect("the default model gives radii");
+            prop_assert_eq!(radius.len(), sent.len());
+            for (j, r) in radius.iter().enumerate() {
+                prop_assert_eq!(r.is_some(), got.imputed[j], "radius of keypoint {}", j);
+                if let Some(r) = r {
+                    let r = r.as_slice();
+                    prop_assert!(r.len() == 2 && r[0] > 0.0 && r[0] < r[1] && r[1].is_finite(), "{:?}", r);
+                }
+            }
         }
     }
 }

@@ -390,6 +390,7 @@ pub fn check_pipeline(
             keypoints,
             imputed: flags,
             parts: Parts(parts),
+            radius: None,
         });
     }
     poses
@@ -400,6 +401,7 @@ pub fn response(req: &CompleteRequest, poses: Vec<CompletedPose>) -> CompleteRes
     CompleteResponse {
         model: Arc::from("sdr-gain-fuzz@0"),
         layout: req.layout,
+        radius_levels: None,
         poses,
     }
 }

@@ -311,6 +311,7 @@ mod tests {
                     model: "m@1".into(),
                     layout: 1,
                     poses: vec![pb::CompletedPose::default(); 3],
+                    ..Default::default()
                 },
             )),
         };

@@ -96,8 +96,17 @@ pub fn to_pb(resp: CompleteResponse) -> pb::CompleteResponse {
                         status: status_pb(status) as i32,
                     })
                     .collect(),
+                radius: p
+                    .radius
+                    .unwrap_or_default()
+                    .into_iter()
+                    .map(|r| pb::Radius {
+                        pixels: r.map_or_else(Vec::new, |r| r.as_slice().to_vec()),
+                    })
+                    .collect(),
             })
             .collect(),
+        radius_levels: resp.radius_levels.map_or_else(Vec::new, |l| l.to_vec()),
     }
 }
 

@@ -1,6 +1,8 @@
 //! The OpenPose adapter of `POST /v1/openpose`: an OpenPose per-frame JSON document
 //! (`people[].pose_keypoints_2d`, flat x, y, c) in, the same document out with the poses
-//! completed and `pose_keypoints_2d_imputed` added; every other field kept as it was.
+//! completed and `pose_keypoints_2d_imputed` (and, with a model that gives radii,
+//! `pose_keypoints_2d_radius` and the document's `pose_keypoints_2d_radius_levels`) added;
+//! every other field kept as it was.
 
 use serde::Deserialize;
 use serde_json::Value;
@@ -158,7 +160,25 @@ pub fn merge_openpose(doc: &mut Value, response: CompleteResponse) {
                 "pose_keypoints_2d_imputed".into(),
                 Value::from(done.imputed),
             );
+            if let Some(radius) = &done.radius {
+                // Flat like pose_keypoints_2d: per keypoint one value per radius level (the
+                // answer's radius_levels), 0 where the keypoint was not imputed.
+                let levels = response.radius_levels.as_ref().map_or(0, |l| l.len());
+                let flat: Vec<Value> = radius
+                    .iter()
+                    .flat_map(|r| {
+                        (0..levels).map(move |l| Value::from(r.map_or(0.0, |r| r.values[l])))
+                    })
+                    .collect();
+                p.insert("pose_keypoints_2d_radius".into(), Value::from(flat));
+            }
         }
+    }
+    if let (Some(levels), Some(obj)) = (&response.radius_levels, doc.as_object_mut()) {
+        obj.insert(
+            "pose_keypoints_2d_radius_levels".into(),
+            Value::from(levels.to_vec()),
+        );
     }
 }
 

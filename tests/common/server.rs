@@ -26,9 +26,15 @@ pub fn repo_root() -> PathBuf {
         .to_path_buf()
 }
 
-/// The shipped model.
+/// The shipped default model (one whole-pose part, with uncertainty radii).
 pub fn model_dir() -> PathBuf {
     repo_root().join("models/sdr-gain-coco")
+}
+
+/// The shipped paper-architecture model (two parts, head and body, without radii): the tests
+/// that need work of one part only run on it.
+pub fn paper_model_dir() -> PathBuf {
+    repo_root().join("models/sdr-gain-paper")
 }
 
 /// Runs this test process from the repository root, as the server is run: ONNX Runtime is
@@ -44,11 +50,16 @@ fn at_repo_root() {
     });
 }
 
-/// Loads the real model (ONNX Runtime found the way the server finds it).
+/// Loads the real default model (ONNX Runtime found the way the server finds it).
 pub fn load_model() -> Model {
+    load_model_from(model_dir())
+}
+
+/// Loads a real model from `dir`.
+pub fn load_model_from(dir: PathBuf) -> Model {
     at_repo_root();
     let opts = ModelOptions {
-        dir: model_dir(),
+        dir,
         provider: Provider::Cpu,
         ort_library: None,
         intra_op_threads: 1,
@@ -72,6 +83,8 @@ pub struct TestConfig {
     pub drain_timeout: Duration,
     /// Also serve /metrics on its own port.
     pub metrics_port: bool,
+    /// The model directory (default: the shipped default model).
+    pub model: PathBuf,
 }
 
 impl Default for TestConfig {
@@ -82,6 +95,7 @@ impl Default for TestConfig {
             max_body_bytes: 256 * 1024,
             drain_timeout: Duration::from_secs(10),
             metrics_port: false,
+            model: model_dir(),
         }
     }
 }
@@ -129,7 +143,7 @@ impl TestServer {
 /// Starts the real server on 127.0.0.1 port 0 with the real model.
 pub async fn start(cfg: TestConfig) -> TestServer {
     let core = Core::new(
-        load_model(),
+        load_model_from(cfg.model.clone()),
         CoreConfig {
             batcher: cfg.batcher.clone(),
             max_poses_per_request: cfg.max_poses,

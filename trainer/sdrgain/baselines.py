@@ -110,18 +110,21 @@ class MissForest(Baseline):
     name = "MissForest"
 
     def __init__(self, n_estimators: int = 20, max_depth: int | None = 12, max_iter: int = 5,
-                 seed: int = 0, min_samples_leaf: int = 2):
+                 seed: int = 0, min_samples_leaf: int = 2, max_samples: float | None = None):
         super().__init__()
         from sklearn.ensemble import RandomForestRegressor
         from sklearn.experimental import enable_iterative_imputer  # noqa: F401
         from sklearn.impute import IterativeImputer
 
+        # max_samples: each tree's bootstrap draws that share of the rows, so a forest over many
+        # rows stays affordable while every row still reaches some trees
         forest = RandomForestRegressor(n_estimators=n_estimators, max_depth=max_depth,
-                                       min_samples_leaf=min_samples_leaf, n_jobs=1, random_state=seed)
+                                       min_samples_leaf=min_samples_leaf, n_jobs=1, random_state=seed,
+                                       max_samples=max_samples)
         self.model = IterativeImputer(estimator=forest, max_iter=max_iter, tol=1e-4,
                                       initial_strategy="mean", random_state=seed)
         self.info = {"n_estimators": n_estimators, "max_depth": max_depth, "max_iter": max_iter,
-                     "min_samples_leaf": min_samples_leaf}
+                     "min_samples_leaf": min_samples_leaf, "max_samples": max_samples}
 
     def _fit(self, X, truth):
         import warnings
@@ -263,3 +266,90 @@ class PyPOTSImputer(Baseline):
         with _quiet_stdout():
             out = self.model.predict({"X": self._series(X)})["imputation"]
         return np.asarray(out, dtype=np.float64).reshape(len(X), self.d)
+
+
+class FrameKNN:
+    """k-NN in the query's own frame, over whole poses (the careful nearest-neighbour lookup).
+
+    For a query with observed keypoints O, every donor (a training person with all of O
+    labelled) is normalized exactly as the query is: rotated about its shoulders when both are
+    in O, centred and scaled by the box of *its keypoints at O* (CONTRACT section 4). Distances
+    are taken over O in that space; each hidden keypoint j is the (distance-weighted or plain)
+    mean of the k nearest donors that have j labelled, mapped back with the query's frame. So
+    donor and query are compared in one frame; donors normalized with their own, larger set of
+    keypoints would sit in another. `mirrored` adds every donor mirrored left/right, as the
+    trained models see mirrored poses."""
+
+    def __init__(self, xy: np.ndarray, labelled: np.ndarray, k: int = 10, weights: str = "distance",
+                 mirrored: bool = False, part=None):
+        from . import transforms as T
+        from .wholepose import WHOLE, mirror
+
+        if weights not in ("distance", "uniform"):
+            raise ValueError(f"weights must be distance or uniform, got {weights!r}")
+        xy, labelled = np.asarray(xy, np.float64), np.asarray(labelled, bool)
+        if mirrored:
+            mxy, (mlab,) = mirror(xy, [labelled], np.ones(len(xy), dtype=bool))
+            xy, labelled = np.concatenate([xy, mxy]), np.concatenate([labelled, mlab])
+        self.part = part or WHOLE
+        self.T = T
+        self.k, self.weights, self.mirrored = k, weights, mirrored
+        self.name = f"k-NN (k {k}, {weights}{', mirrored donors' if mirrored else ''})"
+        self.info = {"k": k, "weights": weights, "mirrored": mirrored, "donors": int(len(xy))}
+        self.labelled = labelled
+        centre_kp, other_kp = (self.part.indices[a] for a in self.part.anchors)
+        both = labelled[:, centre_kp] & labelled[:, other_kp]
+        theta, centre = T.rotation(xy, np.where(both[:, None], labelled, False), (centre_kp, other_kp))
+        self.rotated = T.rotate(xy, theta, centre)  # about the anchors, for the queries that see both
+        self.plain = xy
+        self.anchors = (centre_kp, other_kp)
+
+    def complete(self, xy: np.ndarray, observed: np.ndarray):
+        """(completed [N, 18, 2] with NaN where nothing was found, done [N, 18]: keypoints filled)."""
+        T, part = self.T, self.part
+        xy, observed = np.asarray(xy, np.float64), np.asarray(observed, bool)
+        _, _, frame, _ = T.forward(xy, observed, part, "observed")
+        ok = frame.status == T.OK
+        query = T.expand(T.normalize_with(xy, frame))
+        pred = np.full(xy.shape, np.nan)
+        code = (observed.astype(np.int64) << np.arange(observed.shape[1])).sum(1)
+        anchor_c, anchor_o = self.anchors
+        for c in np.unique(code[ok]):
+            qi = np.flatnonzero((code == c) & ok)
+            seen = observed[qi[0]]
+            cols = np.flatnonzero(seen)
+            donors = np.flatnonzero(self.labelled[:, cols].all(axis=1))
+            if len(donors) == 0:
+                continue
+            base = self.rotated if (seen[anchor_c] and seen[anchor_o]) else self.plain
+            sub = base[donors][:, cols]
+            lo, hi = sub.min(axis=1), sub.max(axis=1)
+            extent = (hi - lo).max(axis=1)
+            good = extent >= part.min_extent_px
+            donors, lo, hi, extent = donors[good], lo[good], hi[good], extent[good]
+            if len(donors) == 0:
+                continue
+            k = part.span * extent
+            origin = 0.5 * (lo + hi) - 0.5 * k[:, None]
+            dn = (base[donors] - origin[:, None]) / k[:, None, None]
+            a = query[qi][:, cols].reshape(len(qi), -1)
+            b = dn[:, cols].reshape(len(donors), -1)
+            dist = np.sqrt(np.maximum((a ** 2).sum(1)[:, None] + (b ** 2).sum(1)[None] - 2 * a @ b.T, 0.0))
+            lab = self.labelled[donors]
+            out = np.full((len(qi), xy.shape[1], 2), np.nan)
+            for j in np.flatnonzero(~seen):
+                has = np.flatnonzero(lab[:, j])
+                if len(has) == 0:
+                    continue
+                kk = min(self.k, len(has))
+                dj = dist[:, has]
+                nb = np.argpartition(dj, kk - 1, axis=1)[:, :kk]
+                w = 1.0 / (np.take_along_axis(dj, nb, 1) + 1e-6) if self.weights == "distance" else np.ones(nb.shape)
+                w /= w.sum(axis=1, keepdims=True)
+                out[:, j] = (w[..., None] * dn[has[nb], j]).sum(axis=1)
+            # back to pixels with the query's frame (the same inverse the pipeline uses)
+            sub_frame = T.Frame(frame.theta[qi], frame.centre[qi], frame.origin[qi], frame.scale[qi], frame.status[qi])
+            back = T.inverse(T.reduce(np.nan_to_num(out)), sub_frame)
+            pred[qi] = np.where(np.isnan(out), np.nan, back)
+        done = ~observed & np.isfinite(pred[..., 0])
+        return np.where(observed[..., None], xy, pred), done

@@ -1,4 +1,8 @@
-"""Command line: `python -m sdrgain train|fixtures|evaluate ...` (run from trainer/)."""
+"""Command line: `python -m sdrgain train|train-paper|validate|validate-paper|fixtures|evaluate ...`
+(run from trainer/).
+
+`train` makes the default model (whole-pose network, wholepose.py); `train-paper` the paper's
+separated generators (train.py)."""
 
 from __future__ import annotations
 
@@ -23,7 +27,9 @@ from .train import DEFAULT_MIX, Sampler, TrainConfig, train
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_DATA = REPO.parent / "shared" / "data" / "person_keypoints_train2017.json.gz"
 DEFAULT_MODEL = REPO / "models" / "sdr-gain-coco"
+PAPER_MODEL = REPO / "models" / "sdr-gain-paper"
 DEFAULT_FIXTURES = REPO / "tests" / "fixtures" / "golden.json"
+PAPER_FIXTURES = REPO / "tests" / "fixtures" / "golden-paper.json"
 
 # The served model's settings where they differ from the paper's defaults (see MODEL_CARD.md).
 SERVED = {"iterations": 40000, "batch_size": 512, "l1_reduction": "mean", "hidden_weight": 30.0,
@@ -57,6 +63,44 @@ def add_train_options(ap: argparse.ArgumentParser) -> None:
                          "options given explicitly still win")
 
 
+def parse_mix(text: str) -> dict:
+    """'a=0.4,b=0.6' -> {'a': 0.4, 'b': 0.6}."""
+    try:
+        return {k: float(v) for k, v in (kv.split("=") for kv in text.split(","))}
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"expected kind=weight,..., got {text!r}") from e
+
+
+def add_whole_options(ap: argparse.ArgumentParser, prefix: str = "", defaults: dict | None = None) -> None:
+    """One option per WholeConfig field (`--<prefix><field>`), defaulting to the class's value
+    or to `defaults`."""
+    from .wholepose import WholeConfig
+
+    base = WholeConfig(**(defaults or {}))
+    for f in dataclasses.fields(WholeConfig):
+        default = getattr(base, f.name)
+        flag = f"--{prefix}{f.name.replace('_', '-')}"
+        dest = f"{prefix.replace('-', '_')}{f.name}"
+        if isinstance(default, bool):
+            ap.add_argument(flag, dest=dest, type=lambda v: v.lower() in ("1", "true", "yes"), default=default,
+                            help=f"default {default!r}")
+        elif isinstance(default, dict):
+            ap.add_argument(flag, dest=dest, type=parse_mix, default=dict(default),
+                            help="training row kinds and weights, default " +
+                                 ",".join(f"{k}={v}" for k, v in default.items()))
+        elif isinstance(default, tuple):
+            ap.add_argument(flag, dest=dest, type=lambda v: tuple(float(x) for x in v.split(",")), default=default,
+                            help=f"two numbers 'lo,hi', default {','.join(map(str, default))}")
+        else:
+            ap.add_argument(flag, dest=dest, type=type(default), default=default, help=f"default {default!r}")
+
+
+def whole_config(args, prefix: str = ""):
+    from .wholepose import WholeConfig
+
+    return WholeConfig(**{f.name: getattr(args, f"{prefix}{f.name}") for f in dataclasses.fields(WholeConfig)})
+
+
 def served_defaults() -> dict:
     """The shipped model's settings as option defaults (what --served switches to)."""
     return {**{k: v for k, v in SERVED.items() if k != "mix"},
@@ -80,7 +124,90 @@ def load_split(path: Path, seed: int):
     return poses, train_idx, test_idx
 
 
+# The shipped whole-pose model (MODEL_CARD.md): one network within the serving budget, trained
+# long. A wide teacher distilled into it (--teacher-steps N --distill 1) measured no better on the
+# validation persons than the same steps spent on the student itself, so the default has none.
+TEACHER = {"hidden": 1024, "layers": 3, "steps": 0, "lr": 1e-3, "threads": 2}
+STUDENT = {"hidden": 256, "layers": 4, "residual": True, "steps": 150000, "jitter": 0.005, "threads": 1}
+
+
+def fit_split(args):
+    """(all poses, train indices, test indices, fit set, validation set): the validation set is
+    a seeded share of the training split's images, never trained on (calibration, choices)."""
+    poses, tr, te = load_split(args.data, args.split_seed)
+    train_set = poses.subset(tr)
+    fit_idx, val_idx = D.split(train_set, args.val_seed, args.val_fraction)
+    return poses, tr, te, train_set.subset(fit_idx), train_set.subset(val_idx)
+
+
+def train_whole(fit, teacher_cfg, student_cfg, quiet: bool = False):
+    """Teacher (when it has steps) then student on the fit persons; returns (student, records)."""
+    from . import wholepose as W
+
+    say = None if quiet else (lambda m: print(m, file=sys.stderr, flush=True))
+    records, teacher = {}, None
+    if teacher_cfg.steps > 0:
+        if say:
+            say(f"teacher: {teacher_cfg.hidden} x {teacher_cfg.layers}, {teacher_cfg.steps} steps")
+        teacher, records["teacher"] = W.train(W.Sampler(fit.xy, fit.obs, fit.vis, teacher_cfg), teacher_cfg,
+                                              log=say, log_every=5000)
+    if say:
+        say(f"student: {student_cfg.hidden} x {student_cfg.layers}, {student_cfg.steps} steps")
+    student, records["student"] = W.train(W.Sampler(fit.xy, fit.obs, fit.vis, student_cfg), student_cfg,
+                                          teacher=teacher, log=say, log_every=5000)
+    return student, records
+
+
 def cmd_train(args) -> int:
+    """The default model: whole-pose network, calibrated radii, ONNX + manifest + fixtures."""
+    from . import benchmarks as BM
+    from . import export as E
+    from . import fixtures as FX
+    from . import wholepose as W
+
+    t0 = time.time()
+    poses, tr, te, fit, val = fit_split(args)
+    tcfg, scfg = whole_config(args, "teacher_"), whole_config(args)
+    print(f"{len(fit)} persons to fit, {len(val)} validation persons (calibration)", file=sys.stderr)
+    student, records = train_whole(fit, tcfg, scfg, args.quiet)
+    benches = BM.build(val, seed=args.val_seed + 1, repeat=2)
+    factors, coverage = W.calibration_factors(student, benches, args.mirror_average)
+    module = W.Exported(student, factors, args.mirror_average).eval()
+    out = Path(args.out)
+    path = out / "pose.onnx"
+    E.export_whole(module, W.WHOLE.d, path)
+    diff = E.parity_whole(module, path, W.WHOLE.d)
+    if diff > 1e-5:
+        raise SystemExit(f"{path}: onnxruntime and PyTorch differ by {diff:.2e} (> 1e-5)")
+    network = {"architecture": "whole-pose mlp", "hidden": scfg.hidden, "layers": scfg.layers,
+               "residual": scfg.residual, "mirror_average": args.mirror_average,
+               "teacher": {"hidden": tcfg.hidden, "layers": tcfg.layers} if tcfg.steps > 0 else None}
+    calibration = {"levels": list(W.LEVELS), "factors": factors.tolist(),
+                   "method": "split conformal per keypoint on validation persons, every benchmark kind pooled",
+                   "validation_coverage": coverage}
+    entry = E.part_entry(W.WHOLE, path, network, {"calibration": calibration}, radius_levels=W.LEVELS)
+    for rec in records.values():
+        rec["final"] = rec["history"][-1] if rec["history"] else None
+    (out / "train-whole.json").write_text(json.dumps(records, indent=1) + "\n")
+    training = {k: {kk: vv for kk, vv in r.items() if kk != "history"} for k, r in records.items()}
+    training["onnx_parity_max_abs"] = diff
+    data_info = {"source": Path(args.data).name, "sha256": D.sha256(args.data), "persons": len(poses),
+                 "split": D.split_record(poses, tr, te, args.split_seed),
+                 "validation": {"seed": args.val_seed, "fraction_of_training_images": args.val_fraction,
+                                "persons": len(val)},
+                 "selection": f"every fit person with >= {scfg.min_labelled} labelled keypoints",
+                 "licence": "COCO annotations, CC BY 4.0, the COCO Consortium"}
+    E.write_manifest_entries(out, args.name, args.version, [entry], training, data_info,
+                             {"mode": "observed"})
+    test_set = poses.subset(te)
+    n = FX.write(out, Path(args.fixtures), test_set.xy, test_set.obs, M.real_patterns(test_set.obs),
+                 n=args.fixture_cases)
+    print(f"wrote {out}/manifest.json, {n} fixture cases to {args.fixtures} in {time.time() - t0:.0f} s; "
+          f"validation coverage {coverage}", file=sys.stderr)
+    return 0
+
+
+def cmd_train_paper(args) -> int:
     from . import export as E
     from . import fixtures as FX
 
@@ -143,10 +270,16 @@ def train_part(task) -> tuple[dict, Served]:
     return record, served
 
 
+def cmd_validate_paper(args) -> int:
+    from . import validate as V
+
+    return V.main_paper(args, [config_from(args, name) for name in T.default_parts()])
+
+
 def cmd_validate(args) -> int:
     from . import validate as V
 
-    return V.main(args, [config_from(args, name) for name in T.default_parts()])
+    return V.main_whole(args)
 
 
 def cmd_fixtures(args) -> int:
@@ -180,35 +313,74 @@ def main(argv=None) -> int:
 
     def common(p):
         p.add_argument("--data", type=Path, default=DEFAULT_DATA, help="COCO person_keypoints JSON (.json or .json.gz)")
-        p.add_argument("--split-seed", type=int, default=0, help="seed of the 8:2 person split")
+        p.add_argument("--split-seed", type=int, default=0, help="seed of the 8:2 image split")
         p.add_argument("--fixtures", type=Path, default=DEFAULT_FIXTURES, help="golden fixture file to write")
         p.add_argument("--fixture-cases", type=int, default=300)
 
-    t = sub.add_parser("train", help="train both generators, export ONNX + manifest + fixtures")
+    def split_options(p):
+        p.add_argument("--val-fraction", type=float, default=0.1,
+                       help="share of the training split's images held out for validation")
+        p.add_argument("--val-seed", type=int, default=123, help="seed of the validation share")
+
+    t = sub.add_parser("train", help="the default model: whole-pose network (teacher + student), calibrated "
+                                     "uncertainty, ONNX + manifest + fixtures")
     common(t)
+    split_options(t)
     t.add_argument("--out", type=Path, default=DEFAULT_MODEL, help="model directory to write")
     t.add_argument("--name", default="sdr-gain-coco")
-    t.add_argument("--version", default="1.0.0")
-    t.add_argument("--quiet", action="store_true", help="no progress bar")
-    t.add_argument("--jobs", type=int, default=0,
-                   help="parts trained at once, one process each (0: as many as cores, at most one per part)")
-    add_train_options(t)
+    t.add_argument("--version", default="2.0.0")
+    t.add_argument("--quiet", action="store_true", help="no progress lines")
+    t.add_argument("--mirror-average", type=lambda v: v.lower() in ("1", "true", "yes"), default=False,
+                   help="the exported graph also runs the mirrored pose and averages (twice the cost)")
+    add_whole_options(t, "", STUDENT)
+    add_whole_options(t, "teacher-", TEACHER)
     t.set_defaults(func=cmd_train)
 
-    v = sub.add_parser("validate", help="train a configuration on 90 %% of the training split and score it on the "
-                                        "other 10 %% (tuning without touching the test split)")
+    tp = sub.add_parser("train-paper", help="the paper's architecture: one GAIN generator per part, ONNX + "
+                                            "manifest + fixtures")
+    common(tp)
+    tp.set_defaults(out=PAPER_MODEL, fixtures=PAPER_FIXTURES)
+    tp.add_argument("--out", type=Path, default=PAPER_MODEL, help="model directory to write")
+    tp.add_argument("--name", default="sdr-gain-paper")
+    tp.add_argument("--version", default="1.1.0")
+    tp.add_argument("--quiet", action="store_true", help="no progress bar")
+    tp.add_argument("--jobs", type=int, default=0,
+                    help="parts trained at once, one process each (0: as many as cores, at most one per part)")
+    add_train_options(tp)
+    tp.set_defaults(func=cmd_train_paper)
+
+    v = sub.add_parser("validate", help="train a whole-pose configuration on the fit persons and score it on the "
+                                        "validation persons beside the baselines (tuning without the test split)")
     v.add_argument("--data", type=Path, default=DEFAULT_DATA, help="COCO person_keypoints JSON (.json or .json.gz)")
-    v.add_argument("--split-seed", type=int, default=0, help="seed of the 8:2 person split (the test split is not used)")
-    v.add_argument("--val-fraction", type=float, default=0.1, help="share of the training persons held out")
-    v.add_argument("--val-seed", type=int, default=123, help="seed of the held-out share")
-    v.add_argument("--repeat", type=int, default=4, help="mask draws per held-out complete person")
-    v.add_argument("--baselines", action="store_true", help="also fit and score k-NN and MissForest")
-    v.add_argument("--quick", action="store_true", help="the baselines at the evaluation's --quick sizes (for tests)")
+    v.add_argument("--split-seed", type=int, default=0, help="seed of the 8:2 image split (the test split is not used)")
+    split_options(v)
+    v.add_argument("--repeat", type=int, default=2, help="synthetic mask draws per validation complete person")
+    v.add_argument("--baselines", action="store_true", help="also fit and score the k-NN variants")
     v.add_argument("--json", type=Path, help="write the scores here")
-    v.add_argument("--quiet", action="store_true", help="no progress bar")
-    v.add_argument("--jobs", type=int, default=0, help="parts trained at once (0: as many as cores)")
-    add_train_options(v)
+    v.add_argument("--quiet", action="store_true", help="no progress lines")
+    v.add_argument("--mirror-average", type=lambda x: x.lower() in ("1", "true", "yes"), default=False)
+    add_whole_options(v, "", STUDENT)
+    add_whole_options(v, "teacher-", TEACHER)
     v.set_defaults(func=cmd_validate)
+
+    vp = sub.add_parser("validate-paper", help="the paper architecture's tuning loop (90 %% of the training split "
+                                               "fitted, the other 10 %% scored)")
+    vp.add_argument("--data", type=Path, default=DEFAULT_DATA, help="COCO person_keypoints JSON (.json or .json.gz)")
+    vp.add_argument("--split-seed", type=int, default=0, help="seed of the 8:2 image split (the test split is not used)")
+    vp.add_argument("--val-fraction", type=float, default=0.1, help="share of the training images held out")
+    vp.add_argument("--val-seed", type=int, default=123, help="seed of the held-out share")
+    vp.add_argument("--repeat", type=int, default=4, help="mask draws per held-out complete person")
+    vp.add_argument("--baselines", action="store_true", help="also fit and score k-NN and MissForest")
+    vp.add_argument("--quick", action="store_true", help="the baselines at the evaluation's --quick sizes (for tests)")
+    vp.add_argument("--json", type=Path, help="write the scores here")
+    vp.add_argument("--quiet", action="store_true", help="no progress bar")
+    vp.add_argument("--jobs", type=int, default=0, help="parts trained at once (0: as many as cores)")
+    add_train_options(vp)
+    vp.set_defaults(func=cmd_validate_paper)
+
+    a = sub.add_parser("ablations", help="the Markdown table of a directory of `validate --json` runs")
+    a.add_argument("directory", type=Path)
+    a.set_defaults(func=lambda args: print(__import__("sdrgain.validate", fromlist=["x"]).ablation_table(args.directory)) or 0)
 
     f = sub.add_parser("fixtures", help="rewrite the golden fixtures from an exported model")
     common(f)
@@ -222,7 +394,10 @@ def main(argv=None) -> int:
     e = sub.add_parser("evaluate", help="the paper's comparison table and ablations on our split")
     e.add_argument("--data", type=Path, default=DEFAULT_DATA)
     e.add_argument("--split-seed", type=int, default=0)
-    e.add_argument("--model", type=Path, default=DEFAULT_MODEL)
+    split_options(e)
+    e.add_argument("--model", type=Path, default=DEFAULT_MODEL, help="the default model (scored first)")
+    e.add_argument("--paper-model", type=Path, default=PAPER_MODEL,
+                   help="the paper-architecture model, scored beside it when present")
     e.add_argument("--out", type=Path, default=DEFAULT_MODEL, help="where evaluation.md/json go")
     e.add_argument("--quick", action="store_true", help="small sizes (for tests)")
     e.set_defaults(func=cmd_evaluate)
@@ -230,7 +405,7 @@ def main(argv=None) -> int:
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--served", action="store_true")
     if pre.parse_known_args(argv)[0].served:
-        for p in (t, v):
+        for p in (tp, vp):
             p.set_defaults(**served_defaults())
     args = ap.parse_args(argv)
     return args.func(args)

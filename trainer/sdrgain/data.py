@@ -21,12 +21,25 @@ class Poses:
     obs: np.ndarray  # [P, 18] bool: labelled / detected
     ids: np.ndarray  # [P] int64 annotation id (or running index for OpenPose files)
     source: str  # where it came from, for the record
+    vis: np.ndarray | None = None  # [P, 18] bool: labelled and visible (COCO v = 2); None: unknown
+    image: np.ndarray | None = None  # [P] int64 image id (the split unit); None: unknown
 
     def __len__(self) -> int:
         return len(self.xy)
 
     def subset(self, idx) -> "Poses":
-        return Poses(self.xy[idx], self.obs[idx], self.ids[idx], self.source)
+        pick = lambda a: None if a is None else a[idx]  # noqa: E731
+        return Poses(self.xy[idx], self.obs[idx], self.ids[idx], self.source, pick(self.vis), pick(self.image))
+
+    def visible(self) -> np.ndarray:
+        """[P, 18] visible keypoints (COCO v = 2; the neck only when both shoulders are); every
+        labelled keypoint where visibility is unknown."""
+        return self.obs if self.vis is None else self.vis
+
+    def occluded(self) -> np.ndarray:
+        """[P, 18] labelled but not visible (COCO v = 1, and the neck of such a shoulder): real
+        occlusions whose true position is known."""
+        return self.obs & ~self.visible()
 
     def complete(self, part: tuple[int, ...] | None = None) -> np.ndarray:
         """Boolean selector of poses whose part (default: all 18 keypoints) is fully labelled."""
@@ -59,7 +72,8 @@ def load_coco(path: str | Path) -> Poses:
     """COCO `person_keypoints_*.json[.gz]`: every person annotation with >= 1 labelled keypoint.
 
     v = 0 is unlabelled; v = 1 (occluded but labelled) and v = 2 count as labelled, since the
-    annotator placed them: they are the ground truth we learn from.
+    annotator placed them: they are the ground truth we learn from. v = 2 alone is `vis`: what a
+    detector could have seen (the input of the real-occlusion benchmark).
     """
     doc = _open_json(path)
     names = doc["categories"][0]["keypoints"]
@@ -69,8 +83,10 @@ def load_coco(path: str | Path) -> Poses:
     anns = [a for a in doc["annotations"] if a.get("num_keypoints", 0) > 0 and not a.get("iscrowd", 0)]
     kp = np.array([a["keypoints"] for a in anns], dtype=np.float64).reshape(-1, 17, 3)
     ids = np.array([a["id"] for a in anns], dtype=np.int64)
+    image = np.array([a.get("image_id", -1) for a in anns], dtype=np.int64)
     xy, obs = layouts.to_openpose18(kp[..., :2], kp[..., 2] > 0, "coco17")
-    return Poses(xy, obs, ids, str(path))
+    _, vis = layouts.to_openpose18(kp[..., :2], kp[..., 2] > 1, "coco17")
+    return Poses(xy, obs, ids, str(path), vis, image)
 
 
 def load_openpose(paths, layout: str = "openpose18", min_confidence: float = 0.0) -> Poses:
@@ -96,14 +112,26 @@ def load_openpose(paths, layout: str = "openpose18", min_confidence: float = 0.0
 
 
 def split(poses: Poses, seed: int = 0, test_fraction: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
-    """Seeded 8:2 split by person: (train indices, test indices), each sorted."""
-    rng = np.random.default_rng(seed)
-    perm = rng.permutation(len(poses))
-    n_test = int(round(test_fraction * len(poses)))
-    return np.sort(perm[n_test:]), np.sort(perm[:n_test])
+    """Seeded split by image: (train indices, test indices), each sorted. Every person of one
+    image lands on the same side (persons of one photo share its scale, camera and often their
+    pose), so a test person never has an image-mate in training. The share is of images.
+    Without image ids (OpenPose files) each person is its own unit."""
+    units = poses.image if poses.image is not None else np.arange(len(poses))
+    uniq, inverse = np.unique(units, return_inverse=True)
+    perm = np.random.default_rng(seed).permutation(len(uniq))
+    n_test = int(round(test_fraction * len(uniq)))
+    is_test = np.zeros(len(uniq), dtype=bool)
+    is_test[perm[:n_test]] = True
+    test_rows = is_test[inverse]
+    return np.flatnonzero(~test_rows), np.flatnonzero(test_rows)
 
 
 def split_record(poses: Poses, train: np.ndarray, test: np.ndarray, seed: int) -> dict:
-    """What the manifest records of a split: sizes, seed, and a digest of the test ids."""
+    """What the manifest records of a split: unit, sizes, seed, and digests of the test ids."""
     digest = hashlib.sha256(np.sort(poses.ids[test]).tobytes()).hexdigest()
-    return {"seed": seed, "train": int(len(train)), "test": int(len(test)), "test_ids_sha256": digest}
+    rec = {"by": "image" if poses.image is not None else "person", "seed": seed, "train": int(len(train)),
+           "test": int(len(test)), "test_ids_sha256": digest}
+    if poses.image is not None:
+        rec["test_images"] = int(len(np.unique(poses.image[test])))
+        rec["test_image_ids_sha256"] = hashlib.sha256(np.unique(poses.image[test]).tobytes()).hexdigest()
+    return rec

@@ -20,7 +20,8 @@ from .model import MLP, ColumnScale, Folded, Served
 OPSET = 17
 INPUTS = ("values", "mask")
 OUTPUT = "imputed"
-SCHEMA_VERSION = 1
+RADIUS = "radius"  # optional second output: uncertainty radii per level (CONTRACT.md section 5)
+SCHEMA_VERSION = 2
 
 
 def export_onnx(served: Served, d: int, path: Path) -> None:
@@ -42,6 +43,35 @@ def export_onnx(served: Served, d: int, path: Path) -> None:
         raise RuntimeError(f"{path}: has external data; the server needs a single file")
 
 
+def export_whole(module, d: int, path: Path) -> None:
+    """A whole-pose model (wholepose.Exported): outputs imputed [N, d] and radius [N, L·n]."""
+    example = (torch.rand(4, d), (torch.rand(4, d) > 0.3).float())
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            module.eval(), example, str(path), input_names=list(INPUTS), output_names=[OUTPUT, RADIUS],
+            dynamic_axes={n: {0: "N"} for n in (*INPUTS, OUTPUT, RADIUS)}, opset_version=OPSET, dynamo=False,
+        )
+    model = onnx.load(str(path))
+    onnx.checker.check_model(model)
+    if any(t.data_location == onnx.TensorProto.EXTERNAL for t in model.graph.initializer):
+        raise RuntimeError(f"{path}: has external data; the server needs a single file")
+
+
+def parity_whole(module, path: Path, d: int, n: int = 2048, seed: int = 0) -> float:
+    """Largest |onnxruntime - PyTorch| over both outputs, random inputs (<= 1e-5 expected)."""
+    rng = np.random.default_rng(seed)
+    values = rng.random((n, d)).astype(np.float32)
+    mask = (rng.random((n, d)) > 0.3).astype(np.float32)
+    half = d // 2
+    mask[:, half:] = mask[:, :half]  # x and y of a keypoint together, as the pipeline sends them
+    with torch.no_grad():
+        want = [t.numpy() for t in module(torch.from_numpy(values), torch.from_numpy(mask))]
+    got = session(path).run([OUTPUT, RADIUS], {"values": values, "mask": mask})
+    return float(max(np.abs(g - w).max() for g, w in zip(got, want)))
+
+
 def session(path: Path) -> ort.InferenceSession:
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
@@ -50,7 +80,16 @@ def session(path: Path) -> ort.InferenceSession:
 
 
 def ort_runner(path: Path):
+    """pipeline runner over an ONNX file: the imputed output, or (imputed, radius) when the
+    graph has the radius output."""
     sess = session(path)
+    names = [o.name for o in sess.get_outputs()]
+    if RADIUS in names:
+        def run_both(values: np.ndarray, mask: np.ndarray):
+            imputed, radius = sess.run([OUTPUT, RADIUS], {"values": values, "mask": mask})
+            return imputed, radius
+
+        return run_both
 
     def run(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
         return sess.run([OUTPUT], {"values": values, "mask": mask})[0]
@@ -108,14 +147,17 @@ def reexport(model_dir: Path) -> dict[str, float]:
     return diffs
 
 
-def tensor_spec(d: int) -> dict:
-    spec = lambda name: {"name": name, "dtype": "float32", "shape": [None, d]}  # noqa: E731
-    return {"inputs": [spec(n) for n in INPUTS], "outputs": [spec(OUTPUT)]}
+def tensor_spec(d: int, radius_levels: int = 0) -> dict:
+    spec = lambda name, w: {"name": name, "dtype": "float32", "shape": [None, w]}  # noqa: E731
+    outputs = [spec(OUTPUT, d)] + ([spec(RADIUS, radius_levels * (d // 2))] if radius_levels else [])
+    return {"inputs": [spec(n, d) for n in INPUTS], "outputs": outputs}
 
 
-def part_entry(p: T.PartParams, file: Path, train_record: dict) -> dict:
-    cfg = train_record["config"]
-    return {
+def part_entry(p: T.PartParams, file: Path, network: dict, extra: dict | None = None,
+               radius_levels: tuple[float, ...] = ()) -> dict:
+    """A manifest part (CONTRACT.md section 7): the contract constants, the file and its
+    tensors; `radius_levels` when the graph has the radius output."""
+    entry = {
         "name": p.name,
         "indices": list(p.indices),
         "anchors": [p.indices[p.anchors[0]], p.indices[p.anchors[1]]],
@@ -124,24 +166,43 @@ def part_entry(p: T.PartParams, file: Path, train_record: dict) -> dict:
         "min_extent_px": p.min_extent_px,
         "file": file.name,
         "sha256": sha256(file),
-        **tensor_spec(p.d),
-        "network": {"hidden": cfg["hidden"], "layers": cfg["layers"], "residual": cfg["residual"]},
-        "column_scale": train_record["column_scale"],
+        **tensor_spec(p.d, len(radius_levels)),
+        "network": network,
     }
+    if radius_levels:
+        entry["radius_levels"] = list(radius_levels)
+    entry.update(extra or {})
+    return entry
+
+
+def gain_part_entry(p: T.PartParams, file: Path, train_record: dict) -> dict:
+    """A separated (paper-architecture) generator's part entry."""
+    cfg = train_record["config"]
+    return part_entry(p, file, {"architecture": "gain", "hidden": cfg["hidden"], "layers": cfg["layers"],
+                                "residual": cfg["residual"]}, {"column_scale": train_record["column_scale"]})
 
 
 def write_manifest(out_dir: Path, name: str, version: str, parts: dict[str, T.PartParams],
                    records: dict[str, dict], data_info: dict, fill: float,
                    evaluation: dict | None = None) -> dict:
+    """The manifest of a separated (paper-architecture) model."""
+    entries = [gain_part_entry(p, out_dir / f"{p.name}.onnx", records[p.name]) for p in parts.values()]
+    training = {n: {k: v for k, v in r.items() if k != "column_scale"} for n, r in records.items()}
+    return write_manifest_entries(out_dir, name, version, entries, training, data_info,
+                                  {"mode": "observed", "fill": fill}, evaluation)
+
+
+def write_manifest_entries(out_dir: Path, name: str, version: str, entries: list[dict], training: dict,
+                           data_info: dict, normalization: dict, evaluation: dict | None = None) -> dict:
     manifest = {
         "schema_version": SCHEMA_VERSION,
         "model": {"name": name, "version": version,
                   "created": _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()},
         "layout": "openpose18",
         "keypoints": list(layouts.OPENPOSE18),
-        "normalization": {"mode": "observed", "fill": fill},
-        "parts": [part_entry(p, out_dir / f"{p.name}.onnx", records[p.name]) for p in parts.values()],
-        "training": {n: {k: v for k, v in r.items() if k != "column_scale"} for n, r in records.items()},
+        "normalization": normalization,
+        "parts": entries,
+        "training": training,
         "data": data_info,
         "evaluation": evaluation or {},
     }

@@ -1,6 +1,7 @@
 """Golden fixtures for the Rust server: real test poses, their masks, every intermediate vector,
-the ONNX model's raw output and the completed pose, all through `pipeline.complete` (the code
-path that training and evaluation use) with onnxruntime as the runner."""
+the ONNX model's raw outputs, the completed pose and (for a model with the radius output) the
+uncertainty radii in pixels, all through `pipeline.complete` (the code path that training and
+evaluation use) with onnxruntime as the runner."""
 
 from __future__ import annotations
 
@@ -32,15 +33,45 @@ def build_cases(xy: np.ndarray, labelled: np.ndarray, patterns: np.ndarray, n: i
     for i in range(n):
         kind = kinds[i % len(kinds)]
         obs[i] &= M.make(kind, rng, 1, 0.3, patterns)[0]
-    # edge cases at fixed positions
-    obs[0] = labelled[0]  # as labelled
-    obs[1, [16, 17, 2, 5]] = False  # both anchor pairs missing: no rotation
-    obs[2, [0, 14, 15, 16]] = False  # head: one observed keypoint -> too_few_observed
-    obs[2, 17] = True
-    obs[3, :] = True  # nothing missing
-    xy[4, [0, 14, 15]] = xy[4, 16]  # head: observed points coincide -> degenerate_extent
-    obs[4, [0, 14, 15, 16]] = True
-    obs[4, 17] = False
+    # edge cases at fixed positions (as many as there are cases)
+    def as_labelled(i):
+        obs[i] = labelled[i]
+
+    def no_anchors(i):  # both anchor pairs missing: no rotation
+        obs[i, [16, 17, 2, 5]] = False
+
+    def head_one(i):  # head: one observed keypoint -> too_few_observed for the head part
+        obs[i, [0, 14, 15, 16]] = False
+        obs[i, 17] = True
+
+    def nothing_missing(i):
+        obs[i, :] = True
+
+    def head_on_one_spot(i):  # head: observed points coincide -> degenerate_extent for the head part
+        xy[i, [0, 14, 15]] = xy[i, 16]
+        obs[i, [0, 14, 15, 16]] = True
+        obs[i, 17] = False
+
+    def two_observed(i):  # two observed keypoints in all: too_few_observed for any part
+        obs[i, :] = False
+        obs[i, [2, 5]] = True
+
+    def three_on_one_spot(i):  # three observed keypoints on one spot: degenerate_extent for any part
+        obs[i, :] = False
+        obs[i, [2, 3, 4]] = True
+        xy[i, [3, 4]] = xy[i, 2]
+
+    def head_alone(i):  # the head alone: a whole-pose model places the body from it
+        obs[i, :] = False
+        obs[i, [0, 14, 15, 16, 17]] = True
+
+    def head_hidden(i):  # the head fully hidden
+        obs[i, [0, 14, 15, 16, 17]] = False
+
+    edges = [as_labelled, no_anchors, head_one, nothing_missing, head_on_one_spot, two_observed, three_on_one_spot,
+             head_alone, head_hidden]
+    for i, edge in enumerate(edges[:n]):
+        edge(i)
     return xy, obs
 
 
@@ -76,13 +107,20 @@ def write(model_dir: Path, out: Path, xy: np.ndarray, labelled: np.ndarray, patt
                 "normalized": _floats(r.normalized[i]),
                 "model_output": _floats(r.output[i]) if status == T.OK else None,
             }
+            if r.radius is not None:
+                case_parts[name]["model_radius"] = _floats(r.radius[i]) if status == T.OK else None
         completed = [[float(result.xy[i, j, 0]), float(result.xy[i, j, 1])] if result.observed[i, j] else None
                      for j in range(18)]
-        cases.append({"id": i, "layout": "openpose18", "min_confidence": 0.0, "keypoints": kps,
-                      "parts": case_parts, "completed": completed,
-                      "imputed": [bool(v) for v in result.imputed[i]]})
+        case = {"id": i, "layout": "openpose18", "min_confidence": 0.0, "keypoints": kps,
+                "parts": case_parts, "completed": completed, "imputed": [bool(v) for v in result.imputed[i]]}
+        if result.radius is not None:
+            case["radius"] = [_floats(result.radius[i, j]) if result.imputed[i, j] else None for j in range(18)]
+        cases.append(case)
     doc = {"manifest": f"models/{model_dir.name}/manifest.json", "model": f"{manifest['model']['name']}@{manifest['model']['version']}",
            "tolerance": TOLERANCE, "cases": cases}
+    levels = next((p.get("radius_levels") for p in manifest["parts"] if p.get("radius_levels")), None)
+    if levels:
+        doc["radius_levels"] = levels
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(doc) + "\n")
     return len(cases)

@@ -8,6 +8,12 @@ Kinds:
 - `arm`: elbow and wrist of one side hidden (behind the body, a bag, a pole).
 - `real`: the pattern of unlabelled keypoints of a real incomplete COCO person, applied to
   a complete one.
+- `occluded` (needs COCO visibility, see `data.Poses.visible`): a person's own real occlusion,
+  its visible (v = 2) keypoints observed and its occluded-but-labelled (v = 1) ones hidden.
+
+The neck is not a COCO keypoint: it is the shoulders' midpoint, so every kind hides it
+whenever it hides a shoulder (`neck_rule`): COCO-17 input can never show it otherwise, and a
+neck observed beside a hidden shoulder would give half of that shoulder away.
 """
 
 from __future__ import annotations
@@ -16,13 +22,26 @@ import numpy as np
 
 from .layouts import OP18_INDEX
 
+NECK, R_SHOULDER, L_SHOULDER = OP18_INDEX["neck"], OP18_INDEX["r_shoulder"], OP18_INDEX["l_shoulder"]
 LEGS = [OP18_INDEX[n] for n in ("r_knee", "r_ankle", "l_knee", "l_ankle")]
 ARMS = ([OP18_INDEX["r_elbow"], OP18_INDEX["r_wrist"]], [OP18_INDEX["l_elbow"], OP18_INDEX["l_wrist"]])
 KINDS = ("keypoint", "legs", "arm", "real")
 
 
+def neck_rule(obs: np.ndarray) -> np.ndarray:
+    """[..., 18] observed flags with the neck observed only where both shoulders are."""
+    out = np.array(obs, dtype=bool, copy=True)
+    out[..., NECK] &= out[..., R_SHOULDER] & out[..., L_SHOULDER]
+    return out
+
+
 def keypoint_mask(rng: np.random.Generator, n: int, p_m: float, k: int = 18) -> np.ndarray:
-    return rng.random((n, k)) >= p_m
+    """Each keypoint hidden i.i.d. with probability p_m; over OpenPose-18 the neck is not drawn
+    (it is not a keypoint of its own in COCO): `make` then derives it from the shoulders."""
+    m = rng.random((n, k)) >= p_m
+    if k == 18:
+        m[:, NECK] = True
+    return m
 
 
 def legs_mask(n: int) -> np.ndarray:
@@ -52,16 +71,17 @@ def real_patterns(obs: np.ndarray, min_labelled: int = 5) -> np.ndarray:
 
 def make(kind: str, rng: np.random.Generator, n: int, p_m: float = 0.2,
          patterns: np.ndarray | None = None) -> np.ndarray:
+    """n masks of one kind, the neck rule applied."""
     if kind == "keypoint":
-        return keypoint_mask(rng, n, p_m)
+        return neck_rule(keypoint_mask(rng, n, p_m))
     if kind == "legs":
-        return legs_mask(n)
+        return neck_rule(legs_mask(n))
     if kind == "arm":
-        return arm_mask(rng, n)
+        return neck_rule(arm_mask(rng, n))
     if kind == "real":
         if patterns is None or len(patterns) == 0:
             raise ValueError("real masks need occlusion patterns")
-        return real_mask(rng, n, patterns)
+        return neck_rule(real_mask(rng, n, patterns))
     raise ValueError(f"unknown mask kind {kind!r}")
 
 

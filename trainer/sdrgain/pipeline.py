@@ -1,8 +1,9 @@
 """The whole completion of OpenPose-18 poses, as the server runs it (CONTRACT.md sections 2-6).
 
-A *runner* maps (values float32 [N, d], mask float32 [N, d]) -> float32 [N, d]; it is a PyTorch
-generator in evaluation and an onnxruntime session for the fixtures, so both go through the
-same code.
+A *runner* maps (values float32 [N, d], mask float32 [N, d]) -> float32 [N, d], or to a pair
+(imputed [N, d], radius [N, L·n]) for a model with an uncertainty output (L radius levels, in
+normalized units); it is a PyTorch module in evaluation and an onnxruntime session for the
+fixtures, so both go through the same code.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ class PartResult:
     mask: np.ndarray  # [N, d]
     normalized: np.ndarray  # [N, d]
     output: np.ndarray | None  # [N, d] model output (float32), rows where status != OK are NaN
+    radius: np.ndarray | None = None  # [N, L·n] model radius output (float32), the same rows
 
 
 @dataclass
@@ -32,6 +34,7 @@ class Completion:
     imputed: np.ndarray  # [N, 18] bool
     observed: np.ndarray  # [N, 18] bool after completion
     parts: dict[str, PartResult]
+    radius: np.ndarray | None = None  # [N, 18, L] pixels, NaN where not imputed (None: no such output)
 
 
 def complete(xy: np.ndarray, obs: np.ndarray, runners: dict[str, Runner],
@@ -40,15 +43,20 @@ def complete(xy: np.ndarray, obs: np.ndarray, runners: dict[str, Runner],
     obs = np.asarray(obs, dtype=bool)
     out_xy = np.where(obs[..., None], xy, 0.0)
     imputed = np.zeros(obs.shape, dtype=bool)
+    radius = None
     results = {}
     for name, p in parts.items():
         cols = list(p.indices)
         pxy, pobs = xy[:, cols], obs[:, cols]
         normalized, mask, frame, rotated = T.forward(pxy, pobs, p, mode)
         rows = np.flatnonzero(frame.status == T.OK)
-        output = None
+        output = part_radius = None
         if len(rows):
             raw = runners[name](normalized[rows].astype(np.float32), mask[rows].astype(np.float32))
+            if isinstance(raw, tuple):
+                raw, rad = raw
+                part_radius = np.full((len(xy), rad.shape[1]), np.nan, dtype=np.float32)
+                part_radius[rows] = rad
             output = np.full(normalized.shape, np.nan, dtype=np.float32)
             output[rows] = raw
             sub = T.Frame(frame.theta[rows], frame.centre[rows], frame.origin[rows],
@@ -58,5 +66,11 @@ def complete(xy: np.ndarray, obs: np.ndarray, runners: dict[str, Runner],
             at = np.ix_(rows, cols)
             out_xy[at] = np.where(filled[..., None], merged, out_xy[at])
             imputed[at] = filled
-        results[name] = PartResult(frame, rotated, mask, normalized, output)
-    return Completion(out_xy, imputed, obs | imputed, results)
+            if part_radius is not None:
+                levels = part_radius.shape[1] // p.n
+                if radius is None:
+                    radius = np.full(obs.shape + (levels,), np.nan)
+                px = part_radius[rows].reshape(len(rows), levels, p.n).transpose(0, 2, 1) * sub.scale[:, :1, None]
+                radius[at] = np.where(filled[..., None], px, radius[at])
+        results[name] = PartResult(frame, rotated, mask, normalized, output, part_radius)
+    return Completion(out_xy, imputed, obs | imputed, results, radius)

@@ -71,8 +71,11 @@ class Sampler:
     """
 
     def __init__(self, xy: np.ndarray, part: T.PartParams, cfg: TrainConfig, patterns=None,
-                 chunk: int = 32768):
-        self.xy = np.asarray(xy, dtype=np.float64)  # [P, 18, 2], the part fully labelled
+                 chunk: int = 32768, labelled: np.ndarray | None = None):
+        self.xy = np.asarray(xy, dtype=np.float64)  # [P, 18, 2], the part fully labelled (unless `labelled`)
+        # [P, 18] labelled keypoints of incomplete persons: masks never observe the others, and
+        # their truth (unknown) is 0 in the rows (only the served protocol; unused by GAIN's own losses)
+        self.labelled = None if labelled is None else np.asarray(labelled, dtype=bool)
         self.part, self.cfg, self.patterns = part, cfg, patterns
         self.rng = np.random.default_rng(cfg.seed)
         self.chunk = chunk
@@ -96,11 +99,22 @@ class Sampler:
                 m = np.concatenate([obs, obs], axis=1).astype(np.float64)
             keep = m.min(axis=1) < 1  # something to learn from
         else:
-            pxy = mirror(self.xy[pick], self.rng.random(n) < cfg.flip)[:, self.cols]
-            obs = self._masks(n)[:, self.cols]
+            flip = self.rng.random(n) < cfg.flip
+            pxy = mirror(self.xy[pick], flip)[:, self.cols]
+            obs = self._masks(n)
+            if self.labelled is not None:
+                lab = self.labelled[pick]
+                lab[flip] = lab[flip][:, list(MIRROR)]
+                obs &= lab
+            obs = obs[:, self.cols]
             _, m, frame, _ = T.forward(pxy, obs, self.part, "observed")
             truth = T.normalize_with(pxy, frame)
+            known = None
+            if self.labelled is not None:
+                known = np.concatenate([lab[:, self.cols]] * 2, axis=1)
+                truth = np.where(known, truth, 0.0)
             keep = frame.status == T.OK
+            self.known = None if known is None else known[keep]
         self.buf = (truth[keep].astype(np.float32), m[keep].astype(np.float32))
         self.pos = 0
 
@@ -236,7 +250,10 @@ def column_scale(sampler: Sampler, q: float, shared: bool = False) -> ColumnScal
     the bulk into a sliver of [0, 1]."""
     sampler.refill()
     x = sampler.buf[0].astype(np.float64)
-    lo, hi = np.quantile(x, q, axis=0), np.quantile(x, 1 - q, axis=0)
+    known = getattr(sampler, "known", None)
+    if known is not None:  # incomplete persons: quantiles over the labelled entries only
+        x = np.where(known, x, np.nan)
+    lo, hi = np.nanquantile(x, q, axis=0), np.nanquantile(x, 1 - q, axis=0)
     if shared:
         mid, half = 0.5 * (lo + hi), 0.5 * np.max(hi - lo)
         lo, hi = mid - half, mid + half

@@ -78,6 +78,13 @@ def test_split_is_seeded_disjoint_and_recorded(real_poses):
     assert not np.array_equal(a[1], c[1])
     train, test = a
     assert len(np.intersect1d(train, test)) == 0 and len(train) + len(test) == len(real_poses)
-    assert abs(len(test) / len(real_poses) - 0.2) < 0.01
+    # by image: a fifth of the images, every person of an image on one side
+    images = np.unique(real_poses.image)
+    assert abs(len(np.unique(real_poses.image[test])) / len(images) - 0.2) < 0.01
+    assert not set(real_poses.image[train]) & set(real_poses.image[test])
     rec = data.split_record(real_poses, train, test, 3)
-    assert rec["train"] == len(train) and len(rec["test_ids_sha256"]) == 64
+    assert rec["train"] == len(train) and len(rec["test_ids_sha256"]) == 64 and rec["by"] == "image"
+    # without image ids (OpenPose files) every person is its own unit
+    no_images = data.Poses(real_poses.xy, real_poses.obs, real_poses.ids, "x")
+    tr, te = data.split(no_images, seed=3)
+    assert abs(len(te) / len(real_poses) - 0.2) < 0.01

@@ -168,7 +168,7 @@ def test_train_command_writes_the_same_model_with_one_or_two_processes(coco_file
     outputs = []
     for jobs in ("1", "2"):
         out, fixtures = tmp_path / f"model-{jobs}", tmp_path / f"golden-{jobs}.json"
-        argv = ["train", "--data", str(coco_file), "--out", str(out), "--fixtures", str(fixtures), "--quiet",
+        argv = ["train-paper", "--data", str(coco_file), "--out", str(out), "--fixtures", str(fixtures), "--quiet",
                 "--fixture-cases", "5", "--iterations", "20", "--batch-size", "32", "--flip", "0.5", "--jobs", jobs]
         assert cli.main(argv) == 0
         manifest = json.loads((out / "manifest.json").read_text())
@@ -181,34 +181,69 @@ def test_train_command_writes_the_same_model_with_one_or_two_processes(coco_file
 
 
 def test_validate_scores_a_configuration_on_held_out_training_persons(coco_file, tmp_path, capsys):
+    from sdrgain import benchmarks as BM
     from sdrgain import cli
     from sdrgain import validate as V
     from sdrgain.data import load_coco
 
     out = tmp_path / "val.json"
-    argv = ["validate", "--data", str(coco_file), "--quiet", "--iterations", "30", "--batch-size", "32",
+    argv = ["validate-paper", "--data", str(coco_file), "--quiet", "--iterations", "30", "--batch-size", "32",
             "--val-fraction", "0.3", "--repeat", "2", "--baselines", "--quick", "--json", str(out), "--jobs", "1"]
     assert cli.main(argv) == 0
     doc = json.loads(out.read_text())
-    assert set(doc["scores"]) == {"SDR-GAIN (this configuration)", "k-NN", "MissForest"}
+    ours = "SDR-GAIN paper architecture (this configuration)"
+    assert ours in doc["scores"] and any(n.startswith("k-NN") for n in doc["scores"])
     for row in doc["scores"].values():
-        assert row["keypoint"]["n"] > 0 and row["keypoint"]["mean_err"] > 0
-    assert "| SDR-GAIN (this configuration) |" in capsys.readouterr().out
-    # the held-out persons never overlap the fitted ones, and come from the training split only
+        assert set(row) == set(BM.KINDS) and all(v > 0 for v in row.values())
+    assert f"| {ours} |" in capsys.readouterr().out
+    # the held-out persons never overlap the fitted ones (nor their images), and come from the training split only
     poses = load_coco(coco_file)
     train_idx, test_idx = cli.D.split(poses, 0)
     fit, val = V.held_out(poses.subset(train_idx), 0.3, 123)
     assert not set(fit.ids) & set(val.ids) and len(fit) + len(val) == len(train_idx)
+    assert not set(fit.image) & set(val.image)
     assert not set(val.ids) & set(poses.subset(test_idx).ids)
+
+
+def test_train_and_validate_the_whole_pose_model(coco_file, tmp_path, capsys):
+    from sdrgain import cli
+    from sdrgain import wholepose as W
+
+    out, fixtures = tmp_path / "model", tmp_path / "golden.json"
+    small = ["--steps", "40", "--hidden", "16", "--layers", "2", "--batch-size", "32", "--quiet"]
+    assert cli.main(["train", "--data", str(coco_file), "--out", str(out), "--fixtures", str(fixtures),
+                     "--fixture-cases", "12", *small]) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    part = manifest["parts"][0]
+    assert manifest["schema_version"] == 2 and len(manifest["parts"]) == 1
+    assert part["name"] == "pose" and part["indices"] == list(range(18)) and part["radius_levels"] == [0.5, 0.9]
+    assert [o["name"] for o in part["outputs"]] == ["imputed", "radius"]
+    assert part["sha256"] == E.sha256(out / "pose.onnx")
+    assert manifest["training"]["student"]["config"]["hidden"] == 16
+    assert manifest["data"]["split"]["by"] == "image" and manifest["training"]["onnx_parity_max_abs"] <= 1e-5
+    golden = json.loads(fixtures.read_text())
+    assert golden["radius_levels"] == [0.5, 0.9]
+    imputed = [c for c in golden["cases"] if c["parts"]["pose"]["status"] == "imputed"]
+    assert imputed and all(len(c["parts"]["pose"]["model_radius"]) == 36 for c in imputed)
+    for c in imputed:
+        for flag, r in zip(c["imputed"], c["radius"]):
+            assert (r is not None) == flag and (r is None or 0 < r[0] < r[1])
+    # the same through validate, with a teacher distilled into the student
+    js = tmp_path / "val.json"
+    assert cli.main(["validate", "--data", str(coco_file), "--val-fraction", "0.3", "--json", str(js),
+                     "--teacher-steps", "20", "--teacher-hidden", "16", "--distill", "1.0", *small]) == 0
+    doc = json.loads(js.read_text())
+    assert set(doc["train_seconds"]) == {"teacher", "student"}
+    assert set(doc["scores"]["whole-pose (this configuration)"]) == set(W.TRAIN_KINDS)
 
 
 def test_served_settings_are_defaults_that_explicit_options_override(monkeypatch):
     from sdrgain import cli
 
     seen = []
-    monkeypatch.setattr(cli, "cmd_train", lambda a: seen.append(a) or 0)
-    cli.main(["train", "--served", "--flip", "0", "--hidden-body", "48"])
-    cli.main(["train"])
+    monkeypatch.setattr(cli, "cmd_train_paper", lambda a: seen.append(a) or 0)
+    cli.main(["train-paper", "--served", "--flip", "0", "--hidden-body", "48"])
+    cli.main(["train-paper"])
     served, paper = seen
     body, head = cli.config_from(served, "body"), cli.config_from(served, "head")
     assert (body.hidden, body.flip, head.hidden, head.flip) == (48, 0.0, cli.SERVED_HIDDEN["head"], 0.0)
