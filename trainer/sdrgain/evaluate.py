@@ -315,14 +315,22 @@ def _paper_job(args_tuple):
     return P.run(train_xy, test_xy, S, recipe)
 
 
-def main(args) -> int:
-    from .cli import DEFAULT_DATA, DEFAULT_MODEL, fit_split
-    from .cli import PAPER_MODEL as PAPER_DIR
+class Stages:
+    """Wall time per stage of the run, logged as each ends."""
 
-    t_start = time.time()
-    quick = bool(getattr(args, "quick", False))
-    S = QUICK if quick else FULL
-    model_dir = Path(args.model)
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+        self.t0 = time.time()
+
+    def done(self, name: str) -> None:
+        self.seconds[name] = time.time() - self.t0
+        log(f"{name}: {self.seconds[name]:.0f} s")
+        self.t0 = time.time()
+
+
+def _output_dir(args, model_dir: Path, quick: bool) -> Path:
+    from .cli import DEFAULT_MODEL
+
     out = Path(args.out if getattr(args, "out", None) else model_dir)
     if quick and out.resolve() == DEFAULT_MODEL.resolve():
         import tempfile
@@ -330,62 +338,31 @@ def main(args) -> int:
         out = Path(tempfile.gettempdir()) / "sdrgain-evaluate-quick"  # never over the shipped report
         log(f"--quick: writing to {out}, not over the shipped model's report")
     out.mkdir(parents=True, exist_ok=True)
-    torch.set_num_threads(S.threads)
-    stages = {}
+    return out
 
-    def stage(name, t0):
-        stages[name] = time.time() - t0
-        log(f"{name}: {stages[name]:.0f} s")
 
-    t0 = time.time()
-    poses, tr, te, fit, val = fit_split(args)
-    train_set, test_set = poses.subset(tr), poses.subset(te)
-    benches = _cap(BM.build(test_set, seed=S.seed + 1), S.test_max, S.seed)
-    val_benches = _cap(BM.build(val, seed=args.val_seed + 1), S.val_max, S.seed)
-    manifest = json.loads((model_dir / "manifest.json").read_text())
-    warnings = []
-    msplit = manifest.get("data", {}).get("split", {})
-    if msplit.get("test_ids_sha256") not in (None, D.split_record(poses, tr, te, args.split_seed)["test_ids_sha256"]):
-        warnings.append("the model's recorded test split differs from this evaluation's split: its training data "
-                        "may overlap the test persons")
-    stage("data", t0)
-
-    # the paper protocol runs beside, in its own process (both single-threaded)
-    paper_dir = Path(getattr(args, "paper_model", None) or PAPER_DIR)
-    paper_path = paper_dir / "manifest.json"
-    paper_manifest = json.loads(paper_path.read_text()) if paper_path.exists() else None
-    recipe = P.served_recipe(paper_manifest.get("training", {}), S.paper.recipe_iterations) if paper_manifest else {}
-    comp_train, comp_test = train_set.subset(train_set.complete()), test_set.subset(test_set.complete())
-    pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
-    paper_future = pool.submit(_paper_job, (comp_train.xy, comp_test.xy, S.paper, recipe))
-
-    t0 = time.time()
+def _methods(model_dir: Path, paper_dir: Path | None, train_set: D.Poses, fit: D.Poses, val_benches: dict,
+             mix: dict, S: Settings, stages: Stages):
+    """The shipped models, then every baseline (the k-NN's settings chosen on validation)."""
     methods = [model_method(OURS, model_dir)]
-    if paper_manifest:
+    if paper_dir is not None:
         methods.append(model_method(PAPER_MODEL, paper_dir))
     knn_choice, knn_val = choose_knn(fit, val_benches)
-    stage("k-NN choice on validation persons", t0)
-    t0 = time.time()
+    stages.done("k-NN choice on validation persons")
     best = B.FrameKNN(train_set.xy, train_set.obs, **knn_choice)
     methods.append(knn_method(best, f"{best.name} — chosen on validation"))
     comp = train_set.subset(train_set.complete())
     methods.append(knn_method(B.FrameKNN(comp.xy, comp.obs, k=10, weights="distance"),
                               "k-NN (k 10, distance, complete persons as donors)"))
-    mix = manifest.get("training", {}).get("student", {}).get("config", {}).get("mix") or dict(W.DEFAULT_MIX)
     methods += fitted_baselines(train_set, mix, S)
     methods.append(vanilla_gain(train_set, S))
-    stage("baselines fitted", t0)
+    stages.done("baselines fitted")
+    return methods, knn_choice, knn_val
 
-    t0 = time.time()
-    results = score(methods, benches, S)
-    for m in methods:
-        results[m.name]["latency"] = latency(m, benches["keypoint"], S.latency_poses)
-    stage("scoring", t0)
 
-    t0 = time.time()
-    paper = paper_future.result()
-    pool.shutdown()
-    stage("paper protocol (waited for)", t0)
+def _command(args, model_dir: Path, quick: bool) -> str:
+    """The command line that reproduces this run."""
+    from .cli import DEFAULT_DATA, DEFAULT_MODEL
 
     argv = ["python", "-m", "sdrgain", "evaluate"] + (["--quick"] if quick else [])
     if model_dir.resolve() != DEFAULT_MODEL.resolve():
@@ -394,8 +371,74 @@ def main(args) -> int:
         argv += ["--out", str(args.out)]
     if Path(args.data).resolve() != DEFAULT_DATA.resolve():
         argv += ["--data", str(args.data)]
+    return " ".join(shlex.quote(a) for a in argv)
+
+
+def _write(doc: dict, out: Path, model_dir: Path, paper_dir: Path | None, paper_manifest: dict | None) -> None:
+    """evaluation.json / .md (and the headline in the manifest) for the default model; the
+    paper model's evaluation.md (and headline) from the same run."""
+    (out / "evaluation.json").write_text(json.dumps(doc, indent=1) + "\n")
+    (out / "evaluation.md").write_text(render(doc))
+    full = out.resolve() == model_dir.resolve()
+    if full:
+        E.record_evaluation(model_dir, headline(doc))
+    if paper_manifest:
+        pout = paper_dir if full else out / "paper-model"
+        pout.mkdir(parents=True, exist_ok=True)
+        title = f"{paper_manifest['model']['name']} {paper_manifest['model']['version']} (the paper's architecture)"
+        text = render(doc, PAPER_MODEL, title)
+        if full:  # its plots are the default model's, beside its own report
+            text = text.replace("](", f"](../{model_dir.name}/")
+            E.record_evaluation(paper_dir, headline(doc, PAPER_MODEL))
+        (pout / "evaluation.md").write_text(text)
+
+
+def main(args) -> int:
+    from .cli import PAPER_MODEL as PAPER_DIR
+    from .cli import fit_split
+
+    t_start = time.time()
+    quick = bool(getattr(args, "quick", False))
+    S = QUICK if quick else FULL
+    model_dir = Path(args.model)
+    out = _output_dir(args, model_dir, quick)
+    torch.set_num_threads(S.threads)
+    stages = Stages()
+
+    poses, tr, te, fit, val = fit_split(args)
+    train_set, test_set = poses.subset(tr), poses.subset(te)
+    benches = _cap(BM.build(test_set, seed=S.seed + 1), S.test_max, S.seed)
+    val_benches = _cap(BM.build(val, seed=args.val_seed + 1), S.val_max, S.seed)
+    manifest = json.loads((model_dir / "manifest.json").read_text())
+    split = D.split_record(poses, tr, te, args.split_seed)
+    warnings = []
+    if manifest.get("data", {}).get("split", {}).get("test_ids_sha256") not in (None, split["test_ids_sha256"]):
+        warnings.append("the model's recorded test split differs from this evaluation's split: its training data "
+                        "may overlap the test persons")
+    stages.done("data")
+
+    # the paper protocol runs beside, in its own process (both single-threaded)
+    paper_dir = Path(getattr(args, "paper_model", None) or PAPER_DIR)
+    paper_manifest = json.loads((paper_dir / "manifest.json").read_text()) \
+        if (paper_dir / "manifest.json").exists() else None
+    recipe = P.served_recipe(paper_manifest.get("training", {}), S.paper.recipe_iterations) if paper_manifest else {}
+    comp_train, comp_test = train_set.subset(train_set.complete()), test_set.subset(test_set.complete())
+    pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+    paper_future = pool.submit(_paper_job, (comp_train.xy, comp_test.xy, S.paper, recipe))
+
+    mix = manifest.get("training", {}).get("student", {}).get("config", {}).get("mix") or dict(W.DEFAULT_MIX)
+    methods, knn_choice, knn_val = _methods(model_dir, paper_dir if paper_manifest else None, train_set, fit,
+                                            val_benches, mix, S, stages)
+    results = score(methods, benches, S)
+    for m in methods:
+        results[m.name]["latency"] = latency(m, benches["keypoint"], S.latency_poses)
+    stages.done("scoring")
+    paper = paper_future.result()
+    pool.shutdown()
+    stages.done("paper protocol (waited for)")
+
     doc = {
-        "command": " ".join(shlex.quote(a) for a in argv), "quick": quick,
+        "command": _command(args, model_dir, quick), "quick": quick,
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "machine": f"{platform.machine()}, {_cores()} cores, torch {torch.__version__} "
                    f"({S.threads} thread(s) per process)",
@@ -403,28 +446,16 @@ def main(args) -> int:
         "model": {**manifest["model"], "dir": str(model_dir),
                   "parts": [{k: p[k] for k in ("name", "file", "sha256")} for p in manifest["parts"]]},
         "data": {"source": Path(args.data).name, "sha256": D.sha256(args.data), "persons": len(poses),
-                 "split": D.split_record(poses, tr, te, args.split_seed),
-                 "validation_persons": len(val), "benchmark_rows": {k: len(b) for k, b in benches.items()},
+                 "split": split, "validation_persons": len(val),
+                 "benchmark_rows": {k: len(b) for k, b in benches.items()},
                  "scored_keypoints": {k: int(b.scored.sum()) for k, b in benches.items()}},
         "labels": BM.LABEL, "ours": OURS, "knn_choice": knn_choice, "knn_validation": knn_val,
-        "results": results, "paper": paper, "stage_seconds": stages,
+        "results": results, "paper": paper, "stage_seconds": stages.seconds,
     }
     doc["plots"] = plots(out, doc)
     doc["wall_seconds"] = time.time() - t_start
     doc = clean(doc)
-    (out / "evaluation.json").write_text(json.dumps(doc, indent=1) + "\n")
-    (out / "evaluation.md").write_text(render(doc))
-    if out.resolve() == model_dir.resolve():
-        E.record_evaluation(model_dir, headline(doc))
-    if paper_manifest:
-        # the paper model's own report: the same run, read from its row
-        pout = paper_dir if out.resolve() == model_dir.resolve() else out / "paper-model"
-        pout.mkdir(parents=True, exist_ok=True)
-        title = f"{paper_manifest['model']['name']} {paper_manifest['model']['version']} (the paper's architecture)"
-        (pout / "evaluation.md").write_text(render(doc, PAPER_MODEL, title).replace("](", f"](../{model_dir.name}/")
-                                            if pout == paper_dir else render(doc, PAPER_MODEL, title))
-        if pout == paper_dir:
-            E.record_evaluation(paper_dir, headline(doc, PAPER_MODEL))
+    _write(doc, out, model_dir, paper_dir, paper_manifest)
     log(f"wrote {out / 'evaluation.md'} and evaluation.json in {doc['wall_seconds'] / 60:.1f} min")
     return 0
 
@@ -487,14 +518,20 @@ def plots(out: Path, doc: dict) -> list[str]:
 
 def render(doc: dict, name: str = OURS, title: str | None = None) -> str:
     """The report, read from one shipped model's row (`name`): its ratios, coverage and radii."""
-    res, kinds, labels = doc["results"], list(doc["labels"]), doc["labels"]
-    ours = res[name]["kinds"]
+    L = _intro(doc, name, title) + _headline(doc, name) + _uncertainty(doc, name) + _baselines(doc) + \
+        _paper_section(doc)
+    L += ["## Stages", "", ", ".join(f"{k} {v:.0f} s" for k, v in doc["stage_seconds"].items()) + ".", ""]
+    L += [f"![{f}]({f})" for f in doc["plots"]] + [""]
+    return "\n".join(L)
+
+
+def _intro(doc: dict, name: str, title: str | None) -> list[str]:
+    labels, di = doc["labels"], doc["data"]
+    sp = di["split"]
     L = [f"# Evaluation of {title or doc['model']['name'] + ' ' + doc['model']['version']}", ""]
     L.append(f"Command: `{doc['command']}` (from `trainer/`)"
              f"{' — QUICK run, sizes reduced: not a result' if doc['quick'] else ''}. "
              f"Wall time {doc['wall_seconds'] / 60:.1f} min on {doc['machine']}; generated {doc['created']}.")
-    di = doc["data"]
-    sp = di["split"]
     L.append(f"Data: `{di['source']}` (sha256 {di['sha256'][:12]}…), {di['persons']} persons, split by {sp['by']} "
              f"(seed {sp['seed']}): {sp['train']} train / {sp['test']} test persons"
              f"{', ' + str(sp.get('test_images')) + ' test images' if sp.get('test_images') else ''}. "
@@ -503,21 +540,26 @@ def render(doc: dict, name: str = OURS, title: str | None = None) -> str:
     for w in doc.get("warnings", []):
         L += ["", f"> **Warning:** {w}"]
     L += ["", "Rows scored per benchmark: " + ", ".join(f"{labels[k]} {di['benchmark_rows'][k]} persons / "
-                                                        f"{di['scored_keypoints'][k]} keypoints" for k in kinds) + ".",
+                                                        f"{di['scored_keypoints'][k]} keypoints" for k in labels) + ".",
           "", "Metric: distance between completed and true keypoint over the person's bbox diagonal (lower is "
           "better), over the hidden keypoints the default model completes (coverage below); every method is scored "
           f"on those same keypoints. Ratio = {name} / baseline (on the keypoints both completed) with a paired "
           f"bootstrap 95 % interval over test images ({doc['settings']['bootstrap']} draws); ✓ = the interval is "
-          "below 1 (it beats that baseline).", "", "## Headline", ""]
+          "below 1 (it beats that baseline).", ""]
+    return L
+
+
+def _headline(doc: dict, name: str) -> list[str]:
+    res, labels = doc["results"], doc["labels"]
+    kinds, ours = list(labels), res[name]["kinds"]
     header = ["method"] + [labels[k] for k in kinds]
     rows = [[n] + [_f(r["kinds"][k]["mean_err"]) + ("" if r["kinds"][k]["share_of_scored"] >= 0.99 else
                                                    f" ({_pct(r['kinds'][k]['share_of_scored'])} filled)")
                    for k in kinds] for n, r in res.items()]
-    L += [table(header, rows), ""]
+    L = ["## Headline", "", table(header, rows), ""]
     L += [f"### {name} / other method (95 % interval)", ""]
-    L += [table(["method"] + [labels[k] for k in kinds],
-                [[n] + [_ratio(r["kinds"][k]["vs"].get(name)) for k in kinds]
-                 for n, r in res.items() if n != name]), ""]
+    L += [table(header, [[n] + [_ratio(r["kinds"][k]["vs"].get(name)) for k in kinds]
+                         for n, r in res.items() if n != name]), ""]
     L.append("Against the best baseline of each benchmark: " + "; ".join(
         f"{labels[k]} {best_baseline(doc, k)} {_ratio(res[best_baseline(doc, k)]['kinds'][k]['vs'][name])}"
         for k in kinds if best_baseline(doc, k)) + ".")
@@ -530,23 +572,30 @@ def render(doc: dict, name: str = OURS, title: str | None = None) -> str:
                  for n, r in res.items()]), ""]
     L += ["### PCK@0.1", "", table(header, [[n] + [_pct(r["kinds"][k]["pck@0.1"]) for k in kinds]
                                              for n, r in res.items()]), ""]
-    if "radius_coverage" in ours["occluded"]:
-        L += ["## Uncertainty: how often the radii hold the truth", "",
-              "Each imputed keypoint comes with two radii (pixels) that should hold its true position with 50 % and "
-              "90 % probability, calibrated on validation persons (split conformal, per keypoint). Measured here on "
-              "the test split (target for the 90 % radius: 0.88–0.92):", ""]
-        rows = []
-        for k in kinds:
-            rc = ours[k]["radius_coverage"]
-            rows.append([labels[k]] + [_pct(rc[q][p]) for q in ("0.5", "0.9") for p in ("all", "head", "body")])
-        L += [table(["benchmark"] + [f"{q} radius, {p}" for q in ("50 %", "90 %") for p in ("all", "head", "body")],
-                    rows), ""]
-    kc = doc["knn_choice"]
-    L += ["## Baselines", "",
-          f"- k-NN chosen on validation persons: k {kc['k']}, {kc['weights']} weights, mirrored donors "
-          f"{'yes' if kc['mirrored'] else 'no'} (lowest mean error over the five benchmarks). Validation scores:", ""]
-    L += [table(["variant"] + [labels[k] for k in kinds],
-                [[n] + [_f(v["kinds"][k]) for k in kinds] for n, v in doc["knn_validation"].items()]), ""]
+    return L
+
+
+def _uncertainty(doc: dict, name: str) -> list[str]:
+    labels, ours = doc["labels"], doc["results"][name]["kinds"]
+    if "radius_coverage" not in ours["occluded"]:
+        return []
+    L = ["## Uncertainty: how often the radii hold the truth", "",
+         "Each imputed keypoint comes with two radii (pixels) that should hold its true position with 50 % and "
+         "90 % probability, calibrated on validation persons (split conformal, per keypoint). Measured here on "
+         "the test split (target for the 90 % radius: 0.88–0.92):", ""]
+    cells = [(q, p) for q in ("0.5", "0.9") for p in ("all", "head", "body")]
+    rows = [[labels[k]] + [_pct(ours[k]["radius_coverage"][q][p]) for q, p in cells] for k in labels]
+    return L + [table(["benchmark"] + [f"{q} radius, {p}" for q in ("50 %", "90 %") for p in ("all", "head", "body")],
+                      rows), ""]
+
+
+def _baselines(doc: dict) -> list[str]:
+    res, labels, kc = doc["results"], doc["labels"], doc["knn_choice"]
+    L = ["## Baselines", "",
+         f"- k-NN chosen on validation persons: k {kc['k']}, {kc['weights']} weights, mirrored donors "
+         f"{'yes' if kc['mirrored'] else 'no'} (lowest mean error over the five benchmarks). Validation scores:", ""]
+    L += [table(["variant"] + [labels[k] for k in labels],
+                [[n] + [_f(v["kinds"][k]) for k in labels] for n, v in doc["knn_validation"].items()]), ""]
     L += ["- Training budgets (fit time on one thread; optimisation steps where there are any):", ""]
     rows = []
     for n, r in res.items():
@@ -554,24 +603,23 @@ def render(doc: dict, name: str = OURS, title: str | None = None) -> str:
         fit = "shipped (MODEL_CARD.md)" if r["train_seconds"] is None else \
             ("none (search at query time)" if n.startswith("k-NN") else _f(r["train_seconds"], "{:.0f} s"))
         rows.append([n, fit, str(info.get("optimisation_steps") or "—"), _f(r.get("latency"), "{:.2e} s")])
-    L += [table(["method", "fit / train", "optimisation steps", "latency, 1 pose (Python, batch 1)"], rows), "",
-          "The default model trained for 150,000 steps of 512 rows (MODEL_CARD.md); the PyPOTS models got about a "
-          "minute of training each on one thread (Crossformer's step costs ~6× the others'), vanilla GAIN 100,000 "
-          "iterations of 512 rows.", ""]
-    L += ["## The paper's protocol", "", P.READINGS_DOC, ""]
-    for rname, rows_ in doc["paper"]["readings"].items():
+    return L + [table(["method", "fit / train", "optimisation steps", "latency, 1 pose (Python, batch 1)"], rows),
+                "", "The default model trained for 150,000 steps of 512 rows (MODEL_CARD.md); the PyPOTS models got "
+                "about a minute of training each on one thread (Crossformer's step costs ~6× the others'), vanilla "
+                "GAIN 100,000 iterations of 512 rows.", ""]
+
+
+def _paper_section(doc: dict) -> list[str]:
+    L = ["## The paper's protocol", "", P.READINGS_DOC, ""]
+    for rname, rows in doc["paper"]["readings"].items():
         L += [f"### {rname} reading (RMSE, hidden entries, p_m 0.2; the paper's SDR-GAIN: 0.0225)", ""]
         L += [table(["method", "RMSE", "head", "body", "train / fit", "paper (tab:cp1)"],
                     [[n, _f(v["rmse"]["pooled"]), _f(v["rmse"]["head"]), _f(v["rmse"]["body"]),
                       _f(v["train_seconds"], "{:.0f} s"), _f(P.paper_reference(n))]
-                     for n, v in rows_.items()]), ""]
+                     for n, v in rows.items()]), ""]
     if doc["paper"].get("ablations"):
         L += ["### Ablations of the paper's design (per-pose reading, each in its own space)", ""]
         L += [table(["variant", "RMSE", "paper"],
                     [[n, _f(v["rmse"]), _f(P.PAPER_ABLATION.get(n, (None,))[0])]
                      for n, v in doc["paper"]["ablations"].items()]), ""]
-    L += ["## Stages", "", ", ".join(f"{k} {v:.0f} s" for k, v in doc["stage_seconds"].items()) + ".", ""]
-    for f in doc["plots"]:
-        L.append(f"![{f}]({f})")
-    L.append("")
-    return "\n".join(L)
+    return L

@@ -81,6 +81,8 @@ class Settings:
     recipe_iterations: int = 10000  # the paper model's recipe (its own training runs 40000)
     whole_steps: int = 20000  # the whole-pose recipe in the paper's space
     whole_hidden: int = 256
+    whole_layers: int = 3
+    whole_mirror: bool = False  # also train on the mirrored training persons
     chunk: int = 32768
     knn_k: int = 10
     mf_rows: int = 4000
@@ -216,6 +218,15 @@ def gain_per_part(rows: np.ndarray, S: Settings, overrides: dict, per_part: dict
     return impute, seconds, info
 
 
+def mirror_poses(xy: np.ndarray) -> np.ndarray:
+    """Every pose mirrored (x -> -x, left and right swapped); the columns are translation
+    invariant (rotation about an anchor, per-pose min-max), and in the dataset reading the
+    mirrored rows go through the training rows' column statistics."""
+    from .wholepose import mirror
+
+    return mirror(xy, [], np.ones(len(xy), dtype=bool))[0]
+
+
 def whole_network(rows: np.ndarray, S: Settings):
     """The default model's recipe in this space: one wholepose.PoseNet over the 36 columns,
     trained on per-coordinate masks with the squared error of the hidden entries (RMSE is
@@ -225,7 +236,7 @@ def whole_network(rows: np.ndarray, S: Settings):
     torch.manual_seed(S.seed)
     torch.set_num_threads(S.threads)
     rng = np.random.default_rng(S.seed)
-    net = PoseNet(S.whole_hidden, 3, False, 36)
+    net = PoseNet(S.whole_hidden, S.whole_layers, S.whole_layers > 3, 36)
     opt = torch.optim.Adam(net.parameters(), lr=2e-3)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: one_cycle(step, S.whole_steps, 100.0))
     data = torch.from_numpy(rows.astype(np.float32))
@@ -247,7 +258,8 @@ def whole_network(rows: np.ndarray, S: Settings):
         with torch.no_grad():
             return net(torch.from_numpy(values), torch.from_numpy(mask))[0].numpy()
 
-    return impute, time.time() - t0, {"hidden": S.whole_hidden, "layers": 3, "steps": S.whole_steps,
+    return impute, time.time() - t0, {"hidden": S.whole_hidden, "layers": S.whole_layers, "steps": S.whole_steps,
+                                     "mirrored_rows": S.whole_mirror,
                                      "batch_size": 512, "loss": "squared error of the hidden entries"}
 
 
@@ -275,18 +287,17 @@ def baselines(rows: np.ndarray, S: Settings) -> dict:
 def reading(name: str, train_xy: np.ndarray, test_xy: np.ndarray, S: Settings, recipe: dict) -> dict:
     """Every method's RMSE in one reading; name -> {rmse, seconds, info}."""
     t0 = time.time()
-    if name == "per-pose":
-        tr, te = per_pose_columns(train_xy), per_pose_columns(test_xy)
-    else:
-        space = DatasetSpace(train_xy)
-        tr, te = space(train_xy), space(test_xy)
+    columns = per_pose_columns if name == "per-pose" else DatasetSpace(train_xy)
+    tr, te = columns(train_xy), columns(test_xy)
+    # the whole-pose recipe also sees the training persons mirrored (its served training does)
+    mirrored = columns(mirror_poses(train_xy)) if S.whole_mirror else None
     mask = coordinate_mask(np.random.default_rng(S.seed + 11), len(te))
     values = (te * mask).astype(np.float32)
     methods = baselines(tr, S)
     methods[PAPER_DEFAULTS] = gain_per_part(tr, S, {})
     if recipe:
         methods[RECIPE_ROW] = gain_per_part(tr, S, {}, recipe)
-    methods[WHOLE_ROW] = whole_network(tr, S)
+    methods[WHOLE_ROW] = whole_network(tr if mirrored is None else np.concatenate([tr, mirrored]), S)
     out = {}
     for mname, (impute, secs, info) in methods.items():
         pred = np.where(mask > 0, te, impute(values, mask))
