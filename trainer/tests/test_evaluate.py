@@ -273,3 +273,21 @@ def test_frame_knn_matches_the_transform_contract(complete_poses):
     out, done = knn.complete(xy, obs)
     np.testing.assert_allclose(out[done], xy[done], atol=1e-6)
     assert (frame.status == T.OK).all()
+
+
+def test_ablation_table_reads_validate_runs(tmp_path):
+    from sdrgain import validate as V
+
+    ours = "whole-pose (this configuration)"
+    base = {"scores": {ours: {k: 0.1 for k in BM.KINDS}}, "train_seconds": {"student": 10.0},
+            "knn": {"k-NN (k 20)": {"kinds": {k: 0.11 for k in BM.KINDS}}}}
+    other = {"scores": {ours: {k: 0.12 for k in BM.KINDS}}, "train_seconds": {"student": 9.0, "teacher": 3.0}}
+    (tmp_path / "base.json").write_text(json.dumps(base))
+    (tmp_path / "no-mirror.json").write_text(json.dumps(other))
+    md = V.ablation_table(tmp_path)
+    lines = md.splitlines()
+    assert lines[2].startswith("| base | 0.1000 |")
+    assert "| no-mirror | 0.1200 (1.200) |" in md and "| 12 |" in md
+    assert "| k-NN (k 20) | 0.1100 |" in md
+    with pytest.raises(SystemExit):
+        V.ablation_table(tmp_path / "empty")
