@@ -26,14 +26,25 @@ use serde_json::{Value, json};
 struct Case {
     id: i64,
     keypoints: Vec<Keypoint>,
-    outputs: [Vec<f64>; 2],
-    statuses: (String, String),
+    outputs: Vec<Vec<f64>>,
+    statuses: Vec<String>,
 }
 
 /// The repository root (the fuzz crate's parent).
 fn root() -> PathBuf {
     let fuzz = Path::new(env!("CARGO_MANIFEST_DIR"));
     fuzz.parent().unwrap_or(fuzz).to_path_buf()
+}
+
+/// The shipped manifest's part names, in its order.
+fn part_names() -> Vec<String> {
+    let manifest: Value = serde_json::from_str(SHIPPED_MANIFEST).expect("manifest");
+    manifest["parts"]
+        .as_array()
+        .expect("parts")
+        .iter()
+        .map(|p| p["name"].as_str().expect("part name").to_string())
+        .collect()
 }
 
 fn load_cases() -> Vec<Case> {
@@ -46,27 +57,29 @@ fn load_cases() -> Vec<Case> {
         .map(|c| {
             assert_eq!(c["layout"], "openpose18");
             let keypoints = serde_json::from_value(c["keypoints"].clone()).expect("keypoints");
-            let part = |name: &str| -> (String, Vec<f64>) {
-                let p = &c["parts"][name];
-                let out = p["model_output"]
-                    .as_array()
-                    .map(|a| a.iter().filter_map(Value::as_f64).collect())
-                    .unwrap_or_default();
-                (p["status"].as_str().unwrap_or("").to_string(), out)
-            };
-            let (head_status, head) = part("head");
-            let (body_status, body) = part("body");
+            // the parts in the shipped manifest's order, as the transforms target reads them
+            let (statuses, outputs) = part_names()
+                .iter()
+                .map(|name| {
+                    let p = &c["parts"][name.as_str()];
+                    let out = p["model_output"]
+                        .as_array()
+                        .map(|a| a.iter().filter_map(Value::as_f64).collect())
+                        .unwrap_or_default();
+                    (p["status"].as_str().unwrap_or("").to_string(), out)
+                })
+                .unzip();
             Case {
                 id: c["id"].as_i64().expect("id"),
                 keypoints,
-                outputs: [head, body],
-                statuses: (head_status, body_status),
+                outputs,
+                statuses,
             }
         })
         .collect()
 }
 
-/// The first case of each (head, body) status pair, then every 50th, 12 at most.
+/// The first case of each combination of part statuses, then every 50th, 12 at most.
 fn pick(cases: &[Case]) -> Vec<&Case> {
     let mut seen = BTreeSet::new();
     let mut picked: Vec<&Case> = cases
@@ -187,7 +200,7 @@ fn transforms_input(
     min_confidence: f64,
     custom: bool,
     keypoints: &[Keypoint],
-    outputs: &[Vec<f64>; 2],
+    outputs: &[Vec<f64>],
 ) -> Vec<u8> {
     let layout_index = Layout::ALL
         .iter()
@@ -196,10 +209,10 @@ fn transforms_input(
     let mut out = vec![layout_index | if custom { 0x04 } else { 0 }];
     encode::value(&mut out, min_confidence);
     if custom {
-        for (span, min_observed, min_extent) in [(6.0, 2, 1.0), (6.0, 3, 1.0)] {
-            encode::value(&mut out, span);
-            out.push(min_observed);
-            encode::value(&mut out, min_extent);
+        for p in 0..outputs.len() {
+            encode::value(&mut out, 6.0);
+            out.push(2 + p as u8);
+            encode::value(&mut out, 1.0);
         }
     }
     for k in keypoints {
@@ -312,6 +325,11 @@ fn main() {
 
     let dir = fresh_dir("manifest");
     write(&dir, "shipped.json", SHIPPED_MANIFEST.as_bytes());
+    write(
+        &dir,
+        "shipped-paper.json",
+        include_bytes!("../../models/sdr-gain-paper/manifest.json"),
+    );
     let mut minimal: Value = serde_json::from_str(SHIPPED_MANIFEST).expect("manifest");
     if let Some(obj) = minimal.as_object_mut() {
         for key in ["training", "data", "evaluation"] {

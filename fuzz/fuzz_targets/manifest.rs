@@ -2,7 +2,8 @@
 //! it) → `manifest::Manifest::parse` (serde + contract validation).
 //!
 //! Checks: no panic; a rejection is `StartupError::Manifest` naming the file; an accepted
-//! manifest has exactly the contract's parts, indices and anchors, part constants in range,
+//! manifest has uniquely named, disjoint parts with anchors inside them, part constants and
+//! radius levels in range,
 //! ONNX files inside the model directory and 64-digit lowercase digests; and its part
 //! constants work: probe poses (ordinary, spanning the whole 0..1e6 range, tiny) go through
 //! the pipeline with every invariant of `sdr_gain_fuzz::check_pipeline`.
@@ -14,9 +15,9 @@ use libfuzzer_sys::fuzz_target;
 use sdr_gain::{
     StartupError,
     core::{CompleteRequest, Pose},
-    layout::{Keypoint, Layout, MAX_COORDINATE},
+    layout::{Keypoint, Layout, MAX_COORDINATE, OPENPOSE18},
     manifest::{MAX_SPAN, Manifest},
-    transforms::{PartSpec, contract_parts},
+    transforms::PartSpec,
 };
 use sdr_gain_fuzz::check_pipeline;
 
@@ -93,18 +94,39 @@ fuzz_target!(|data: &[u8]| {
     };
     assert!(!m.name.is_empty() && !m.version.is_empty());
     assert_eq!(m.model_id(), format!("{}@{}", m.name, m.version));
-    let contract = contract_parts();
-    assert_eq!(m.parts.len(), contract.len());
-    for c in &contract {
-        let parts: Vec<_> = m.parts.iter().filter(|p| p.spec.name == c.name).collect();
-        assert_eq!(parts.len(), 1, "part {} exactly once", c.name);
-        let s = &parts[0].spec;
-        assert_eq!((&s.indices, s.anchors), (&c.indices, c.anchors));
+    assert!(!m.parts.is_empty());
+    let mut owner = [None::<&str>; OPENPOSE18.len()];
+    let levels = m
+        .parts
+        .iter()
+        .map(|p| &p.spec.radius_levels)
+        .find(|l| !l.is_empty());
+    for part in &m.parts {
+        let s = &part.spec;
+        assert_eq!(
+            m.parts.iter().filter(|p| p.spec.name == s.name).count(),
+            1,
+            "part {} exactly once",
+            s.name
+        );
+        for &k in &s.indices {
+            let was = owner[k].replace(s.name);
+            assert!(was.is_none(), "keypoint {k} in {was:?} and {}", s.name);
+        }
+        let (c, o) = s.anchors;
+        assert!(c != o && c < s.n() && o < s.n(), "anchors {:?}", s.anchors);
         assert!((1.0..=MAX_SPAN).contains(&s.span), "span {}", s.span);
         assert!((1..=s.n()).contains(&s.min_observed));
         assert!(s.min_extent_px.is_finite() && s.min_extent_px > 0.0);
-        assert_eq!(parts[0].path.parent(), Some(dir), "{:?}", parts[0].path);
-        let digest = &parts[0].sha256;
+        if !s.radius_levels.is_empty() {
+            assert_eq!(Some(&s.radius_levels), levels, "one set of radius levels");
+            assert!(
+                s.radius_levels.windows(2).all(|w| w[0] < w[1])
+                    && s.radius_levels.iter().all(|&q| q > 0.0 && q < 1.0)
+            );
+        }
+        assert_eq!(part.path.parent(), Some(dir), "{:?}", part.path);
+        let digest = &part.sha256;
         assert!(
             digest.len() == 64
                 && digest

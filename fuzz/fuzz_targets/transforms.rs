@@ -7,7 +7,7 @@
 //! 1. flags byte: layout = `Layout::ALL[b % 3]`; bit 2: custom part constants; bit 3: the
 //!    model may answer non-finite values;
 //! 2. `min_confidence` (a `Reader::value`);
-//! 3. with bit 2, per part (head, body): `span` value, `min_observed` byte, `min_extent_px`
+//! 3. with bit 2, per part of the shipped manifest: `span` value, `min_observed` byte, `min_extent_px`
 //!    value; used only if the service's manifest validation accepts them (else the shipped ones);
 //! 4. per keypoint of the layout: a byte (`% 4 == 0`: null), else x, y, c values;
 //! 5. model outputs as u16 / 65535 (with bit 3, 0xFFF0.. give NaN, +inf, -inf).
