@@ -394,6 +394,12 @@ impl RouteMetrics {
     /// Records one request's latency and outcome.
     pub fn record(&self, elapsed: Duration, outcome: &str) {
         self.duration.observe(elapsed.as_secs_f64());
+        self.count(outcome);
+    }
+
+    /// Counts one request without a latency (a stream message that could not be read: it
+    /// has no start of its own).
+    pub fn count(&self, outcome: &str) {
         self.requests
             .with_label_values(&[self.transport, self.route, outcome])
             .inc();

@@ -135,8 +135,10 @@ pub async fn run(
         conn
     });
     let grpc_service = grpc::Service::new(core.clone()).into_server(options.max_body_bytes);
+    let edge = grpc::edge::EdgeLayer::new(core.metrics().route("grpc", "Complete"));
     let grpc_task = tokio::spawn(
         tonic::transport::Server::builder()
+            .layer(edge)
             .add_service(health_service)
             .add_service(reflection_v1)
             .add_service(reflection_v1alpha)

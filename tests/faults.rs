@@ -33,7 +33,7 @@ use std::{
 use bytes::Bytes;
 use common::{
     TestConfig, channel, fresh_connection_client, grpc_client, http_client, metric, metric_of,
-    metric_settles, metrics_until, pb_copies, pose_json, process::Spawned, start,
+    metric_settles, metrics_until, pb_copies, pose_json, process::Spawned, raw_grpc, start,
 };
 use prost::Message;
 use reqwest::{Client, StatusCode};
@@ -102,7 +102,7 @@ fn raw_request(body: &[u8]) -> Vec<u8> {
     req
 }
 
-/// What a bare gRPC unary call came back with.
+/// What a bare gRPC `Complete` call came back with.
 #[derive(Debug)]
 struct RawAnswer {
     /// `grpc-status` (0 OK, 4 DEADLINE_EXCEEDED, ...).
@@ -123,78 +123,23 @@ async fn raw_grpc_complete(
     req: &pb::CompleteRequest,
     timeout: Duration,
 ) -> RawAnswer {
-    let tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
-    let (client, connection) = h2::client::handshake(tcp).await.expect("h2 handshake");
-    let connection = tokio::spawn(connection);
-    let mut client = client.ready().await.expect("h2 ready");
-    let request = http::Request::post(format!("http://{addr}/sdrgain.v1.PoseCompletion/Complete"))
-        .header("content-type", "application/grpc")
-        .header("te", "trailers")
-        .header("grpc-timeout", format!("{}m", timeout.as_millis()))
-        .body(())
-        .unwrap();
-    let started = Instant::now();
-    let (response, mut send) = client.send_request(request, false).expect("send request");
-    let message = req.encode_to_vec();
-    let mut frame = Vec::with_capacity(5 + message.len());
-    frame.push(0); // not compressed
-    frame.extend_from_slice(&u32::try_from(message.len()).unwrap().to_be_bytes());
-    frame.extend_from_slice(&message);
-    send.send_data(frame.into(), true).expect("send body");
-    let response = response.await.expect("response headers");
-    let header = |h: &http::HeaderMap, name: &str| {
-        h.get(name)
-            .map(|v| v.to_str().unwrap_or_default().to_string())
-    };
-    // A trailers-only answer carries grpc-status in its headers.
-    let (status, message, body) = match header(response.headers(), "grpc-status") {
-        Some(s) => (
-            s,
-            header(response.headers(), "grpc-message").unwrap_or_default(),
-            Vec::new(),
-        ),
-        None => {
-            let mut body = response.into_body();
-            let mut buf = Vec::new();
-            while let Some(chunk) = body.data().await {
-                let chunk = chunk.expect("response body");
-                let _ = body.flow_control().release_capacity(chunk.len());
-                buf.extend_from_slice(&chunk);
-            }
-            let trailers = body.trailers().await.expect("trailers").unwrap_or_default();
-            (
-                header(&trailers, "grpc-status").expect("grpc-status trailer"),
-                header(&trailers, "grpc-message").unwrap_or_default(),
-                buf,
-            )
-        }
-    };
-    let elapsed = started.elapsed();
-    connection.abort();
-    let status: i32 = status.parse().expect("numeric grpc-status");
-    // grpc-message is percent-encoded.
-    let mut decoded = Vec::new();
-    let mut bytes = message.bytes();
-    while let Some(b) = bytes.next() {
-        let hex = |b: Option<u8>| (b? as char).to_digit(16);
-        match b {
-            b'%' => match (hex(bytes.next()), hex(bytes.next())) {
-                (Some(h), Some(l)) => decoded.push((h * 16 + l) as u8),
-                _ => decoded.push(b'?'),
-            },
-            b => decoded.push(b),
-        }
-    }
-    let message = String::from_utf8_lossy(&decoded).into_owned();
-    let response = (status == 0).then(|| {
-        assert!(body.len() >= 5, "a gRPC message frame");
-        pb::CompleteResponse::decode(&body[5..]).expect("CompleteResponse")
+    let timeout = format!("{}m", timeout.as_millis());
+    let answer = raw_grpc::call(
+        addr,
+        "sdrgain.v1.PoseCompletion/Complete",
+        &[("grpc-timeout", &timeout)],
+        raw_grpc::frame(&req.encode_to_vec()),
+    )
+    .await;
+    let response = (answer.status == 0).then(|| {
+        assert!(answer.body.len() >= 5, "a gRPC message frame");
+        pb::CompleteResponse::decode(&answer.body[5..]).expect("CompleteResponse")
     });
     RawAnswer {
-        status,
-        message,
+        status: answer.status,
+        message: answer.message,
         response,
-        elapsed,
+        elapsed: answer.elapsed,
     }
 }
 

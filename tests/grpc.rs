@@ -5,10 +5,15 @@ mod common;
 
 use std::time::{Duration, Instant};
 
-use common::{PERSON18, TestConfig, channel, grpc_client, holding, pb_pose, pb_request, start};
+use common::{
+    PERSON18, TestConfig, channel, grpc_client, holding, metric, pb_pose, pb_request, raw_grpc,
+    scrape, start,
+};
+use prost::Message;
 use sdr_gain::grpc::pb::{
-    CompleteRequest, CompleteStreamRequest, Keypoint, Layout, PartStatus, Pose,
-    complete_stream_response::Result as FrameResult, pose_completion_client::PoseCompletionClient,
+    CompleteRequest, CompleteStreamRequest, CompleteStreamResponse, Keypoint, Layout, PartStatus,
+    Pose, complete_stream_response::Result as FrameResult,
+    pose_completion_client::PoseCompletionClient,
 };
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
@@ -379,5 +384,148 @@ async fn layouts_over_grpc() {
     for j in 19..25 {
         assert_eq!(p.keypoints[j], body25.keypoints[j]);
     }
+    server.stop().await.unwrap();
+}
+
+/// A hostile client: request messages that cannot be decoded, broken gRPC frames, a missing
+/// message and one over the limit are each answered INVALID_ARGUMENT (OUT_OF_RANGE over the
+/// limit), never INTERNAL (the model failing), with the caller's request id echoed; each is
+/// counted under `outcome="invalid"` on its route; the server goes on serving.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn undecodable_messages_are_the_callers_fault() {
+    let server = start(TestConfig::default()).await;
+    let good = pb_request(vec![pb_pose(&[4])]).encode_to_vec();
+    let mut noise = Vec::with_capacity(64);
+    let mut x: u32 = 0x1234_5678;
+    for _ in 0..64 {
+        x = x.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+        noise.push((x >> 24) as u8);
+    }
+    let mut nested = Vec::new();
+    for _ in 0..200 {
+        nested.push((15 << 3) | 3); // start group, field 15 (unknown)
+    }
+    let framed = raw_grpc::frame;
+    let cases: Vec<(&str, Vec<u8>, i32)> = vec![
+        ("random bytes", framed(&noise), 3),
+        ("truncated message", framed(&good[..good.len() / 2]), 3),
+        // poses (field 3) as a varint
+        ("wrong wire type", framed(&[3 << 3, 1]), 3),
+        (
+            "overlong varint",
+            framed(&[
+                1 << 3,
+                0xff,
+                0xff,
+                0xff,
+                0xff,
+                0xff,
+                0xff,
+                0xff,
+                0xff,
+                0xff,
+                0xff,
+                0x01,
+            ]),
+            3,
+        ),
+        (
+            "length past the end",
+            framed(&[(3 << 3) | 2, 100, 1, 2, 3]),
+            3,
+        ),
+        ("deeply nested unknown group", framed(&nested), 3),
+        ("no message", Vec::new(), 3),
+        (
+            "frame longer than the body",
+            framed(&good)[..good.len() / 2].to_vec(),
+            3,
+        ),
+        (
+            "bad compression flag",
+            {
+                let mut f = framed(&good);
+                f[0] = 7;
+                f
+            },
+            3,
+        ),
+        ("message over the limit", framed(&vec![0u8; 300 * 1024]), 11),
+    ];
+    let series = |route: &str, outcome: &str| {
+        format!(
+            "sdr_gain_requests_total{{outcome=\"{outcome}\",route=\"{route}\",transport=\"grpc\"}}"
+        )
+    };
+    let before = metric(&scrape(server.http).await, &series("Complete", "invalid")).unwrap_or(0.0);
+    for (i, (what, body, code)) in cases.iter().enumerate() {
+        let id = format!("hostile-{i}");
+        let a = raw_grpc::call(
+            server.grpc,
+            "sdrgain.v1.PoseCompletion/Complete",
+            &[("x-request-id", &id)],
+            body.clone(),
+        )
+        .await;
+        assert_eq!(a.status, *code, "{what}: {a:?}");
+        assert!(!a.message.is_empty(), "{what}: a message says why");
+        assert_eq!(
+            a.headers.get("x-request-id").and_then(|v| v.to_str().ok()),
+            Some(id.as_str()),
+            "{what}: the request id is echoed"
+        );
+    }
+    let text = scrape(server.http).await;
+    assert_eq!(
+        metric(&text, &series("Complete", "invalid")).unwrap_or(0.0) - before,
+        cases.len() as f64,
+        "every refused message is counted\n{text}"
+    );
+    assert_eq!(metric(&text, &series("Complete", "internal")), None);
+
+    // a stream whose second message cannot be decoded: the first is answered, then the
+    // stream ends with INVALID_ARGUMENT, counted on CompleteStream
+    let frame1 = CompleteStreamRequest {
+        frame_id: 1,
+        request: Some(pb_request(vec![pb_pose(&[4])])),
+    };
+    let mut body = framed(&frame1.encode_to_vec());
+    body.extend(framed(&noise));
+    let a = raw_grpc::call(
+        server.grpc,
+        "sdrgain.v1.PoseCompletion/CompleteStream",
+        &[],
+        body,
+    )
+    .await;
+    assert_eq!(a.status, 3, "{a:?}");
+    let answer = CompleteStreamResponse::decode(&a.body[5..]).expect("the first frame's answer");
+    assert_eq!(answer.frame_id, 1);
+    assert!(matches!(answer.result, Some(FrameResult::Response(_))));
+    let id = a
+        .headers
+        .get("x-request-id")
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("");
+    assert!(
+        id.len() == 16 && id.bytes().all(|b| b.is_ascii_hexdigit()),
+        "a fresh id: {id:?}"
+    );
+    let text = scrape(server.http).await;
+    assert_eq!(
+        metric(&text, &series("CompleteStream", "invalid")),
+        Some(1.0),
+        "{text}"
+    );
+
+    // still serving, and still an ok answer for a good message
+    let a = raw_grpc::call(
+        server.grpc,
+        "sdrgain.v1.PoseCompletion/Complete",
+        &[],
+        framed(&good),
+    )
+    .await;
+    assert_eq!(a.status, 0, "{a:?}");
     server.stop().await.unwrap();
 }

@@ -5,8 +5,9 @@
 //! and every such call goes through `Buf`/`BufMut` bookkeeping: with a pose request of
 //! hundreds of nested keypoint messages that was about a quarter of the server's CPU under
 //! load. A plain slice and a plain `Vec` make the same calls a few inlined instructions each.
-//! Wire format and error codes are tonic's (the gRPC tests and the fuzz target run through it): an undecodable message is INTERNAL, as gRPC's
-//! status code guide says.
+//! Wire format as tonic's (the gRPC tests and the fuzz target run through it). A message that
+//! cannot be decoded is INVALID_ARGUMENT naming where it broke (prost's field path): it is
+//! the caller's fault, and `proto/` keeps INTERNAL for the model failing.
 
 use std::marker::PhantomData;
 
@@ -92,8 +93,8 @@ impl<U: Message + Default> Decoder for SliceDecoder<U> {
         } else {
             U::decode(src.copy_to_bytes(n).as_ref())
         };
-        decoded
-            .map(Some)
-            .map_err(|e| Status::internal(e.to_string()))
+        decoded.map(Some).map_err(|e| {
+            Status::invalid_argument(format!("the request is not a valid protobuf message: {e}"))
+        })
     }
 }

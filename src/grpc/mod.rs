@@ -2,11 +2,14 @@
 //! `CompleteStream`), `grpc.health.v1` and server reflection.
 //!
 //! [`convert`] maps the protobuf messages to the core's types and back, `stream` runs
-//! `CompleteStream`, [`codec`] is the protobuf codec the generated code uses. Here: the
-//! service, the call metadata (request id, deadline) and the one failure path (`failed`).
+//! `CompleteStream`, [`codec`] is the protobuf codec the generated code uses, [`edge`] the
+//! layer in front of every gRPC service (request ids, calls refused before their handler).
+//! Here: the service, the call metadata (request id, deadline) and the one failure path
+//! (`failed`).
 
 pub mod codec;
 pub mod convert;
+pub mod edge;
 mod stream;
 
 use std::{
@@ -117,6 +120,7 @@ impl PoseCompletion for Service {
         request: Request<pb::CompleteRequest>,
     ) -> Result<Response<pb::CompleteResponse>, Status> {
         let started = Instant::now();
+        edge::Reached::mark(request.extensions());
         let id = id_of(&request);
         let deadline = deadline_of(&request);
         let span = tracing::info_span!("grpc", request_id = %id, method = "Complete");

@@ -1,14 +1,15 @@
 //! `CompleteStream`: frames are read in arrival order and each is started at once
 //! (pipelined, at most [`STREAM_WINDOW`] unanswered); a writer answers them strictly in the
 //! order they were read. A bad frame gets an answer with an error and the stream goes on; on
-//! shutdown, the frames read are answered and the stream ends with UNAVAILABLE; a caller
-//! that goes away takes its queued frames with it.
+//! shutdown, the frames read are answered and the stream ends with UNAVAILABLE; a message
+//! that cannot be read ends it with INVALID_ARGUMENT; a caller that goes away takes its
+//! queued frames with it.
 
 use std::time::Instant;
 
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
-use tonic::{Status, Streaming};
+use tonic::{Code, Status, Streaming};
 use tracing::{Instrument, Span};
 
 use super::{
@@ -38,7 +39,7 @@ pub fn start(
 ) -> Answers {
     let (order_tx, order_rx) = mpsc::channel::<Ordered>(STREAM_WINDOW);
     let (out_tx, out_rx) = mpsc::channel(STREAM_WINDOW);
-    tokio::spawn(read_frames(core, inbound, order_tx).instrument(span.clone()));
+    tokio::spawn(read_frames(core, inbound, order_tx, metrics.clone()).instrument(span.clone()));
     tokio::spawn(answer_in_order(order_rx, out_tx, metrics).instrument(span));
     ReceiverStream::new(out_rx)
 }
@@ -75,6 +76,7 @@ async fn read_frames(
     core: Core,
     mut inbound: Streaming<pb::CompleteStreamRequest>,
     order: mpsc::Sender<Ordered>,
+    metrics: RouteMetrics,
 ) {
     let mut draining = core.drain_signal();
     loop {
@@ -90,12 +92,27 @@ async fn read_frames(
             None => Ordered::End(Status::unavailable(Error::ShuttingDown.to_string())),
             Some(Ok(Some(frame))) => start_frame(&core, frame),
             Some(Ok(None)) => break,
-            Some(Err(status)) => Ordered::End(status),
+            Some(Err(status)) => Ordered::End(refused(&metrics, status)),
         };
         let end = matches!(item, Ordered::End(_));
         if order.send(item).await.is_err() || end {
             break;
         }
+    }
+}
+
+/// A message the stream could not read (undecodable, over the size limit, a broken frame):
+/// the caller's fault, so it ends the stream with INVALID_ARGUMENT (OUT_OF_RANGE over the
+/// limit), counted as invalid; a caller that cancelled is not counted.
+fn refused(metrics: &RouteMetrics, status: Status) -> Status {
+    if status.code() == Code::Cancelled {
+        return status;
+    }
+    tracing::warn!(grpc = ?status.code(), message = status.message(), "stream message refused");
+    metrics.count("invalid");
+    match status.code() {
+        Code::Internal | Code::Unknown => Status::invalid_argument(status.message()),
+        _ => status,
     }
 }
 

@@ -1,6 +1,7 @@
 //! Shared helpers of the integration tests: [`server`] (the real server in-process, on port
 //! 0, with the shipped model), [`process`] (the real binary as a child process), [`poses`]
-//! (test poses, JSON and protobuf), [`clients`] (HTTP and gRPC), [`metrics`] (reading the
+//! (test poses, JSON and protobuf), [`clients`] (HTTP and gRPC), [`raw_grpc`] (a bare HTTP/2
+//! gRPC client for malformed messages and server-side deadlines), [`metrics`] (reading the
 //! server's Prometheus metrics), [`openapi`] (answers checked against `docs/openapi.json`).
 //! Each test file uses part of them.
 #![allow(dead_code, unused_imports)]
@@ -10,6 +11,7 @@ pub mod metrics;
 pub mod openapi;
 pub mod poses;
 pub mod process;
+pub mod raw_grpc;
 pub mod server;
 
 pub use clients::{channel, fresh_connection_client, grpc_client, http_client};

@@ -1,0 +1,152 @@
+//! The gRPC edge: a tower layer in front of every gRPC service. It gives each call a request
+//! id (the caller's `x-request-id` when sane, else a fresh one) that the handler logs with and
+//! the answer echoes, as HTTP does; and it accounts for `Complete` calls refused before their
+//! handler ran (a message that cannot be decoded, one over the size limit, a missing one):
+//! those are the caller's fault, so they are answered INVALID_ARGUMENT where tonic would say
+//! INTERNAL (which `proto/` reserves for model failures) and counted under
+//! `outcome="invalid"`. (`CompleteStream` reads its messages inside the handler: `stream`
+//! accounts for those.)
+
+use std::{
+    future::Future,
+    pin::Pin,
+    sync::{
+        Arc,
+        atomic::{AtomicBool, Ordering},
+    },
+    task::{Context, Poll},
+    time::Instant,
+};
+
+use http::{HeaderValue, Request, Response};
+use tonic::Code;
+
+use crate::{metrics::RouteMetrics, request_id};
+
+/// The path of the unary `Complete` method.
+const COMPLETE_PATH: &str = "/sdrgain.v1.PoseCompletion/Complete";
+
+/// Set by the `Complete` handler when it runs; an answer without it was made by tonic before
+/// the handler (the request message was refused).
+#[derive(Clone, Debug, Default)]
+pub struct Reached(Arc<AtomicBool>);
+
+impl Reached {
+    /// Marks the call `extensions` belong to as having reached its handler.
+    pub fn mark(extensions: &http::Extensions) {
+        if let Some(r) = extensions.get::<Reached>() {
+            r.0.store(true, Ordering::Relaxed);
+        }
+    }
+}
+
+/// The layer ([`tonic::transport::Server::layer`]).
+#[derive(Clone)]
+pub struct EdgeLayer {
+    /// Metrics of `Complete`, for calls refused before the handler.
+    unary: RouteMetrics,
+}
+
+impl EdgeLayer {
+    /// A layer recording refused `Complete` calls in `unary`.
+    pub fn new(unary: RouteMetrics) -> EdgeLayer {
+        EdgeLayer { unary }
+    }
+}
+
+impl<S> tower_layer::Layer<S> for EdgeLayer {
+    type Service = Edge<S>;
+
+    fn layer(&self, inner: S) -> Edge<S> {
+        Edge {
+            inner,
+            unary: self.unary.clone(),
+        }
+    }
+}
+
+/// The service the layer wraps around the gRPC routes.
+#[derive(Clone)]
+pub struct Edge<S> {
+    /// The gRPC routes.
+    inner: S,
+    /// Metrics of `Complete`.
+    unary: RouteMetrics,
+}
+
+impl<S, B, RB> tower_service::Service<Request<B>> for Edge<S>
+where
+    S: tower_service::Service<Request<B>, Response = Response<RB>> + Clone + Send + 'static,
+    S::Future: Send + 'static,
+    B: Send + 'static,
+{
+    type Response = Response<RB>;
+    type Error = S::Error;
+    type Future = Pin<Box<dyn Future<Output = Result<Response<RB>, S::Error>> + Send>>;
+
+    fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), S::Error>> {
+        self.inner.poll_ready(cx)
+    }
+
+    fn call(&mut self, mut req: Request<B>) -> Self::Future {
+        let started = Instant::now();
+        let sent = req
+            .headers()
+            .get(request_id::HEADER)
+            .and_then(|v| v.to_str().ok());
+        let id = request_id::from_caller(sent);
+        let echo = HeaderValue::from_str(&id).ok();
+        if sent != Some(&*id)
+            && let Some(v) = &echo
+        {
+            // the handler reads the id from the metadata: give it the one we echo
+            req.headers_mut().insert(request_id::HEADER, v.clone());
+        }
+        let reached = (req.uri().path() == COMPLETE_PATH).then(Reached::default);
+        if let Some(r) = &reached {
+            req.extensions_mut().insert(r.clone());
+        }
+        // the clone that was made ready is the one that serves (tower's usual swap)
+        let clone = self.inner.clone();
+        let mut inner = std::mem::replace(&mut self.inner, clone);
+        let unary = self.unary.clone();
+        Box::pin(async move {
+            let mut response = inner.call(req).await?;
+            if let Some(v) = echo {
+                response.headers_mut().insert(request_id::HEADER, v);
+            }
+            if let Some(r) = reached
+                && !r.0.load(Ordering::Relaxed)
+            {
+                refused(&mut response, &unary, started, &id);
+            }
+            Ok(response)
+        })
+    }
+}
+
+/// A `Complete` call tonic answered before the handler: its (trailers-only) status is the
+/// caller's fault, so INTERNAL becomes INVALID_ARGUMENT; logged and counted as invalid.
+fn refused<RB>(response: &mut Response<RB>, metrics: &RouteMetrics, started: Instant, id: &str) {
+    let headers = response.headers_mut();
+    let code = headers
+        .get("grpc-status")
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<i32>().ok())
+        .map_or(Code::Unknown, Code::from_i32);
+    if code == Code::Ok {
+        return; // not a refusal (tonic answers nothing else without the handler)
+    }
+    if code == Code::Internal {
+        headers.insert(
+            "grpc-status",
+            HeaderValue::from(Code::InvalidArgument as i32),
+        );
+    }
+    let message = headers
+        .get("grpc-message")
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("");
+    tracing::warn!(request_id = %id, method = "Complete", grpc = ?code, message, "request message refused");
+    metrics.record(started.elapsed(), "invalid");
+}
