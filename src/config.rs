@@ -5,7 +5,13 @@ use std::{net::SocketAddr, path::PathBuf, time::Duration};
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
-use crate::{batcher::BatcherConfig, core::CoreConfig, model::ModelOptions, model::Provider};
+use crate::{
+    batcher::BatcherConfig,
+    core::CoreConfig,
+    model::ModelOptions,
+    model::Provider,
+    server::{GrpcLimits, HttpLimits, ServerOptions},
+};
 
 /// SDR-GAIN pose completion: fills in the occluded keypoints of pedestrian poses, served over
 /// HTTP/JSON and gRPC from batched ONNX Runtime inference.
@@ -165,6 +171,72 @@ pub struct ServeArgs {
     /// Milliseconds to finish admitted work after SIGTERM/SIGINT before exiting anyway.
     #[arg(long, env = "SDR_GAIN_DRAIN_TIMEOUT_MS", default_value_t = 10_000)]
     pub drain_timeout_ms: u64,
+
+    /// Open connections per listener (HTTP, gRPC, the metrics port each); a connection past it
+    /// is closed as soon as it is accepted (sdr_gain_connections_refused_total).
+    #[arg(long, env = "SDR_GAIN_MAX_CONNECTIONS", default_value_t = 1024, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
+    pub max_connections: u32,
+
+    /// Largest request head in bytes: HTTP request line and headers (431 beyond), gRPC
+    /// metadata (the HTTP/2 header list).
+    #[arg(long, env = "SDR_GAIN_MAX_HEADER_BYTES", default_value_t = 16 * 1024, value_parser = clap::value_parser!(u32).range(1024..=1_048_576))]
+    pub max_header_bytes: u32,
+
+    /// Most headers in an HTTP request (431 beyond).
+    #[arg(long, env = "SDR_GAIN_MAX_HEADERS", default_value_t = 64, value_parser = clap::value_parser!(u16).range(1..=1000))]
+    pub max_headers: u16,
+
+    /// Milliseconds an HTTP client has to send a request's head; a slower one is disconnected
+    /// (slowloris).
+    #[arg(long, env = "SDR_GAIN_HEADER_READ_TIMEOUT_MS", default_value_t = 5_000, value_parser = clap::value_parser!(u64).range(100..=600_000))]
+    pub header_read_timeout_ms: u64,
+
+    /// Milliseconds an HTTP keep-alive connection may wait for its next request before it is
+    /// closed.
+    #[arg(long, env = "SDR_GAIN_IDLE_TIMEOUT_MS", default_value_t = 60_000, value_parser = clap::value_parser!(u64).range(100..=3_600_000))]
+    pub idle_timeout_ms: u64,
+
+    /// Concurrent gRPC calls (HTTP/2 streams) per connection.
+    #[arg(long, env = "SDR_GAIN_GRPC_MAX_CONCURRENT_STREAMS", default_value_t = 256, value_parser = clap::value_parser!(u32).range(1..=65_536))]
+    pub grpc_max_concurrent_streams: u32,
+
+    /// Milliseconds between HTTP/2 keep-alive pings on gRPC connections (dead peers are found
+    /// and dropped).
+    #[arg(long, env = "SDR_GAIN_GRPC_KEEPALIVE_INTERVAL_MS", default_value_t = 30_000, value_parser = clap::value_parser!(u64).range(1_000..=3_600_000))]
+    pub grpc_keepalive_interval_ms: u64,
+
+    /// Milliseconds a gRPC peer has to answer a keep-alive ping before it is disconnected.
+    #[arg(long, env = "SDR_GAIN_GRPC_KEEPALIVE_TIMEOUT_MS", default_value_t = 10_000, value_parser = clap::value_parser!(u64).range(100..=600_000))]
+    pub grpc_keepalive_timeout_ms: u64,
+
+    /// Largest gRPC answer message in bytes (the call fails with OUT_OF_RANGE beyond).
+    #[arg(long, env = "SDR_GAIN_MAX_RESPONSE_BYTES", default_value_t = 64 * 1024 * 1024, value_parser = clap::value_parser!(u64).range(1024..=4_294_967_295))]
+    pub max_response_bytes: u64,
+}
+
+impl ServeArgs {
+    /// The server's options.
+    pub fn server_options(&self) -> ServerOptions {
+        let ms = Duration::from_millis;
+        ServerOptions {
+            max_body_bytes: self.max_body_bytes,
+            drain_timeout: ms(self.drain_timeout_ms),
+            max_connections: self.max_connections as usize,
+            http: HttpLimits {
+                max_header_bytes: self.max_header_bytes as usize,
+                max_headers: usize::from(self.max_headers),
+                header_read_timeout: ms(self.header_read_timeout_ms),
+                idle_timeout: ms(self.idle_timeout_ms),
+            },
+            grpc: GrpcLimits {
+                max_header_bytes: self.max_header_bytes,
+                max_concurrent_streams: self.grpc_max_concurrent_streams,
+                keepalive_interval: ms(self.grpc_keepalive_interval_ms),
+                keepalive_timeout: ms(self.grpc_keepalive_timeout_ms),
+                max_response_bytes: usize::try_from(self.max_response_bytes).unwrap_or(usize::MAX),
+            },
+        }
+    }
 }
 
 /// `complete` options.

@@ -14,6 +14,7 @@
 
 pub mod batcher;
 pub mod config;
+pub mod connections;
 pub mod core;
 pub mod error;
 pub mod grpc;

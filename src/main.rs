@@ -12,7 +12,7 @@ use sdr_gain::{
     CompleteRequest, Core, Metrics, Model, StartupError,
     config::{Cli, Command, CompleteArgs, HealthArgs, LogFormat, ModelArgs, ServeArgs},
     json::parse_json,
-    server::{self, Listeners, ServerOptions},
+    server::{self, Listeners},
 };
 use tracing_subscriber::EnvFilter;
 
@@ -81,11 +81,13 @@ fn serve(args: ServeArgs) -> Result<(), StartupError> {
     rt.block_on(async {
         let listeners = Listeners::bind(args.http_addr, args.grpc_addr, args.metrics_addr).await?;
         let core = load(&args.model, Metrics::new())?;
-        let options = ServerOptions {
-            max_body_bytes: args.max_body_bytes,
-            drain_timeout: Duration::from_millis(args.drain_timeout_ms),
-        };
-        server::run(core, listeners, options, server::shutdown_signal()).await
+        server::run(
+            core,
+            listeners,
+            args.server_options(),
+            server::shutdown_signal(),
+        )
+        .await
     })
 }
 

@@ -70,6 +70,10 @@ pub struct Metrics {
     pub inline_jobs: IntCounter,
     /// 1 while ready, 0 while starting or draining.
     pub ready: IntGauge,
+    /// Open connections, by transport.
+    connections: IntGaugeVec,
+    /// Connections closed at once because the listener was at its limit, by transport.
+    connections_refused: IntCounterVec,
     /// Build and model information (value 1).
     info: IntGaugeVec,
 }
@@ -206,6 +210,23 @@ impl Metrics {
                 "1 when ready to serve, 0 while starting or draining.",
             ),
         );
+        let connections = reg(
+            &registry,
+            IntGaugeVec::new(
+                Opts::new("open_connections", "Open client connections, by transport."),
+                &["transport"],
+            )
+            .unwrap_or_else(|e| panic!("metric open_connections (this is a bug): {e}")),
+        );
+        let connections_refused = reg(
+            &registry,
+            counter(
+                "connections_refused_total",
+                "Connections closed as soon as accepted because the listener had \
+                 --max-connections open, by transport.",
+                &["transport"],
+            ),
+        );
         let info = reg(
             &registry,
             IntGaugeVec::new(
@@ -231,6 +252,8 @@ impl Metrics {
             cancelled,
             inline_jobs,
             ready,
+            connections,
+            connections_refused,
             info,
         }
     }
@@ -251,6 +274,17 @@ impl Metrics {
         for outcome in ["imputed", "unchanged", "incomplete"] {
             self.poses.with_label_values(&[outcome]);
         }
+        for transport in ["http", "grpc"] {
+            self.connections(transport);
+        }
+    }
+
+    /// The open-connections gauge and the refused-connections counter of `transport`.
+    pub fn connections(&self, transport: &str) -> (IntGauge, IntCounter) {
+        (
+            self.connections.with_label_values(&[transport]),
+            self.connections_refused.with_label_values(&[transport]),
+        )
     }
 
     /// Records one stage duration.

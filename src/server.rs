@@ -3,17 +3,17 @@
 //! Tests pass listeners bound to port 0 and their own shutdown future (mini-redis style).
 
 use std::{
-    future::{Future, IntoFuture},
+    future::Future,
     net::SocketAddr,
     time::{Duration, Instant},
 };
 
-use axum::serve::ListenerExt;
 use tokio::{net::TcpListener, sync::watch, task::JoinHandle};
-use tokio_stream::{StreamExt, wrappers::TcpListenerStream};
 use tonic_health::ServingStatus;
 
+pub use crate::http::serve::HttpLimits;
 use crate::{
+    connections::{self, ConnectionLimit},
     core::Core,
     error::StartupError,
     grpc::{self, SERVICE_NAME},
@@ -64,6 +64,27 @@ pub struct ServerOptions {
     pub max_body_bytes: usize,
     /// Time allowed to finish admitted work after the shutdown signal.
     pub drain_timeout: Duration,
+    /// Open connections per listener (HTTP, gRPC); more are closed as soon as accepted.
+    pub max_connections: usize,
+    /// HTTP/1 head size, header count and timeouts.
+    pub http: HttpLimits,
+    /// HTTP/2 limits of the gRPC listener.
+    pub grpc: GrpcLimits,
+}
+
+/// HTTP/2 limits of the gRPC listener.
+#[derive(Clone, Copy, Debug)]
+pub struct GrpcLimits {
+    /// Largest header list (metadata) of a call, in bytes.
+    pub max_header_bytes: u32,
+    /// Concurrent calls (HTTP/2 streams) per connection.
+    pub max_concurrent_streams: u32,
+    /// Interval of the HTTP/2 keep-alive pings that find dead peers.
+    pub keepalive_interval: Duration,
+    /// A peer that does not answer a ping within this is disconnected.
+    pub keepalive_timeout: Duration,
+    /// Largest answer message in bytes (the call fails with OUT_OF_RANGE past it).
+    pub max_response_bytes: usize,
 }
 
 impl Default for ServerOptions {
@@ -71,6 +92,20 @@ impl Default for ServerOptions {
         ServerOptions {
             max_body_bytes: 4 * 1024 * 1024,
             drain_timeout: Duration::from_secs(10),
+            max_connections: 1024,
+            http: HttpLimits {
+                max_header_bytes: 16 * 1024,
+                max_headers: 64,
+                header_read_timeout: Duration::from_secs(5),
+                idle_timeout: Duration::from_secs(60),
+            },
+            grpc: GrpcLimits {
+                max_header_bytes: 16 * 1024,
+                max_concurrent_streams: 256,
+                keepalive_interval: Duration::from_secs(30),
+                keepalive_timeout: Duration::from_secs(10),
+                max_response_bytes: 64 * 1024 * 1024,
+            },
         }
     }
 }
@@ -95,23 +130,25 @@ pub async fn run(
     let grpc_addr = listeners.grpc.local_addr().ok();
 
     let app = http::router(core.clone(), options.max_body_bytes);
-    let http_listener = listeners.http.tap_io(|tcp| {
-        // Small request/response exchanges: never wait for Nagle.
-        let _ = tcp.set_nodelay(true);
-    });
-    let http_task: JoinHandle<std::io::Result<()>> = tokio::spawn(
-        axum::serve(http_listener, app)
-            .with_graceful_shutdown(until_true(stop_rx.clone()))
-            .into_future(),
-    );
+    let http_task: JoinHandle<std::io::Result<()>> = tokio::spawn(http::serve::serve(
+        listeners.http,
+        app,
+        options.http,
+        ConnectionLimit::new(options.max_connections, "http", core.metrics()),
+        stop_rx.clone(),
+    ));
 
+    // the metrics port has a budget of its own: a flood of API connections cannot lock out
+    // the scraper
     let metrics_task = listeners.metrics.map(|l| {
         let app = http::metrics_router(core.clone());
-        tokio::spawn(
-            axum::serve(l, app)
-                .with_graceful_shutdown(until_true(stop_rx.clone()))
-                .into_future(),
-        )
+        tokio::spawn(http::serve::serve(
+            l,
+            app,
+            options.http,
+            ConnectionLimit::new(options.max_connections, "metrics", core.metrics()),
+            stop_rx.clone(),
+        ))
     });
 
     let (health, health_service) = tonic_health::server::health_reporter();
@@ -128,16 +165,20 @@ pub async fn run(
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1alpha()
         .map_err(|e| StartupError::Config(format!("gRPC reflection: {e}")))?;
-    let incoming = TcpListenerStream::new(listeners.grpc).map(|conn| {
-        if let Ok(tcp) = &conn {
-            let _ = tcp.set_nodelay(true);
-        }
-        conn
-    });
-    let grpc_service = grpc::Service::new(core.clone()).into_server(options.max_body_bytes);
+    let incoming = connections::limited(
+        listeners.grpc,
+        ConnectionLimit::new(options.max_connections, "grpc", core.metrics()),
+    );
+    let limits = options.grpc;
+    let grpc_service = grpc::Service::new(core.clone())
+        .into_server(options.max_body_bytes, limits.max_response_bytes);
     let edge = grpc::edge::EdgeLayer::new(core.metrics().route("grpc", "Complete"));
     let grpc_task = tokio::spawn(
         tonic::transport::Server::builder()
+            .http2_max_header_list_size(limits.max_header_bytes)
+            .max_concurrent_streams(limits.max_concurrent_streams)
+            .http2_keepalive_interval(Some(limits.keepalive_interval))
+            .http2_keepalive_timeout(Some(limits.keepalive_timeout))
             .layer(edge)
             .add_service(health_service)
             .add_service(reflection_v1)

@@ -37,10 +37,13 @@ fn temp_dir(name: &str) -> PathBuf {
     d
 }
 
+/// Copies the model directory's files (not its folders, e.g. `validation/`) into `to`.
 fn copy_model(to: &Path) {
     for entry in std::fs::read_dir(common::model_dir()).unwrap() {
         let entry = entry.unwrap();
-        std::fs::copy(entry.path(), to.join(entry.file_name())).unwrap();
+        if entry.file_type().unwrap().is_file() {
+            std::fs::copy(entry.path(), to.join(entry.file_name())).unwrap();
+        }
     }
 }
 

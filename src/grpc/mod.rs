@@ -60,11 +60,16 @@ impl Service {
         }
     }
 
-    /// The tonic server for this service, with the message size limit.
-    pub fn into_server(self, max_message_bytes: usize) -> PoseCompletionServer<Service> {
+    /// The tonic server for this service, with the message size limits (OUT_OF_RANGE past
+    /// either, from tonic's codec).
+    pub fn into_server(
+        self,
+        max_request_bytes: usize,
+        max_response_bytes: usize,
+    ) -> PoseCompletionServer<Service> {
         PoseCompletionServer::new(self)
-            .max_decoding_message_size(max_message_bytes)
-            .max_encoding_message_size(usize::MAX)
+            .max_decoding_message_size(max_request_bytes)
+            .max_encoding_message_size(max_response_bytes)
     }
 }
 

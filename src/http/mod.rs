@@ -1,12 +1,13 @@
 //! HTTP front end (axum): the JSON API, health, readiness, metrics and the OpenAPI document.
 //!
 //! `handlers` answers the routes, [`openpose`] adapts OpenPose documents, [`openapi`] serves
-//! the API description. Here: the router, the request-id and metrics middleware, and the one
+//! the API description, [`serve`] is the accept loop with the connection limits. Here: the router, the request-id and metrics middleware, and the one
 //! failure path (`fail`) that every error response goes through.
 
 mod handlers;
 pub mod openapi;
 pub mod openpose;
+pub mod serve;
 
 use std::{collections::HashMap, sync::Arc, time::Instant};
 

@@ -11,7 +11,7 @@ use std::{
 use sdr_gain::{
     Core, CoreConfig, Metrics, Model, ModelOptions, Provider,
     batcher::BatcherConfig,
-    server::{self, Listeners, ServerOptions},
+    server::{self, GrpcLimits, HttpLimits, Listeners, ServerOptions},
 };
 use tokio::{net::TcpListener, sync::oneshot, task::JoinHandle};
 
@@ -85,6 +85,12 @@ pub struct TestConfig {
     pub metrics_port: bool,
     /// The model directory (default: the shipped default model).
     pub model: PathBuf,
+    /// Open connections per listener.
+    pub max_connections: usize,
+    /// HTTP/1 limits.
+    pub http: HttpLimits,
+    /// gRPC HTTP/2 limits.
+    pub grpc: GrpcLimits,
 }
 
 impl Default for TestConfig {
@@ -96,6 +102,9 @@ impl Default for TestConfig {
             drain_timeout: Duration::from_secs(10),
             metrics_port: false,
             model: model_dir(),
+            max_connections: ServerOptions::default().max_connections,
+            http: ServerOptions::default().http,
+            grpc: ServerOptions::default().grpc,
         }
     }
 }
@@ -169,6 +178,9 @@ pub async fn start(cfg: TestConfig) -> TestServer {
     let options = ServerOptions {
         max_body_bytes: cfg.max_body_bytes,
         drain_timeout: cfg.drain_timeout,
+        max_connections: cfg.max_connections,
+        http: cfg.http,
+        grpc: cfg.grpc,
     };
     let task = tokio::spawn(server::run(core.clone(), listeners, options, async move {
         let _ = rx.await;
