@@ -6,8 +6,10 @@ use std::{net::SocketAddr, path::PathBuf, time::Duration};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
 use crate::{
+    auth::Auth,
     batcher::BatcherConfig,
     core::CoreConfig,
+    error::StartupError,
     model::ModelOptions,
     model::Provider,
     server::{GrpcLimits, HttpLimits, ServerOptions},
@@ -209,16 +211,42 @@ pub struct ServeArgs {
     #[arg(long, env = "SDR_GAIN_GRPC_KEEPALIVE_TIMEOUT_MS", default_value_t = 10_000, value_parser = clap::value_parser!(u64).range(100..=600_000))]
     pub grpc_keepalive_timeout_ms: u64,
 
+    /// File of API tokens, one per line (`#` comments; each at least 16 characters): when
+    /// given (or SDR_GAIN_AUTH_TOKENS, comma-separated, is set), every route needs one, as
+    /// `authorization: Bearer <token>` or `x-api-key: <token>`; else 401 / UNAUTHENTICATED.
+    #[arg(long, env = "SDR_GAIN_AUTH_TOKENS_FILE")]
+    pub auth_tokens_file: Option<PathBuf>,
+
+    /// With tokens configured, health routes (HTTP /healthz, /readyz; gRPC grpc.health.v1)
+    /// need one too (default: open, for probes).
+    #[arg(long, env = "SDR_GAIN_AUTH_HEALTH")]
+    pub auth_health: bool,
+
+    /// With tokens configured, /metrics needs one too (default: open, for scrapers).
+    #[arg(long, env = "SDR_GAIN_AUTH_METRICS")]
+    pub auth_metrics: bool,
+
     /// Largest gRPC answer message in bytes (the call fails with OUT_OF_RANGE beyond).
     #[arg(long, env = "SDR_GAIN_MAX_RESPONSE_BYTES", default_value_t = 64 * 1024 * 1024, value_parser = clap::value_parser!(u64).range(1024..=4_294_967_295))]
     pub max_response_bytes: u64,
 }
 
+/// The environment variable with API tokens (comma-separated); read from the environment only,
+/// never a flag, so that tokens do not show in the process list.
+pub const AUTH_TOKENS_ENV: &str = "SDR_GAIN_AUTH_TOKENS";
+
 impl ServeArgs {
-    /// The server's options.
-    pub fn server_options(&self) -> ServerOptions {
+    /// The server's options (reads the auth tokens).
+    pub fn server_options(&self) -> Result<ServerOptions, StartupError> {
         let ms = Duration::from_millis;
-        ServerOptions {
+        let tokens = std::env::var(AUTH_TOKENS_ENV).ok();
+        let auth = Auth::load(
+            self.auth_tokens_file.as_deref(),
+            tokens.as_deref(),
+            self.auth_health,
+            self.auth_metrics,
+        )?;
+        Ok(ServerOptions {
             max_body_bytes: self.max_body_bytes,
             drain_timeout: ms(self.drain_timeout_ms),
             max_connections: self.max_connections as usize,
@@ -235,7 +263,8 @@ impl ServeArgs {
                 keepalive_timeout: ms(self.grpc_keepalive_timeout_ms),
                 max_response_bytes: usize::try_from(self.max_response_bytes).unwrap_or(usize::MAX),
             },
-        }
+            auth,
+        })
     }
 }
 

@@ -46,6 +46,10 @@ pub enum Error {
     /// The request's deadline passed (or cannot be met) before it was answered.
     #[error("deadline exceeded before the request could be answered")]
     DeadlineExceeded,
+    /// The route needs a token (`--auth-tokens-file` / `SDR_GAIN_AUTH_TOKENS`) and the
+    /// request brought none or a wrong one; the message says which, never the token.
+    #[error("unauthenticated: {0}")]
+    Unauthenticated(String),
     /// No such route.
     #[error("no route {0}")]
     NotFound(String),
@@ -73,6 +77,7 @@ impl Error {
             Error::Overloaded { .. } => StatusCode::TOO_MANY_REQUESTS,
             Error::ShuttingDown => StatusCode::SERVICE_UNAVAILABLE,
             Error::DeadlineExceeded => StatusCode::GATEWAY_TIMEOUT,
+            Error::Unauthenticated(_) => StatusCode::UNAUTHORIZED,
             Error::NotFound(_) => StatusCode::NOT_FOUND,
             Error::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
@@ -88,6 +93,7 @@ impl Error {
             Error::Overloaded { .. } => tonic::Code::ResourceExhausted,
             Error::ShuttingDown => tonic::Code::Unavailable,
             Error::DeadlineExceeded => tonic::Code::DeadlineExceeded,
+            Error::Unauthenticated(_) => tonic::Code::Unauthenticated,
             Error::NotFound(_) => tonic::Code::Unimplemented,
             Error::Internal(_) => tonic::Code::Internal,
         }
@@ -103,6 +109,7 @@ impl Error {
             Error::Overloaded { .. } => "overloaded",
             Error::ShuttingDown => "shutting_down",
             Error::DeadlineExceeded => "deadline_exceeded",
+            Error::Unauthenticated(_) => "unauthenticated",
             Error::NotFound(_) => "not_found",
             Error::Internal(_) => "internal",
         }
@@ -119,6 +126,7 @@ impl Error {
             Error::Overloaded { .. } => "overloaded",
             Error::ShuttingDown => "shutting_down",
             Error::DeadlineExceeded => "deadline_exceeded",
+            Error::Unauthenticated(_) => "unauthenticated",
             Error::Internal(_) => "internal",
         }
     }
@@ -159,6 +167,13 @@ impl From<&Error> for ErrorBody {
 impl IntoResponse for Error {
     fn into_response(self) -> Response {
         let mut response = (self.http_status(), Json(ErrorBody::from(&self))).into_response();
+        if matches!(self, Error::Unauthenticated(_)) {
+            // RFC 6750: the scheme the route wants
+            response.headers_mut().insert(
+                axum::http::header::WWW_AUTHENTICATE,
+                axum::http::HeaderValue::from_static("Bearer"),
+            );
+        }
         if matches!(self, Error::Overloaded { .. } | Error::ShuttingDown) {
             // Tells well-behaved clients when to come back.
             response.headers_mut().insert(

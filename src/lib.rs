@@ -12,6 +12,7 @@
 
 #![warn(missing_docs)]
 
+pub mod auth;
 pub mod batcher;
 pub mod config;
 pub mod connections;

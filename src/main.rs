@@ -77,17 +77,13 @@ fn load(args: &ModelArgs, metrics: Metrics) -> Result<Core, StartupError> {
 }
 
 fn serve(args: ServeArgs) -> Result<(), StartupError> {
+    // a bad option (e.g. an unreadable tokens file) stops the start before anything binds
+    let options = args.server_options()?;
     let rt = runtime()?;
     rt.block_on(async {
         let listeners = Listeners::bind(args.http_addr, args.grpc_addr, args.metrics_addr).await?;
         let core = load(&args.model, Metrics::new())?;
-        server::run(
-            core,
-            listeners,
-            args.server_options(),
-            server::shutdown_signal(),
-        )
-        .await
+        server::run(core, listeners, options, server::shutdown_signal()).await
     })
 }
 

@@ -124,7 +124,7 @@ impl Metrics {
             counter(
                 "requests_total",
                 "Requests by transport, route and outcome (ok, invalid, overloaded, \
-                 shutting_down, deadline_exceeded, internal).",
+                 shutting_down, deadline_exceeded, unauthenticated, internal).",
                 &["transport", "route", "outcome"],
             ),
         );

@@ -13,6 +13,7 @@ use tonic_health::ServingStatus;
 
 pub use crate::http::serve::HttpLimits;
 use crate::{
+    auth::Auth,
     connections::{self, ConnectionLimit},
     core::Core,
     error::StartupError,
@@ -70,6 +71,8 @@ pub struct ServerOptions {
     pub http: HttpLimits,
     /// HTTP/2 limits of the gRPC listener.
     pub grpc: GrpcLimits,
+    /// Who may call which route (off by default).
+    pub auth: Auth,
 }
 
 /// HTTP/2 limits of the gRPC listener.
@@ -106,6 +109,7 @@ impl Default for ServerOptions {
                 keepalive_timeout: Duration::from_secs(10),
                 max_response_bytes: 64 * 1024 * 1024,
             },
+            auth: Auth::off(),
         }
     }
 }
@@ -129,7 +133,7 @@ pub async fn run(
     let http_addr = listeners.http.local_addr().ok();
     let grpc_addr = listeners.grpc.local_addr().ok();
 
-    let app = http::router(core.clone(), options.max_body_bytes);
+    let app = http::router(core.clone(), options.max_body_bytes, options.auth.clone());
     let http_task: JoinHandle<std::io::Result<()>> = tokio::spawn(http::serve::serve(
         listeners.http,
         app,
@@ -141,7 +145,7 @@ pub async fn run(
     // the metrics port has a budget of its own: a flood of API connections cannot lock out
     // the scraper
     let metrics_task = listeners.metrics.map(|l| {
-        let app = http::metrics_router(core.clone());
+        let app = http::metrics_router(core.clone(), options.auth.clone());
         tokio::spawn(http::serve::serve(
             l,
             app,
@@ -172,7 +176,11 @@ pub async fn run(
     let limits = options.grpc;
     let grpc_service = grpc::Service::new(core.clone())
         .into_server(options.max_body_bytes, limits.max_response_bytes);
-    let edge = grpc::edge::EdgeLayer::new(core.metrics().route("grpc", "Complete"));
+    let edge = grpc::edge::EdgeLayer::new(
+        core.metrics().route("grpc", "Complete"),
+        core.metrics().route("grpc", "CompleteStream"),
+        options.auth.clone(),
+    );
     let grpc_task = tokio::spawn(
         tonic::transport::Server::builder()
             .http2_max_header_list_size(limits.max_header_bytes)

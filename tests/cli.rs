@@ -146,6 +146,36 @@ fn startup_errors_say_what_and_where() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("schema_version 99"), "{err}");
 
+    // Auth tokens that cannot be used: the start stops before anything binds.
+    for (file, env, needle) in [
+        (
+            Some("/nonexistent/tokens"),
+            None,
+            "cannot read the auth tokens file /nonexistent/tokens",
+        ),
+        (None, Some("short"), "at least 16 characters"),
+    ] {
+        let mut cmd = bin();
+        cmd.args([
+            "serve",
+            "--http-addr",
+            "127.0.0.1:0",
+            "--grpc-addr",
+            "127.0.0.1:0",
+        ]);
+        if let Some(f) = file {
+            cmd.args(["--auth-tokens-file", f]);
+        }
+        if let Some(e) = env {
+            cmd.env("SDR_GAIN_AUTH_TOKENS", e);
+        }
+        let out = cmd.output().unwrap();
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(needle), "{err}");
+        assert!(!err.contains("short"), "a token is never printed: {err}");
+    }
+
     // No ONNX Runtime where it was said to be.
     let out = bin()
         .args([

@@ -644,8 +644,8 @@ async fn health_readiness_models_openapi_and_metrics() {
 /// The OpenAPI document (`docs/openapi.json`) names every route of the API and no other, is
 /// served with the package's version, and every answer it documents is checked against a
 /// live one (status, content type, body schema): 200, 400, 413, 415 and 422 on an idle
-/// server, 429 and 503 on one that holds its only admitted pose and then drains. Only 500
-/// cannot be provoked from outside.
+/// server, 429 and 503 on one that holds its only admitted pose and then drains, 401 on one
+/// with authentication on. Only 500 cannot be provoked from outside.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn openapi_document_matches_every_route() {
     let documented: BTreeSet<&str> = api().doc()["paths"]
@@ -734,6 +734,29 @@ async fn openapi_document_matches_every_route() {
     }
     let (status, v) = held.await.unwrap();
     assert_eq!(status, StatusCode::OK, "{v}");
+    drop(server);
+
+    // Authentication on, health and metrics included: every route answers 401 without a token.
+    let server = start(TestConfig {
+        auth: sdr_gain::auth::Auth::new(["openapi-token-0123456789"], true, true),
+        ..TestConfig::default()
+    })
+    .await;
+    for (method, route, _) in api().documented() {
+        let url = server.url(&route);
+        let status = if method == "GET" {
+            get(&url).await.0
+        } else {
+            let body = &good
+                .iter()
+                .find(|(r, _)| *r == route)
+                .expect("a POST route")
+                .1;
+            post(&url, body).await.0
+        };
+        assert_eq!(status, StatusCode::UNAUTHORIZED, "{method} {route}");
+    }
+    server.stop().await.unwrap();
 
     let unchecked: Vec<_> = api()
         .documented()

@@ -5,7 +5,8 @@
 //! those are the caller's fault, so they are answered INVALID_ARGUMENT where tonic would say
 //! INTERNAL (which `proto/` reserves for model failures) and counted under
 //! `outcome="invalid"`. (`CompleteStream` reads its messages inside the handler: `stream`
-//! accounts for those.)
+//! accounts for those.) With authentication on, it refuses calls without an accepted token
+//! (UNAUTHENTICATED) before any service sees them; `grpc.health.v1` counts as a health route.
 
 use std::{
     future::Future,
@@ -21,10 +22,20 @@ use std::{
 use http::{HeaderValue, Request, Response};
 use tonic::Code;
 
-use crate::{metrics::RouteMetrics, request_id};
+use crate::{
+    auth::{Auth, RouteKind},
+    metrics::RouteMetrics,
+    request_id,
+};
 
 /// The path of the unary `Complete` method.
 const COMPLETE_PATH: &str = "/sdrgain.v1.PoseCompletion/Complete";
+
+/// The path of `CompleteStream`.
+const STREAM_PATH: &str = "/sdrgain.v1.PoseCompletion/CompleteStream";
+
+/// The prefix of the health service's methods.
+const HEALTH_PREFIX: &str = "/grpc.health.v1.Health/";
 
 /// Set by the `Complete` handler when it runs; an answer without it was made by tonic before
 /// the handler (the request message was refused).
@@ -45,12 +56,20 @@ impl Reached {
 pub struct EdgeLayer {
     /// Metrics of `Complete`, for calls refused before the handler.
     unary: RouteMetrics,
+    /// Metrics of `CompleteStream`, for streams refused unauthenticated.
+    stream: RouteMetrics,
+    /// The authentication policy.
+    auth: Auth,
 }
 
 impl EdgeLayer {
-    /// A layer recording refused `Complete` calls in `unary`.
-    pub fn new(unary: RouteMetrics) -> EdgeLayer {
-        EdgeLayer { unary }
+    /// A layer recording refused calls in `unary` / `stream`, checking tokens with `auth`.
+    pub fn new(unary: RouteMetrics, stream: RouteMetrics, auth: Auth) -> EdgeLayer {
+        EdgeLayer {
+            unary,
+            stream,
+            auth,
+        }
     }
 }
 
@@ -60,7 +79,7 @@ impl<S> tower_layer::Layer<S> for EdgeLayer {
     fn layer(&self, inner: S) -> Edge<S> {
         Edge {
             inner,
-            unary: self.unary.clone(),
+            layer: self.clone(),
         }
     }
 }
@@ -70,15 +89,17 @@ impl<S> tower_layer::Layer<S> for EdgeLayer {
 pub struct Edge<S> {
     /// The gRPC routes.
     inner: S,
-    /// Metrics of `Complete`.
-    unary: RouteMetrics,
+    /// Metrics and policy.
+    layer: EdgeLayer,
 }
 
 impl<S, B, RB> tower_service::Service<Request<B>> for Edge<S>
 where
     S: tower_service::Service<Request<B>, Response = Response<RB>> + Clone + Send + 'static,
     S::Future: Send + 'static,
+    S::Error: Send + 'static,
     B: Send + 'static,
+    RB: Default + Send + 'static,
 {
     type Response = Response<RB>;
     type Error = S::Error;
@@ -102,14 +123,36 @@ where
             // the handler reads the id from the metadata: give it the one we echo
             req.headers_mut().insert(request_id::HEADER, v.clone());
         }
-        let reached = (req.uri().path() == COMPLETE_PATH).then(Reached::default);
+        let path = req.uri().path();
+        let kind = if path.starts_with(HEALTH_PREFIX) {
+            RouteKind::Health
+        } else {
+            RouteKind::Api
+        };
+        if let Err(e) = self.layer.auth.check(kind, req.headers()) {
+            let route = match path {
+                COMPLETE_PATH => Some(&self.layer.unary),
+                STREAM_PATH => Some(&self.layer.stream),
+                _ => None,
+            };
+            tracing::warn!(request_id = %id, path, error = %e, "call refused");
+            if let Some(m) = route {
+                m.record(started.elapsed(), e.outcome());
+            }
+            let mut response = tonic::Status::from(e).into_http::<RB>();
+            if let Some(v) = echo {
+                response.headers_mut().insert(request_id::HEADER, v);
+            }
+            return Box::pin(std::future::ready(Ok(response)));
+        }
+        let reached = (path == COMPLETE_PATH).then(Reached::default);
         if let Some(r) = &reached {
             req.extensions_mut().insert(r.clone());
         }
         // the clone that was made ready is the one that serves (tower's usual swap)
         let clone = self.inner.clone();
         let mut inner = std::mem::replace(&mut self.inner, clone);
-        let unary = self.unary.clone();
+        let unary = self.layer.unary.clone();
         Box::pin(async move {
             let mut response = inner.call(req).await?;
             if let Some(v) = echo {

@@ -22,7 +22,13 @@ use axum::{
 use serde::Serialize;
 use tracing::Instrument;
 
-use crate::{core::Core, error::Error, metrics::RouteMetrics, request_id};
+use crate::{
+    auth::{Auth, RouteKind},
+    core::Core,
+    error::Error,
+    metrics::RouteMetrics,
+    request_id,
+};
 
 /// Every route of the API (each one is in `docs/openapi.json`); their latency and outcomes
 /// are recorded.
@@ -46,11 +52,13 @@ struct AppState {
     max_body_bytes: usize,
     /// Per-route request metrics, resolved once.
     routes: Arc<HashMap<&'static str, RouteMetrics>>,
+    /// Who may call which route.
+    auth: Auth,
 }
 
 /// The API router: `/v1/complete`, `/v1/openpose`, `/v1/models`, `/healthz`, `/readyz`,
 /// `/metrics`, `/openapi.json`.
-pub fn router(core: Core, max_body_bytes: usize) -> Router {
+pub fn router(core: Core, max_body_bytes: usize, auth: Auth) -> Router {
     let routes: HashMap<&'static str, RouteMetrics> = ROUTES
         .iter()
         .map(|r| (*r, core.metrics().route("http", r)))
@@ -59,6 +67,7 @@ pub fn router(core: Core, max_body_bytes: usize) -> Router {
         core,
         max_body_bytes,
         routes: Arc::new(routes),
+        auth,
     };
     Router::new()
         .route("/v1/complete", post(handlers::complete))
@@ -69,6 +78,8 @@ pub fn router(core: Core, max_body_bytes: usize) -> Router {
         .route("/metrics", get(handlers::metrics))
         .route("/openapi.json", get(handlers::openapi_json))
         .route("/", get(handlers::index))
+        // auth inside track: a refused request is recorded on its route
+        .route_layer(middleware::from_fn_with_state(state.clone(), authenticate))
         .route_layer(middleware::from_fn_with_state(state.clone(), track))
         .fallback(handlers::not_found)
         .method_not_allowed_fallback(handlers::method_not_allowed)
@@ -78,14 +89,16 @@ pub fn router(core: Core, max_body_bytes: usize) -> Router {
 }
 
 /// A router with only `/metrics`, for a separate metrics port.
-pub fn metrics_router(core: Core) -> Router {
+pub fn metrics_router(core: Core, auth: Auth) -> Router {
     let state = AppState {
         core,
         max_body_bytes: 0,
         routes: Arc::new(HashMap::new()),
+        auth,
     };
     Router::new()
         .route("/metrics", get(handlers::metrics))
+        .route_layer(middleware::from_fn_with_state(state.clone(), authenticate))
         .fallback(handlers::not_found)
         .with_state(state)
 }
@@ -135,6 +148,24 @@ async fn track(State(state): State<AppState>, req: Request, next: Next) -> Respo
         m.record(started.elapsed(), Outcome::in_response(&response));
     }
     response
+}
+
+/// Refuses a request without an accepted token (when authentication is on); health and
+/// metrics routes by the policy's exemptions.
+async fn authenticate(State(state): State<AppState>, req: Request, next: Next) -> Response {
+    let kind = match req
+        .extensions()
+        .get::<MatchedPath>()
+        .map(MatchedPath::as_str)
+    {
+        Some("/healthz" | "/readyz") => RouteKind::Health,
+        Some("/metrics") => RouteKind::Metrics,
+        _ => RouteKind::Api,
+    };
+    match state.auth.check(kind, req.headers()) {
+        Ok(()) => next.run(req).await,
+        Err(e) => fail(e),
+    }
 }
 
 /// The failure path of the HTTP front end: logs one line for the failed request (with its

@@ -10,6 +10,7 @@ use std::{
 
 use sdr_gain::{
     Core, CoreConfig, Metrics, Model, ModelOptions, Provider,
+    auth::Auth,
     batcher::BatcherConfig,
     server::{self, GrpcLimits, HttpLimits, Listeners, ServerOptions},
 };
@@ -91,6 +92,8 @@ pub struct TestConfig {
     pub http: HttpLimits,
     /// gRPC HTTP/2 limits.
     pub grpc: GrpcLimits,
+    /// Authentication (default: off).
+    pub auth: Auth,
 }
 
 impl Default for TestConfig {
@@ -105,6 +108,7 @@ impl Default for TestConfig {
             max_connections: ServerOptions::default().max_connections,
             http: ServerOptions::default().http,
             grpc: ServerOptions::default().grpc,
+            auth: Auth::off(),
         }
     }
 }
@@ -181,6 +185,7 @@ pub async fn start(cfg: TestConfig) -> TestServer {
         max_connections: cfg.max_connections,
         http: cfg.http,
         grpc: cfg.grpc,
+        auth: cfg.auth.clone(),
     };
     let task = tokio::spawn(server::run(core.clone(), listeners, options, async move {
         let _ = rx.await;
