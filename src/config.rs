@@ -13,6 +13,7 @@ use crate::{
     model::ModelOptions,
     model::Provider,
     server::{GrpcLimits, HttpLimits, ServerOptions},
+    tls::TlsFiles,
 };
 
 /// SDR-GAIN pose completion: fills in the occluded keypoints of pedestrian poses, served over
@@ -31,7 +32,8 @@ pub struct Cli {
 impl Cli {
     /// The command, with `serve` as the default.
     pub fn into_command(self) -> Command {
-        self.command.unwrap_or(Command::Serve(self.serve))
+        self.command
+            .unwrap_or_else(|| Command::Serve(Box::new(self.serve)))
     }
 }
 
@@ -39,7 +41,7 @@ impl Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Run the HTTP and gRPC server (the default).
-    Serve(ServeArgs),
+    Serve(Box<ServeArgs>),
     /// Complete a request offline, without a server: reads the same JSON as POST /v1/complete
     /// from a file (or stdin) and prints the response JSON.
     Complete(CompleteArgs),
@@ -226,6 +228,25 @@ pub struct ServeArgs {
     #[arg(long, env = "SDR_GAIN_AUTH_METRICS")]
     pub auth_metrics: bool,
 
+    /// TLS certificate chain (PEM, leaf first) for the HTTP and gRPC listeners; with
+    /// --tls-key, both speak TLS only (the metrics port stays plain). Reloaded when it changes.
+    #[arg(long, env = "SDR_GAIN_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+
+    /// Private key (PEM) of --tls-cert.
+    #[arg(long, env = "SDR_GAIN_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+
+    /// CA certificates (PEM): with it, clients must present a certificate signed by one of
+    /// them and valid now (mutual TLS).
+    #[arg(long, env = "SDR_GAIN_TLS_CLIENT_CA", requires = "tls_cert")]
+    pub tls_client_ca: Option<PathBuf>,
+
+    /// Milliseconds between checks of the TLS files for changes (new connections get the new
+    /// files; open ones keep theirs).
+    #[arg(long, env = "SDR_GAIN_TLS_RELOAD_INTERVAL_MS", default_value_t = 5_000, value_parser = clap::value_parser!(u64).range(100..=3_600_000))]
+    pub tls_reload_interval_ms: u64,
+
     /// Largest gRPC answer message in bytes (the call fails with OUT_OF_RANGE beyond).
     #[arg(long, env = "SDR_GAIN_MAX_RESPONSE_BYTES", default_value_t = 64 * 1024 * 1024, value_parser = clap::value_parser!(u64).range(1024..=4_294_967_295))]
     pub max_response_bytes: u64,
@@ -264,6 +285,15 @@ impl ServeArgs {
                 max_response_bytes: usize::try_from(self.max_response_bytes).unwrap_or(usize::MAX),
             },
             auth,
+            tls: match (&self.tls_cert, &self.tls_key) {
+                (Some(cert), Some(key)) => Some(TlsFiles {
+                    cert: cert.clone(),
+                    key: key.clone(),
+                    client_ca: self.tls_client_ca.clone(),
+                    reload_interval: ms(self.tls_reload_interval_ms),
+                }),
+                _ => None,
+            },
         })
     }
 }

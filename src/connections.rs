@@ -1,7 +1,8 @@
 //! Open connections per listener, bounded: every accepted connection holds a permit for its
 //! lifetime; past `--max-connections` a connection is closed as soon as it is accepted (a
 //! client that opens sockets without end cannot exhaust the process's file descriptors or
-//! memory). Both front ends use it: HTTP in its accept loop, gRPC through [`limited`].
+//! memory). Both front ends use it in their accept loops (`http::serve`,
+//! `tls::grpc_incoming`).
 
 use std::{
     io,
@@ -13,10 +14,9 @@ use std::{
 use prometheus::{IntCounter, IntGauge};
 use tokio::{
     io::{AsyncRead, AsyncWrite, ReadBuf},
-    net::{TcpListener, TcpStream},
+    net::TcpStream,
     sync::{OwnedSemaphorePermit, Semaphore},
 };
-use tokio_stream::{Stream, StreamExt, wrappers::TcpListenerStream};
 
 use crate::metrics::Metrics;
 
@@ -138,20 +138,4 @@ impl tonic::transport::server::Connected for Admitted<TcpStream> {
     fn connect_info(&self) -> Self::ConnectInfo {
         self.io.connect_info()
     }
-}
-
-/// The connections of `listener` within `limit` (no Nagle: small exchanges), for tonic's
-/// `serve_with_incoming_shutdown`. Accept errors (e.g. out of file descriptors) are passed
-/// on; tonic logs them and goes on accepting.
-pub fn limited(
-    listener: TcpListener,
-    limit: ConnectionLimit,
-) -> impl Stream<Item = io::Result<Admitted<TcpStream>>> {
-    TcpListenerStream::new(listener).filter_map(move |conn| match conn {
-        Ok(tcp) => {
-            let _ = tcp.set_nodelay(true);
-            limit.admit(tcp).map(Ok)
-        }
-        Err(e) => Some(Err(e)),
-    })
 }

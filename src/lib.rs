@@ -27,6 +27,7 @@ pub mod metrics;
 pub mod model;
 pub mod request_id;
 pub mod server;
+pub mod tls;
 pub mod transforms;
 
 pub use crate::core::{CompleteRequest, CompleteResponse, Core, CoreConfig};

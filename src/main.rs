@@ -21,7 +21,7 @@ static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn main() -> ExitCode {
     match Cli::parse().into_command() {
-        Command::Serve(args) => report(init_logging(&args.model).and_then(|()| serve(args))),
+        Command::Serve(args) => report(init_logging(&args.model).and_then(|()| serve(*args))),
         Command::Complete(args) => report(init_logging(&args.model).and_then(|()| complete(args))),
         Command::Health(args) => health(&args),
     }

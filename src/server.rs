@@ -14,11 +14,12 @@ use tonic_health::ServingStatus;
 pub use crate::http::serve::HttpLimits;
 use crate::{
     auth::Auth,
-    connections::{self, ConnectionLimit},
+    connections::ConnectionLimit,
     core::Core,
     error::StartupError,
     grpc::{self, SERVICE_NAME},
     http,
+    tls::{self, Tls, TlsFiles},
 };
 
 /// The sockets the server listens on.
@@ -73,6 +74,8 @@ pub struct ServerOptions {
     pub grpc: GrpcLimits,
     /// Who may call which route (off by default).
     pub auth: Auth,
+    /// TLS (and mTLS) for the HTTP and gRPC listeners; `None`: plain.
+    pub tls: Option<TlsFiles>,
 }
 
 /// HTTP/2 limits of the gRPC listener.
@@ -110,6 +113,7 @@ impl Default for ServerOptions {
                 max_response_bytes: 64 * 1024 * 1024,
             },
             auth: Auth::off(),
+            tls: None,
         }
     }
 }
@@ -134,11 +138,17 @@ pub async fn run(
     let grpc_addr = listeners.grpc.local_addr().ok();
 
     let app = http::router(core.clone(), options.max_body_bytes, options.auth.clone());
+    let http_tls = options
+        .tls
+        .as_ref()
+        .map(|files| Tls::start(files, b"http/1.1"))
+        .transpose()?;
     let http_task: JoinHandle<std::io::Result<()>> = tokio::spawn(http::serve::serve(
         listeners.http,
         app,
         options.http,
         ConnectionLimit::new(options.max_connections, "http", core.metrics()),
+        http_tls,
         stop_rx.clone(),
     ));
 
@@ -151,6 +161,8 @@ pub async fn run(
             app,
             options.http,
             ConnectionLimit::new(options.max_connections, "metrics", core.metrics()),
+            // plain: a scraper on the node's own network, like the health probes
+            None,
             stop_rx.clone(),
         ))
     });
@@ -169,9 +181,16 @@ pub async fn run(
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1alpha()
         .map_err(|e| StartupError::Config(format!("gRPC reflection: {e}")))?;
-    let incoming = connections::limited(
+    let grpc_tls = options
+        .tls
+        .as_ref()
+        .map(|files| Tls::start(files, b"h2"))
+        .transpose()?;
+    let incoming = tls::grpc_incoming(
         listeners.grpc,
         ConnectionLimit::new(options.max_connections, "grpc", core.metrics()),
+        grpc_tls,
+        options.http.header_read_timeout,
     );
     let limits = options.grpc;
     let grpc_service = grpc::Service::new(core.clone())

@@ -30,7 +30,10 @@ use tokio::{
 };
 use tower_service::Service;
 
-use crate::connections::ConnectionLimit;
+use crate::{
+    connections::ConnectionLimit,
+    tls::{Conn, Tls},
+};
 
 /// The HTTP/1 limits (the `--max-header-*`, `--header-read-timeout-ms` and
 /// `--idle-timeout-ms` options).
@@ -53,6 +56,7 @@ pub async fn serve(
     app: Router,
     limits: HttpLimits,
     connections: ConnectionLimit,
+    tls: Option<Tls>,
     mut stop: watch::Receiver<bool>,
 ) -> std::io::Result<()> {
     let mut builder = http1::Builder::new();
@@ -85,10 +89,6 @@ pub async fn serve(
             continue;
         };
         let activity = Arc::new(Activity::new());
-        let io = Watched {
-            io: admitted,
-            activity: activity.clone(),
-        };
         let service = {
             let activity = activity.clone();
             let app = app.clone();
@@ -107,8 +107,23 @@ pub async fn serve(
                 }
             })
         };
-        let conn = builder.serve_connection(TokioIo::new(io), service);
-        open.spawn(connection(conn, activity, limits, stop.clone()));
+        let (builder, tls, stop) = (builder.clone(), tls.clone(), stop.clone());
+        open.spawn(async move {
+            // the handshake on the connection's own task, within the head's time
+            let conn = match tls {
+                None => Conn::Plain(admitted),
+                Some(tls) => match tls.handshake(admitted, limits.header_read_timeout).await {
+                    Some(conn) => conn,
+                    None => return,
+                },
+            };
+            let io = Watched {
+                io: conn,
+                activity: activity.clone(),
+            };
+            let conn = builder.serve_connection(TokioIo::new(io), service);
+            connection(conn, activity, limits, stop).await;
+        });
     }
     drop(listener);
     while open.join_next().await.is_some() {}

@@ -13,6 +13,7 @@ use sdr_gain::{
     auth::Auth,
     batcher::BatcherConfig,
     server::{self, GrpcLimits, HttpLimits, Listeners, ServerOptions},
+    tls::TlsFiles,
 };
 use tokio::{net::TcpListener, sync::oneshot, task::JoinHandle};
 
@@ -94,6 +95,8 @@ pub struct TestConfig {
     pub grpc: GrpcLimits,
     /// Authentication (default: off).
     pub auth: Auth,
+    /// TLS for HTTP and gRPC (default: plain).
+    pub tls: Option<TlsFiles>,
 }
 
 impl Default for TestConfig {
@@ -109,6 +112,7 @@ impl Default for TestConfig {
             http: ServerOptions::default().http,
             grpc: ServerOptions::default().grpc,
             auth: Auth::off(),
+            tls: None,
         }
     }
 }
@@ -186,6 +190,7 @@ pub async fn start(cfg: TestConfig) -> TestServer {
         http: cfg.http,
         grpc: cfg.grpc,
         auth: cfg.auth.clone(),
+        tls: cfg.tls.clone(),
     };
     let task = tokio::spawn(server::run(core.clone(), listeners, options, async move {
         let _ = rx.await;
