@@ -142,7 +142,7 @@ def validate_kserve(where: str, doc: dict[str, Any]) -> None:
 
 
 def flags() -> set[str]:
-    return set(re.findall(r'env = "(SDR_GAIN_[A-Z0-9_]+)"', (ROOT / "src/config.rs").read_text()))
+    return set(re.findall(r'"(SDR_GAIN_[A-Z0-9_]+)"', (ROOT / "src/config.rs").read_text()))
 
 
 def dockerfile_user() -> int:
@@ -163,6 +163,8 @@ def check_container(
     for name in env:
         if name.startswith("SDR_GAIN_") and name not in known:
             problem(where, f"env {name} is not a flag of sdr-gain serve (src/config.rs)")
+    if env.get("SDR_GAIN_AUTH_HEALTH", "false").lower() in ("1", "true", "yes"):
+        problem(where, "SDR_GAIN_AUTH_HEALTH is on: the kubelet's probes send no token")
     if c.get("args") != ["serve"]:
         problem(where, f"args {c.get('args')}: the image's entrypoint needs ['serve']")
     ports = {p.get("name", str(p["containerPort"])): p["containerPort"] for p in c.get("ports", [])}

@@ -66,6 +66,12 @@ spec:
               value: "1"
             - name: SDR_GAIN_LOG_FORMAT
               value: json
+            # API tokens (README, "Authentication") from a Secret; the probes and /metrics stay
+            # open (keep SDR_GAIN_AUTH_HEALTH off: the kubelet's probes send no token).
+            #   kubectl create secret generic sdr-gain-auth --from-literal=tokens=$(openssl rand -hex 24)
+            # - name: SDR_GAIN_AUTH_TOKENS
+            #   valueFrom:
+            #     secretKeyRef: {name: sdr-gain-auth, key: tokens}
           ports:
             - name: http
               containerPort: 8080
