@@ -294,6 +294,9 @@ impl ServeArgs {
                 }),
                 _ => None,
             },
+            // SIGHUP reloads the --model-dir; POST /v1/admin/reload (with authentication on)
+            // any directory, with these options
+            reload: Some(self.model.model_options()),
         })
     }
 }

@@ -6,7 +6,7 @@
 
 use std::{
     sync::{
-        Arc,
+        Arc, RwLock,
         atomic::{AtomicBool, AtomicUsize, Ordering},
     },
     time::{Duration, Instant},
@@ -256,8 +256,10 @@ pub struct BatchingInfo {
     pub inline_max_poses: usize,
 }
 
-/// Shared state behind [`Core`].
-struct Inner {
+/// A loaded model: what requests admitted on it complete with. Replaced as a whole by
+/// [`Core::reload`]; a request holds its `Arc` from preprocessing to postprocessing, so work
+/// admitted on a model finishes on it.
+struct Loaded {
     /// Model id answered in responses.
     model_id: Arc<str>,
     /// Reported by /v1/models.
@@ -268,85 +270,28 @@ struct Inner {
     names: Vec<&'static str>,
     /// The radius levels of the parts that have radii (the manifest makes them agree).
     radius_levels: Option<Arc<[f64]>>,
-    /// Queue and inference threads.
-    batcher: Batcher,
-    /// Metrics.
-    metrics: Metrics,
-    /// Most poses per request.
-    max_poses: usize,
-    /// Set when draining: new work is refused.
-    draining: AtomicBool,
-    /// Requests inside `complete`.
-    in_flight: AtomicUsize,
-    /// Notified when `in_flight` drops to 0.
-    idle: Notify,
-    /// Becomes true when draining begins (streams end on it).
-    drain_tx: tokio::sync::watch::Sender<bool>,
+    /// Queue and inference threads (taken on drop, see below).
+    batcher: Option<Batcher>,
 }
 
-/// The inference core. Cheap to clone; every clone is the same core.
-#[derive(Clone)]
-pub struct Core {
-    inner: Arc<Inner>,
-}
-
-impl std::fmt::Debug for Core {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Core")
-            .field("model", &self.inner.model_id)
-            .finish_non_exhaustive()
-    }
-}
-
-/// Counts a request in flight for as long as it lives (also when its future is dropped).
-struct InFlight<'a>(&'a Inner);
-
-impl Drop for InFlight<'_> {
+impl Drop for Loaded {
     fn drop(&mut self) {
-        self.0.metrics.in_flight.dec();
-        if self.0.in_flight.fetch_sub(1, Ordering::AcqRel) == 1 {
-            self.0.idle.notify_waiters();
+        // The last request on a replaced model may drop it on an async worker: its inference
+        // threads are joined on a thread of their own, not there.
+        if let Some(b) = self.batcher.take() {
+            std::thread::spawn(move || drop(b));
         }
     }
 }
 
-/// A preprocessed request, waiting for its model outputs. Public with [`Core::preprocess`] and
-/// [`Core::postprocess`] so that the stage benchmark can time each stage alone.
-pub struct Prepared {
-    /// Canonical pose per request pose.
-    canonical: Vec<CanonicalPose>,
-    /// Frame per (pose, part), pose-major.
-    frames: Vec<Frame>,
-    /// Row in the part's batch per (pose, part), `u32::MAX` when the model is not run.
-    rows: Vec<u32>,
-    /// Rows per part for the batcher.
-    parts: Vec<PartRows>,
-    /// Poses with at least one row.
-    poses_to_run: usize,
-}
-
-impl Prepared {
-    /// The rows each part's model runs over, manifest order.
-    pub fn part_rows(&self) -> &[PartRows] {
-        &self.parts
-    }
-}
-
-impl Core {
-    /// Starts the batcher on `model` (sessions created and warmed up before this returns).
-    pub fn new(model: Model, config: CoreConfig, metrics: Metrics) -> Result<Core, StartupError> {
-        if config.max_poses_per_request == 0 {
-            return Err(StartupError::Config(
-                "max poses per request must be at least 1".into(),
-            ));
-        }
-        if config.max_poses_per_request > config.batcher.queue_capacity {
-            return Err(StartupError::Config(format!(
-                "max poses per request ({}) exceeds the queue capacity ({}): such a request \
-                 could never be admitted",
-                config.max_poses_per_request, config.batcher.queue_capacity
-            )));
-        }
+impl Loaded {
+    /// Starts `model`'s batcher (sessions created and warmed up) and records the model in the
+    /// metrics.
+    fn start(
+        model: &Model,
+        config: &CoreConfig,
+        metrics: &Metrics,
+    ) -> Result<Loaded, StartupError> {
         let specs = model.specs();
         let names: Vec<&'static str> = specs.iter().map(|s| s.name).collect();
         let radius_levels = specs
@@ -355,12 +300,6 @@ impl Core {
             .map(|s| Arc::from(s.radius_levels.as_slice()));
         let manifest = &model.manifest;
         let model_id: Arc<str> = manifest.model_id().into();
-        metrics.describe_model(
-            &manifest.name,
-            &manifest.version,
-            model.provider.as_str(),
-            &names,
-        );
         let info = ModelInfo {
             id: model_id.clone(),
             name: manifest.name.clone(),
@@ -390,7 +329,13 @@ impl Core {
             },
             max_poses_per_request: config.max_poses_per_request,
         };
-        let batcher = Batcher::start(&model, config.batcher.clone(), metrics.clone())?;
+        let batcher = Batcher::start(model, config.batcher.clone(), metrics.clone())?;
+        metrics.describe_model(
+            &manifest.name,
+            &manifest.version,
+            model.provider.as_str(),
+            &names,
+        );
         tracing::info!(
             model = %model_id,
             provider = model.provider.as_str(),
@@ -402,17 +347,138 @@ impl Core {
             inline_max_poses = config.batcher.inline_max_poses,
             "model loaded and warmed up"
         );
+        Ok(Loaded {
+            model_id,
+            info,
+            specs,
+            names,
+            radius_levels,
+            batcher: Some(batcher),
+        })
+    }
+
+    fn batcher(&self) -> &Batcher {
+        match &self.batcher {
+            Some(b) => b,
+            None => unreachable!("the batcher is only taken on drop (this is a bug)"),
+        }
+    }
+}
+
+/// Shared state behind [`Core`]: the model in use and what outlives it.
+struct Inner {
+    /// The model new requests get.
+    loaded: RwLock<Arc<Loaded>>,
+    /// The settings every model is started with.
+    config: CoreConfig,
+    /// Metrics.
+    metrics: Metrics,
+    /// Most poses per request.
+    max_poses: usize,
+    /// Set when draining: new work is refused.
+    draining: AtomicBool,
+    /// Requests inside `complete`.
+    in_flight: AtomicUsize,
+    /// Notified when `in_flight` drops to 0.
+    idle: Notify,
+    /// Becomes true when draining begins (streams end on it).
+    drain_tx: tokio::sync::watch::Sender<bool>,
+}
+
+impl Inner {
+    /// The model in use now.
+    fn loaded(&self) -> Arc<Loaded> {
+        match self.loaded.read() {
+            Ok(l) => l.clone(),
+            Err(poisoned) => poisoned.into_inner().clone(),
+        }
+    }
+}
+
+/// The inference core. Cheap to clone; every clone is the same core.
+#[derive(Clone)]
+pub struct Core {
+    inner: Arc<Inner>,
+}
+
+/// The model information of a core at one moment (see [`Core::info`]).
+pub struct InfoRef(Arc<Loaded>);
+
+impl std::ops::Deref for InfoRef {
+    type Target = ModelInfo;
+
+    fn deref(&self) -> &ModelInfo {
+        &self.0.info
+    }
+}
+
+impl std::fmt::Debug for Core {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Core")
+            .field("model", &self.inner.loaded().model_id)
+            .finish_non_exhaustive()
+    }
+}
+
+/// Counts a request in flight for as long as it lives (also when its future is dropped).
+struct InFlight<'a>(&'a Inner);
+
+impl Drop for InFlight<'_> {
+    fn drop(&mut self) {
+        self.0.metrics.in_flight.dec();
+        if self.0.in_flight.fetch_sub(1, Ordering::AcqRel) == 1 {
+            self.0.idle.notify_waiters();
+        }
+    }
+}
+
+/// A preprocessed request, waiting for its model outputs. Public with [`Core::preprocess`] and
+/// [`Core::postprocess`] so that the stage benchmark can time each stage alone.
+pub struct Prepared {
+    /// Canonical pose per request pose.
+    canonical: Vec<CanonicalPose>,
+    /// Frame per (pose, part), pose-major.
+    frames: Vec<Frame>,
+    /// Row in the part's batch per (pose, part), `u32::MAX` when the model is not run.
+    rows: Vec<u32>,
+    /// Rows per part for the batcher.
+    parts: Vec<PartRows>,
+    /// Poses with at least one row.
+    poses_to_run: usize,
+    /// The model it was prepared for (and is completed with).
+    loaded: Arc<Loaded>,
+}
+
+impl Prepared {
+    /// The rows each part's model runs over, manifest order.
+    pub fn part_rows(&self) -> &[PartRows] {
+        &self.parts
+    }
+}
+
+impl Core {
+    /// Starts the batcher on `model` (sessions created and warmed up before this returns).
+    pub fn new(model: Model, config: CoreConfig, metrics: Metrics) -> Result<Core, StartupError> {
+        if config.max_poses_per_request == 0 {
+            return Err(StartupError::Config(
+                "max poses per request must be at least 1".into(),
+            ));
+        }
+        if config.max_poses_per_request > config.batcher.queue_capacity {
+            return Err(StartupError::Config(format!(
+                "max poses per request ({}) exceeds the queue capacity ({}): such a request \
+                 could never be admitted",
+                config.max_poses_per_request, config.batcher.queue_capacity
+            )));
+        }
+        let loaded = Loaded::start(&model, &config, &metrics)?;
         metrics.ready.set(1);
         Ok(Core {
             inner: Arc::new(Inner {
-                model_id,
-                info,
-                specs,
-                names,
-                radius_levels,
-                batcher,
-                metrics,
+                loaded: RwLock::new(Arc::new(loaded)),
                 max_poses: config.max_poses_per_request,
+                config,
+                metrics,
                 draining: AtomicBool::new(false),
                 in_flight: AtomicUsize::new(0),
                 idle: Notify::new(),
@@ -421,9 +487,87 @@ impl Core {
         })
     }
 
-    /// What /v1/models reports.
-    pub fn info(&self) -> &ModelInfo {
-        &self.inner.info
+    /// Replaces the model: starts and warms up `model` (sessions, inference threads), checks
+    /// it on probe poses, then swaps it in at once. Requests admitted before the swap finish on
+    /// the old model; later ones get the new one. A model that does not start or fails its
+    /// check is refused with the reason, and the old one keeps serving. Blocking (seconds):
+    /// call it off the async executor.
+    pub fn reload(&self, model: Model) -> Result<ModelInfo, StartupError> {
+        let loaded = Arc::new(Loaded::start(
+            &model,
+            &self.inner.config,
+            &self.inner.metrics,
+        )?);
+        self.self_check(&loaded)?;
+        let info = loaded.info.clone();
+        let old = {
+            let mut current = match self.inner.loaded.write() {
+                Ok(g) => g,
+                Err(poisoned) => poisoned.into_inner(),
+            };
+            std::mem::replace(&mut *current, loaded)
+        };
+        tracing::info!(from = %old.model_id, to = %info.id, "model reloaded");
+        Ok(info)
+    }
+
+    /// A new model's check before it serves: every probe pose (one keypoint missing at a time,
+    /// and the legs) completes on it with observed keypoints unchanged and every missing one
+    /// filled with a finite point.
+    fn self_check(&self, loaded: &Arc<Loaded>) -> Result<(), StartupError> {
+        let refuse = |why: String| {
+            StartupError::Config(format!(
+                "model {} refused by its self-check: {why}",
+                loaded.model_id
+            ))
+        };
+        let missing: Vec<Vec<usize>> = (0..OP18_LEN)
+            .map(|k| vec![k])
+            .chain([vec![9, 10, 12, 13]])
+            .collect();
+        let poses = missing
+            .iter()
+            .map(|m| Pose {
+                keypoints: (0..OP18_LEN)
+                    .map(|k| (!m.contains(&k)).then_some(PROBE[k]))
+                    .collect(),
+            })
+            .collect();
+        let req = CompleteRequest {
+            layout: Layout::Openpose18,
+            min_confidence: 0.1,
+            poses,
+        };
+        let answer = (|| {
+            let (prepared, rx) = self.prepare_and_submit_on(loaded.clone(), &req, None)?;
+            let outputs = match rx {
+                None => Vec::new(),
+                Some(Admitted::Done(reply)) => Self::unwrap_reply(Ok(reply))?,
+                Some(Admitted::Queued(rx)) => Self::unwrap_reply(rx.blocking_recv())?,
+            };
+            self.postprocess(&req, &prepared, &outputs)
+        })()
+        .map_err(|e| refuse(e.to_string()))?;
+        for (pose, (sent, m)) in answer.poses.iter().zip(req.poses.iter().zip(&missing)) {
+            for (k, (got, sent)) in pose.keypoints.iter().zip(&sent.keypoints).enumerate() {
+                match (sent, got) {
+                    (Some(s), Some(g)) if s == g => {}
+                    (None, Some(g)) if g.iter().all(|v| v.is_finite()) => {}
+                    (None, None) if !m.contains(&k) => {}
+                    _ => {
+                        return Err(refuse(format!(
+                            "keypoint {k} of the probe missing {m:?}: sent {sent:?}, got {got:?}"
+                        )));
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// What /v1/models reports about the model in use now.
+    pub fn info(&self) -> InfoRef {
+        InfoRef(self.inner.loaded())
     }
 
     /// The metrics this core records into.
@@ -551,9 +695,20 @@ impl Core {
         req: &CompleteRequest,
         deadline: Option<Instant>,
     ) -> Result<(Prepared, Option<Admitted>), Error> {
+        self.prepare_and_submit_on(self.inner.loaded(), req, deadline)
+    }
+
+    /// [`Core::prepare_and_submit`] on a given model.
+    #[allow(clippy::type_complexity)]
+    fn prepare_and_submit_on(
+        &self,
+        loaded: Arc<Loaded>,
+        req: &CompleteRequest,
+        deadline: Option<Instant>,
+    ) -> Result<(Prepared, Option<Admitted>), Error> {
         let started = Instant::now();
         validate(req, self.inner.max_poses)?;
-        let prepared = self.preprocess(req);
+        let prepared = Self::preprocess_on(loaded, req);
         self.inner
             .metrics
             .stage(Stage::Preprocess, started.elapsed());
@@ -569,8 +724,9 @@ impl Core {
             rows,
             parts,
             poses_to_run,
+            loaded,
         } = prepared;
-        let rx = self.inner.batcher.submit(parts, poses_to_run, deadline)?;
+        let rx = loaded.batcher().submit(parts, poses_to_run, deadline)?;
         Ok((
             Prepared {
                 canonical,
@@ -578,6 +734,7 @@ impl Core {
                 rows,
                 parts: Vec::new(),
                 poses_to_run,
+                loaded,
             },
             Some(rx),
         ))
@@ -586,7 +743,11 @@ impl Core {
     /// Preprocessing stage: layout conversion and the forward transforms of every part of
     /// every pose (the request must be valid, see [`validate`]).
     pub fn preprocess(&self, req: &CompleteRequest) -> Prepared {
-        let specs = &self.inner.specs;
+        Self::preprocess_on(self.inner.loaded(), req)
+    }
+
+    fn preprocess_on(loaded: Arc<Loaded>, req: &CompleteRequest) -> Prepared {
+        let specs = &loaded.specs;
         let n = req.poses.len();
         let mut canonical = Vec::with_capacity(n);
         let mut frames = Vec::with_capacity(n * specs.len());
@@ -622,6 +783,7 @@ impl Core {
             rows,
             parts,
             poses_to_run,
+            loaded,
         }
     }
 
@@ -635,12 +797,13 @@ impl Core {
         outputs: &[Vec<f32>],
     ) -> Result<CompleteResponse, Error> {
         let started = Instant::now();
-        let specs = &self.inner.specs;
+        let loaded = &prepared.loaded;
+        let specs = &loaded.specs;
         let np = specs.len();
-        let mut tally = Tally::new(&self.inner.names);
+        let mut tally = Tally::new(&loaded.names);
         let mut poses = Vec::with_capacity(req.poses.len());
         let mut statuses: Vec<(Status, u64)> = Vec::with_capacity(np);
-        let levels = self.inner.radius_levels.as_ref().map_or(0, |l| l.len());
+        let levels = loaded.radius_levels.as_ref().map_or(0, |l| l.len());
         for (i, pose) in req.poses.iter().enumerate() {
             let c = &prepared.canonical[i];
             let mut completed = [[0.0f64; 2]; OP18_LEN];
@@ -704,13 +867,36 @@ impl Core {
             .metrics
             .stage(Stage::Postprocess, started.elapsed());
         Ok(CompleteResponse {
-            model: self.inner.model_id.clone(),
+            model: loaded.model_id.clone(),
             layout: req.layout,
-            radius_levels: self.inner.radius_levels.clone(),
+            radius_levels: loaded.radius_levels.clone(),
             poses,
         })
     }
 }
+
+/// The probe pose of [`Core::reload`]'s self-check: an upright person (OpenPose-18), 200 px
+/// tall.
+const PROBE: [[f64; 3]; OP18_LEN] = [
+    [169.0, 345.0, 0.9],
+    [149.5, 393.5, 0.9],
+    [128.0, 398.0, 0.9],
+    [121.0, 457.0, 0.8],
+    [118.0, 500.0, 0.8],
+    [171.0, 389.0, 0.9],
+    [185.0, 431.0, 0.8],
+    [190.0, 470.0, 0.7],
+    [133.0, 509.0, 0.9],
+    [130.0, 565.0, 0.8],
+    [128.0, 615.0, 0.8],
+    [160.0, 506.0, 0.9],
+    [164.0, 560.0, 0.8],
+    [166.0, 610.0, 0.7],
+    [162.0, 341.0, 0.9],
+    [174.0, 339.0, 0.9],
+    [150.0, 348.0, 0.8],
+    [180.0, 346.0, 0.8],
+];
 
 /// Checks every rule a request must meet; the error names the field and the rule.
 pub fn validate(req: &CompleteRequest, max_poses: usize) -> Result<(), Error> {

@@ -25,6 +25,7 @@ pub mod layout;
 pub mod manifest;
 pub mod metrics;
 pub mod model;
+pub mod reload;
 pub mod request_id;
 pub mod server;
 pub mod tls;

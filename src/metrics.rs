@@ -76,6 +76,8 @@ pub struct Metrics {
     connections_refused: IntCounterVec,
     /// Build and model information (value 1).
     info: IntGaugeVec,
+    /// Model reloads by outcome (ok, refused).
+    reloads: IntCounterVec,
 }
 
 impl std::fmt::Debug for Metrics {
@@ -227,6 +229,15 @@ impl Metrics {
                 &["transport"],
             ),
         );
+        let reloads = reg(
+            &registry,
+            counter(
+                "model_reloads_total",
+                "Model reloads (SIGHUP or POST /v1/admin/reload) by outcome: ok, refused (the \
+                 old model kept serving).",
+                &["outcome"],
+            ),
+        );
         let info = reg(
             &registry,
             IntGaugeVec::new(
@@ -255,12 +266,22 @@ impl Metrics {
             connections,
             connections_refused,
             info,
+            reloads,
         }
+    }
+
+    /// Counts a model reload.
+    pub fn reload(&self, ok: bool) {
+        self.reloads
+            .with_label_values(&[if ok { "ok" } else { "refused" }])
+            .inc();
     }
 
     /// Sets the info gauge and pre-creates the label sets that are known up front, so they
     /// show (at 0) before the first request.
     pub fn describe_model(&self, model: &str, model_version: &str, provider: &str, parts: &[&str]) {
+        // one model at a time: a reloaded model replaces the earlier one's series
+        self.info.reset();
         self.info
             .with_label_values(&[env!("CARGO_PKG_VERSION"), model, model_version, provider])
             .set(1);

@@ -19,6 +19,8 @@ use crate::{
     error::StartupError,
     grpc::{self, SERVICE_NAME},
     http,
+    model::ModelOptions,
+    reload::Reloader,
     tls::{self, Tls, TlsFiles},
 };
 
@@ -76,6 +78,8 @@ pub struct ServerOptions {
     pub auth: Auth,
     /// TLS (and mTLS) for the HTTP and gRPC listeners; `None`: plain.
     pub tls: Option<TlsFiles>,
+    /// How to load a model on SIGHUP / `POST /v1/admin/reload`; `None`: no reloads.
+    pub reload: Option<ModelOptions>,
 }
 
 /// HTTP/2 limits of the gRPC listener.
@@ -114,6 +118,7 @@ impl Default for ServerOptions {
             },
             auth: Auth::off(),
             tls: None,
+            reload: None,
         }
     }
 }
@@ -137,7 +142,19 @@ pub async fn run(
     let http_addr = listeners.http.local_addr().ok();
     let grpc_addr = listeners.grpc.local_addr().ok();
 
-    let app = http::router(core.clone(), options.max_body_bytes, options.auth.clone());
+    let reloader = options
+        .reload
+        .clone()
+        .map(|o| Reloader::new(core.clone(), o));
+    if let Some(r) = &reloader {
+        r.reload_on_sighup();
+    }
+    let app = http::router(
+        core.clone(),
+        options.max_body_bytes,
+        options.auth.clone(),
+        reloader,
+    );
     let http_tls = options
         .tls
         .as_ref()

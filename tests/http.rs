@@ -9,8 +9,8 @@ use std::{
 };
 
 use common::{
-    PERSON18, TestConfig, holding, http_client, openapi::OpenApi, person18_missing, pose_json,
-    start,
+    PERSON18, TestConfig, holding, http_client, openapi::OpenApi, paper_model_dir,
+    person18_missing, pose_json, start,
 };
 use reqwest::{Client, StatusCode};
 use serde_json::{Value, json};
@@ -737,8 +737,9 @@ async fn openapi_document_matches_every_route() {
     drop(server);
 
     // Authentication on, health and metrics included: every route answers 401 without a token.
+    let token = "openapi-token-0123456789";
     let server = start(TestConfig {
-        auth: sdr_gain::auth::Auth::new(["openapi-token-0123456789"], true, true),
+        auth: sdr_gain::auth::Auth::new([token], true, true),
         ..TestConfig::default()
     })
     .await;
@@ -747,14 +748,37 @@ async fn openapi_document_matches_every_route() {
         let status = if method == "GET" {
             get(&url).await.0
         } else {
-            let body = &good
+            let body = good
                 .iter()
                 .find(|(r, _)| *r == route)
-                .expect("a POST route")
-                .1;
-            post(&url, body).await.0
+                .map_or(json!({}), |(_, b)| b.clone());
+            post(&url, &body).await.0
         };
         assert_eq!(status, StatusCode::UNAUTHORIZED, "{method} {route}");
+    }
+    // ... and the admin route, with the token: a reload, a body that is not JSON, a refusal
+    let url = server.url("/v1/admin/reload");
+    for (body, want) in [
+        (
+            serde_json::to_vec(&json!({"model_dir": paper_model_dir()})).unwrap(),
+            StatusCode::OK,
+        ),
+        (b"{".to_vec(), StatusCode::BAD_REQUEST),
+        (
+            serde_json::to_vec(&json!({"model_dir": "/nonexistent"})).unwrap(),
+            StatusCode::UNPROCESSABLE_ENTITY,
+        ),
+    ] {
+        let r = http_client()
+            .post(&url)
+            .bearer_auth(token)
+            .header("content-type", "application/json")
+            .body(body)
+            .send()
+            .await
+            .unwrap();
+        let (status, v) = answer("POST", &url, r).await;
+        assert_eq!(status, want, "{}", String::from_utf8_lossy(&v));
     }
     server.stop().await.unwrap();
 

@@ -102,10 +102,44 @@ pub(super) async fn models(State(state): State<AppState>) -> Response {
         models: [&'a crate::core::ModelInfo; 1],
         max_body_bytes: usize,
     }
+    let info = state.core.info();
     json(&Models {
-        models: [state.core.info()],
+        models: [&info],
         max_body_bytes: state.max_body_bytes,
     })
+}
+
+/// `POST /v1/admin/reload`: body empty (the configured model directory) or
+/// `{"model_dir": "..."}`.
+pub(super) async fn reload(
+    State(state): State<AppState>,
+    raw: Result<Bytes, BytesRejection>,
+) -> Response {
+    #[derive(serde::Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct ReloadRequest {
+        model_dir: Option<std::path::PathBuf>,
+    }
+    let result = async {
+        let Some(reloader) = &state.reloader else {
+            return Err(Error::NotFound("POST /v1/admin/reload".into()));
+        };
+        let bytes = body(raw, state.max_body_bytes)?;
+        let dir = if bytes.iter().all(u8::is_ascii_whitespace) {
+            None
+        } else {
+            parse_json::<ReloadRequest>(&bytes)?.model_dir
+        };
+        reloader
+            .reload(dir)
+            .await
+            .map_err(|e| Error::invalid("model_dir", e.to_string()))
+    }
+    .await;
+    match result {
+        Ok(info) => json(&serde_json::json!({ "model": info.id, "info": info })),
+        Err(e) => fail(e),
+    }
 }
 
 pub(super) async fn healthz() -> Response {

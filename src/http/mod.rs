@@ -27,15 +27,17 @@ use crate::{
     core::Core,
     error::Error,
     metrics::RouteMetrics,
+    reload::Reloader,
     request_id,
 };
 
 /// Every route of the API (each one is in `docs/openapi.json`); their latency and outcomes
 /// are recorded.
-pub const ROUTES: [&str; 8] = [
+pub const ROUTES: [&str; 9] = [
     "/v1/complete",
     "/v1/openpose",
     "/v1/models",
+    "/v1/admin/reload",
     "/healthz",
     "/readyz",
     "/metrics",
@@ -54,22 +56,31 @@ struct AppState {
     routes: Arc<HashMap<&'static str, RouteMetrics>>,
     /// Who may call which route.
     auth: Auth,
+    /// Reloads the model (`POST /v1/admin/reload`, served only with authentication on).
+    reloader: Option<Reloader>,
 }
 
 /// The API router: `/v1/complete`, `/v1/openpose`, `/v1/models`, `/healthz`, `/readyz`,
 /// `/metrics`, `/openapi.json`.
-pub fn router(core: Core, max_body_bytes: usize, auth: Auth) -> Router {
+pub fn router(core: Core, max_body_bytes: usize, auth: Auth, reloader: Option<Reloader>) -> Router {
     let routes: HashMap<&'static str, RouteMetrics> = ROUTES
         .iter()
         .map(|r| (*r, core.metrics().route("http", r)))
         .collect();
+    // an admin route without authentication would let anyone swap the model
+    let reloader = reloader.filter(|_| auth.enabled());
     let state = AppState {
         core,
         max_body_bytes,
         routes: Arc::new(routes),
         auth,
+        reloader,
     };
-    Router::new()
+    let mut router = Router::new();
+    if state.reloader.is_some() {
+        router = router.route("/v1/admin/reload", post(handlers::reload));
+    }
+    router
         .route("/v1/complete", post(handlers::complete))
         .route("/v1/openpose", post(handlers::openpose))
         .route("/v1/models", get(handlers::models))
@@ -95,6 +106,7 @@ pub fn metrics_router(core: Core, auth: Auth) -> Router {
         max_body_bytes: 0,
         routes: Arc::new(HashMap::new()),
         auth,
+        reloader: None,
     };
     Router::new()
         .route("/metrics", get(handlers::metrics))

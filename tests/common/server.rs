@@ -191,6 +191,12 @@ pub async fn start(cfg: TestConfig) -> TestServer {
         grpc: cfg.grpc,
         auth: cfg.auth.clone(),
         tls: cfg.tls.clone(),
+        reload: Some(ModelOptions {
+            dir: cfg.model.clone(),
+            provider: Provider::Cpu,
+            ort_library: None,
+            intra_op_threads: 1,
+        }),
     };
     let task = tokio::spawn(server::run(core.clone(), listeners, options, async move {
         let _ = rx.await;
