@@ -62,7 +62,8 @@ def _addr(value: Any) -> str | None:
     return None
 
 
-def start_server(*args: str) -> Server:
+def start_server(*args: str, env: dict[str, str] | None = None) -> Server:
+    """`sdr-gain serve` with `args`; `env`: its environment's only SDR_GAIN_* variables."""
     binary = Path(os.environ.get("SDR_GAIN_BIN", ROOT / "target" / "release" / "sdr-gain"))
     if not binary.is_file():
         pytest.fail(
@@ -70,11 +71,12 @@ def start_server(*args: str) -> Server:
             "or set SDR_GAIN_BIN",
             pytrace=False,
         )
-    env = {k: v for k, v in os.environ.items() if not k.startswith("SDR_GAIN_")}
+    environ = {k: v for k, v in os.environ.items() if not k.startswith("SDR_GAIN_")}
+    environ.update(env or {})
     process = subprocess.Popen(
         [str(binary), "serve", "--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0",
          "--log-format", "json", *args],
-        cwd=ROOT, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+        cwd=ROOT, env=environ, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     logs: list[str] = []
@@ -125,6 +127,27 @@ def limited() -> Iterator[Server]:
         "--queue-capacity", str(LIMIT_POSES), "--max-poses-per-request", str(LIMIT_POSES),
         "--max-body-bytes", str(LIMIT_BYTES),
     )  # fmt: skip
+    yield s
+    s.stop()
+
+
+# The tokens of the authenticated servers (SDR_GAIN_AUTH_TOKENS; at least 16 characters).
+TOKEN = "client-test-token-0123456789abcdef"
+OTHER_TOKEN = "second-accepted-token-fedcba9876"
+
+
+@pytest.fixture(scope="session")
+def authed() -> Iterator[Server]:
+    """The server with authentication on (two tokens; health open, the default)."""
+    s = start_server(env={"SDR_GAIN_AUTH_TOKENS": f"{TOKEN},{OTHER_TOKEN}"})
+    yield s
+    s.stop()
+
+
+@pytest.fixture(scope="session")
+def authed_health() -> Iterator[Server]:
+    """The server with authentication on for health too (``--auth-health``)."""
+    s = start_server("--auth-health", env={"SDR_GAIN_AUTH_TOKENS": TOKEN})
     yield s
     s.stop()
 

@@ -21,6 +21,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import grpc
 import httpx
 import numpy as np
 import pytest
@@ -363,6 +364,23 @@ def test_nobody_listening(scheme: str, mode: str) -> None:
         assert not c.ready()
         # a frame without people needs no call
         assert len(c.complete(np.zeros((0, 17, 3)))) == 0
+
+
+@pytest.mark.parametrize("method", ["Complete", "CompleteStream"])
+def test_a_message_that_cannot_be_decoded_is_an_invalid_argument(
+    server: Server, method: str
+) -> None:
+    """Bytes that are no CompleteRequest: INVALID_ARGUMENT (the client's InvalidArgumentError),
+    not INTERNAL."""
+    garbage = b"\xff\xff\xff\xff"
+    with grpc.insecure_channel(server.grpc.removeprefix("grpc://")) as channel:
+        path = f"/sdrgain.v1.PoseCompletion/{method}"
+        with pytest.raises(grpc.RpcError) as failed:
+            if method == "Complete":
+                channel.unary_unary(path)(garbage, timeout=10)
+            else:
+                list(channel.stream_stream(path)(iter([garbage]), timeout=10))
+    assert failed.value.code() == grpc.StatusCode.INVALID_ARGUMENT
 
 
 @pytest.mark.parametrize("transport", TRANSPORTS)

@@ -9,8 +9,9 @@
 `complete()` also takes (N, K, 2) + ``confidences=``, an ultralytics ``Results``, a
 supervision ``KeyPoints``, an MMPose ``PoseDataSample`` / ``pred_instances`` or an OpenPose
 frame dict (see `sdrgain_client.inputs`). `complete_stream()` takes a camera's frames and
-gives one answer per frame, in order. `AsyncClient` is the asyncio twin. Errors are the typed
-exceptions of `sdrgain_client.errors`.
+gives one answer per frame, in order. `AsyncClient` is the asyncio twin. A server with
+authentication on needs ``token=`` (default: the ``SDR_GAIN_TOKEN`` environment variable).
+Errors are the typed exceptions of `sdrgain_client.errors`.
 """
 
 from .client import AsyncClient, Client
@@ -22,6 +23,7 @@ from .errors import (
     PayloadTooLargeError,
     SdrGainError,
     ServerError,
+    UnauthenticatedError,
     UnavailableError,
 )
 from .inputs import Frame, to_frame
@@ -49,6 +51,7 @@ __all__ = [
     "PayloadTooLargeError",
     "SdrGainError",
     "ServerError",
+    "UnauthenticatedError",
     "UnavailableError",
     "to_frame",
 ]

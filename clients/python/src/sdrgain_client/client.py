@@ -27,9 +27,14 @@ class _Settings:
     """What both clients share: the endpoint, defaults, and making a frame."""
 
     def __init__(
-        self, url: str, timeout: float | None, layout: str | None, min_confidence: float
+        self,
+        url: str,
+        timeout: float | None,
+        layout: str | None,
+        min_confidence: float,
+        token: str | None,
     ) -> None:
-        self.endpoint = Endpoint(url)
+        self.endpoint = Endpoint(url, token)
         self.timeout = timeout
         self.layout = check_layout_arg(layout) if layout is not None else None
         self.min_confidence = min_confidence
@@ -55,6 +60,10 @@ class _Settings:
         answered = _no_poses(frame, request_id)
         return frame if answered is None else answered
 
+    def repr(self, cls: str) -> str:
+        """The client's repr: its URL, and whether it sends a token (never the token)."""
+        return f"{cls}({self.endpoint.url!r}, token={'<set>' if self.endpoint.has_token else None})"
+
 
 def _no_poses(frame: Frame, request_id: str) -> Completion | None:
     """A frame without poses is answered here (the server needs at least one)."""
@@ -69,7 +78,11 @@ class Client:
     ``Client("http://localhost:8080")`` speaks HTTP/JSON, ``Client("grpc://localhost:50051")``
     gRPC (``https://`` and ``grpcs://`` with TLS). `layout` and `min_confidence` are the
     defaults of every call; `timeout` (seconds) bounds each call (gRPC: its deadline).
-    Thread-safe; close it, or use it as a context manager.
+    `token` is the API token of a server with authentication on, sent as
+    ``authorization: Bearer <token>`` with every request and call (health checks included);
+    None (the default) takes the ``SDR_GAIN_TOKEN`` environment variable, ``""`` sends none.
+    A missing or refused token raises UnauthenticatedError. The token is in no repr and no
+    error message. Thread-safe; close it, or use it as a context manager.
     """
 
     def __init__(
@@ -79,8 +92,9 @@ class Client:
         timeout: float | None = 10.0,
         layout: str | None = None,
         min_confidence: float = 0.0,
+        token: str | None = None,
     ) -> None:
-        self._settings = _Settings(url, timeout, layout, min_confidence)
+        self._settings = _Settings(url, timeout, layout, min_confidence, token)
         endpoint = self._settings.endpoint
         self._transport: HttpTransport | GrpcTransport = (
             GrpcTransport(endpoint, timeout) if endpoint.grpc else HttpTransport(endpoint, timeout)
@@ -122,7 +136,7 @@ class Client:
         Each frame is any input of `complete` (without ``confidences``). Over gRPC it is one
         pipelined ``CompleteStream`` call; over HTTP one POST per frame. `timeout` bounds the
         whole stream (default: none). A failure of the stream itself (the server shutting
-        down, unreachable) is raised, as is what `frames` raises.
+        down, unreachable, a missing or refused token) is raised, as is what `frames` raises.
         """
         rid = request_id or uuid.uuid4().hex
         settings = self._settings
@@ -130,7 +144,9 @@ class Client:
         return self._transport.stream(items, rid, timeout)
 
     def ready(self, timeout: float | None = None) -> bool:
-        """Whether the server is ready (HTTP /readyz 200; gRPC health SERVING)."""
+        """Whether the server is ready (HTTP /readyz 200; gRPC health SERVING).
+        UnauthenticatedError if the server needs a token for health (``--auth-health``) and
+        did not take this client's."""
         return self._transport.ready(timeout)
 
     def wait_ready(self, timeout: float = 30.0, interval: float = 0.1) -> None:
@@ -143,6 +159,9 @@ class Client:
 
     def close(self) -> None:
         self._transport.close()
+
+    def __repr__(self) -> str:
+        return self._settings.repr("Client")
 
     def __enter__(self) -> Client:
         return self
@@ -157,8 +176,8 @@ class Client:
 
 
 class AsyncClient:
-    """The asyncio client: the same as `Client`, with coroutines. Use it inside one event
-    loop (``async with AsyncClient(url) as client``)."""
+    """The asyncio client: the same as `Client` (`token` included), with coroutines. Use it
+    inside one event loop (``async with AsyncClient(url) as client``)."""
 
     def __init__(
         self,
@@ -167,8 +186,9 @@ class AsyncClient:
         timeout: float | None = 10.0,
         layout: str | None = None,
         min_confidence: float = 0.0,
+        token: str | None = None,
     ) -> None:
-        self._settings = _Settings(url, timeout, layout, min_confidence)
+        self._settings = _Settings(url, timeout, layout, min_confidence, token)
         endpoint = self._settings.endpoint
         self._transport: AsyncHttpTransport | AsyncGrpcTransport = (
             AsyncGrpcTransport(endpoint, timeout)
@@ -218,7 +238,9 @@ class AsyncClient:
         return self._transport.stream(items(), rid, timeout)
 
     async def ready(self, timeout: float | None = None) -> bool:
-        """Whether the server is ready (HTTP /readyz 200; gRPC health SERVING)."""
+        """Whether the server is ready (HTTP /readyz 200; gRPC health SERVING).
+        UnauthenticatedError if the server needs a token for health (``--auth-health``) and
+        did not take this client's."""
         return await self._transport.ready(timeout)
 
     async def wait_ready(self, timeout: float = 30.0, interval: float = 0.1) -> None:
@@ -231,6 +253,9 @@ class AsyncClient:
 
     async def close(self) -> None:
         await self._transport.close()
+
+    def __repr__(self) -> str:
+        return self._settings.repr("AsyncClient")
 
     async def __aenter__(self) -> AsyncClient:
         return self

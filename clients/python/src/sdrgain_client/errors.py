@@ -4,7 +4,8 @@ Every error carries `code` (the server's stable wire code, e.g. ``invalid_argume
 HTTP the body's ``error.code``; over gRPC, which carries no reason with a unary error, the
 one of the status: INVALID_ARGUMENT ``invalid_argument``, OUT_OF_RANGE ``payload_too_large``,
 RESOURCE_EXHAUSTED ``overloaded``, UNAVAILABLE ``unavailable`` (HTTP says ``shutting_down``),
-DEADLINE_EXCEEDED ``deadline_exceeded``, any other its name in lower case), `message`,
+DEADLINE_EXCEEDED ``deadline_exceeded``, UNAUTHENTICATED ``unauthenticated``, any other its
+name in lower case), `message`,
 `field` and `rule` (the path of the offending field and the rule it breaks, when the server
 or the client names one, e.g. ``poses[0].keypoints[3][0]`` and ``x must be in [0, 1e6]``),
 `status` (the HTTP status or the gRPC code's name) and `request_id` (in the server's logs).
@@ -16,6 +17,7 @@ or the client names one, e.g. ``poses[0].keypoints[3][0]`` and ``x must be in [0
     ├── OverloadedError       HTTP 429 / RESOURCE_EXHAUSTED: at capacity, retry later
     ├── UnavailableError      HTTP 503 / UNAVAILABLE: shutting down, or not reachable
     ├── DeadlineExceededError HTTP 504 / DEADLINE_EXCEEDED
+    ├── UnauthenticatedError  HTTP 401 / UNAUTHENTICATED: no token, or one the server refuses
     └── ServerError           anything else (internal, a protocol error)
 """
 
@@ -107,6 +109,14 @@ class DeadlineExceededError(SdrGainError):
     default_code = "deadline_exceeded"
 
 
+class UnauthenticatedError(SdrGainError):
+    """The server needs a token and got none, or one it does not accept (HTTP 401, gRPC
+    UNAUTHENTICATED): pass ``token=`` to the client or set ``SDR_GAIN_TOKEN``. Neither the
+    message nor anything else of the error holds the token."""
+
+    default_code = "unauthenticated"
+
+
 class ServerError(SdrGainError):
     """Any other failure: the server's internal errors, or an answer this client does not
     understand."""
@@ -121,6 +131,7 @@ _BY_CODE: Final[dict[str, type[SdrGainError]]] = {
     "shutting_down": UnavailableError,
     "unavailable": UnavailableError,
     "deadline_exceeded": DeadlineExceededError,
+    "unauthenticated": UnauthenticatedError,
 }
 
 

@@ -3,7 +3,9 @@ returns a `Completion`, or raises the typed error of `errors`."""
 
 from __future__ import annotations
 
+import asyncio
 import json
+import os
 from collections import deque
 from collections.abc import AsyncIterator, Iterator
 from typing import Any, Final, TypeAlias
@@ -22,6 +24,7 @@ from .errors import (
     InputError,
     SdrGainError,
     ServerError,
+    UnauthenticatedError,
     UnavailableError,
     error_for,
 )
@@ -30,6 +33,8 @@ from .result import Completion
 
 SERVICE: Final = "sdrgain.v1.PoseCompletion"
 REQUEST_ID: Final = "x-request-id"
+TOKEN_ENV: Final = "SDR_GAIN_TOKEN"
+"""The environment variable with the API token, when the client is given none."""
 
 # gRPC status → the server's wire code (src/error.rs maps them the other way).
 _GRPC_CODES: Final[dict[grpc.StatusCode, str]] = {
@@ -38,15 +43,39 @@ _GRPC_CODES: Final[dict[grpc.StatusCode, str]] = {
     grpc.StatusCode.RESOURCE_EXHAUSTED: "overloaded",
     grpc.StatusCode.UNAVAILABLE: "unavailable",
     grpc.StatusCode.DEADLINE_EXCEEDED: "deadline_exceeded",
+    grpc.StatusCode.UNAUTHENTICATED: "unauthenticated",
 }
 _GRPC_OPTIONS: Final = [("grpc.max_receive_message_length", -1)]
 
 
+def resolve_token(token: str | None) -> str | None:
+    """The API token: `token`, else the ``SDR_GAIN_TOKEN`` environment variable; an empty one
+    (or only spaces): none. Surrounding whitespace is dropped (a token read from a file keeps
+    its newline). A token that cannot go in a header is an InputError that does not show it."""
+    source = "token"
+    if token is None:
+        token, source = os.environ.get(TOKEN_ENV), TOKEN_ENV
+    if token is None:
+        return None
+    if not isinstance(token, str):
+        raise InputError(f"token: must be a str or None, not {type(token).__name__}")
+    token = token.strip()
+    if not token:
+        return None
+    if not all("!" <= c <= "~" for c in token):
+        raise InputError(
+            f"{source}: must be printable ASCII without spaces (the token is not shown)"
+        )
+    return token
+
+
 class Endpoint:
     """A parsed server address: ``http://host:8080``, ``https://…``, ``grpc://host:50051``
-    (plaintext) or ``grpcs://…`` (TLS)."""
+    (plaintext) or ``grpcs://…`` (TLS), and the API token sent to it (`resolve_token`: the
+    `token` argument, else ``SDR_GAIN_TOKEN``), as ``authorization: Bearer <token>`` on every
+    request and call. The token is kept out of the repr."""
 
-    def __init__(self, url: str) -> None:
+    def __init__(self, url: str, token: str | None = None) -> None:
         parts = urlsplit(url)
         if parts.scheme not in ("http", "https", "grpc", "grpcs") or not parts.netloc:
             raise InputError(
@@ -57,6 +86,23 @@ class Endpoint:
         self.grpc = parts.scheme in ("grpc", "grpcs")
         self.tls = parts.scheme in ("https", "grpcs")
         self.target = parts.netloc
+        self._token = resolve_token(token)
+
+    @property
+    def has_token(self) -> bool:
+        """Whether a token is sent."""
+        return self._token is not None
+
+    def auth(self) -> tuple[tuple[str, str], ...]:
+        """The ``authorization`` header / metadata pair; none without a token."""
+        return () if self._token is None else (("authorization", f"Bearer {self._token}"),)
+
+    def metadata(self, request_id: str) -> tuple[tuple[str, str], ...]:
+        """The gRPC metadata of a call: its ``x-request-id`` and the token."""
+        return ((REQUEST_ID, request_id), *self.auth())
+
+    def __repr__(self) -> str:
+        return f"Endpoint({self.url!r}, token={'<set>' if self.has_token else None})"
 
 
 def _http_error(resp: httpx.Response, request_id: str | None) -> SdrGainError:
@@ -95,6 +141,21 @@ def _transport_error(e: Exception, url: str, request_id: str | None) -> SdrGainE
     return UnavailableError(f"cannot reach {url}: {e}", request_id=request_id)
 
 
+def _http_ready(resp: httpx.Response) -> bool:
+    """/readyz answered 200; a 401 (``--auth-health`` and no or a wrong token) raises."""
+    if resp.status_code == 401:
+        raise _http_error(resp, resp.headers.get(REQUEST_ID))
+    return resp.status_code == 200
+
+
+def _grpc_unready(e: grpc.RpcError) -> bool:
+    """A failed health check: not ready, unless the server refused the token (raised)."""
+    if hasattr(e, "code") and e.code() == grpc.StatusCode.UNAUTHENTICATED:
+        details = (e.details() if hasattr(e, "details") else None) or "unauthenticated"
+        raise UnauthenticatedError(details, status=e.code().name) from None
+    return False
+
+
 def _http_answer(frame: Frame, resp: httpx.Response, request_id: str) -> Completion:
     rid = resp.headers.get(REQUEST_ID, request_id)
     if resp.status_code != 200:
@@ -108,10 +169,6 @@ def _http_answer(frame: Frame, resp: httpx.Response, request_id: str) -> Complet
 
 def _headers(request_id: str) -> dict[str, str]:
     return {REQUEST_ID: request_id, "content-type": "application/json"}
-
-
-def _metadata(request_id: str) -> tuple[tuple[str, str], ...]:
-    return ((REQUEST_ID, request_id),)
 
 
 Item: TypeAlias = "Frame | Completion | SdrGainError"
@@ -174,7 +231,9 @@ class HttpTransport:
 
     def __init__(self, endpoint: Endpoint, timeout: float | None) -> None:
         self.endpoint = endpoint
-        self.client = httpx.Client(base_url=endpoint.url, timeout=timeout)
+        self.client = httpx.Client(
+            base_url=endpoint.url, timeout=timeout, headers=dict(endpoint.auth())
+        )
 
     def complete(self, frame: Frame, request_id: str, timeout: float | None) -> Completion:
         body = json.dumps(codec.http_body(frame))
@@ -190,23 +249,25 @@ class HttpTransport:
     def stream(
         self, items: Iterator[Item], request_id: str, timeout: float | None
     ) -> Iterator[Answer]:
-        """One POST per frame, in order; an UnavailableError ends the stream."""
+        """One POST per frame, in order; an UnavailableError or UnauthenticatedError (every
+        frame would get it) ends the stream."""
         for i, item in enumerate(items):
             if not isinstance(item, Frame):
                 yield item
                 continue
             try:
                 yield self.complete(item, f"{request_id}-{i}", timeout)
-            except UnavailableError:
+            except (UnavailableError, UnauthenticatedError):
                 raise
             except SdrGainError as e:
                 yield e
 
     def ready(self, timeout: float | None) -> bool:
         try:
-            return self.client.get("/readyz", **_timeout(timeout)).status_code == 200
+            resp = self.client.get("/readyz", **_timeout(timeout))
         except httpx.TransportError:
             return False
+        return _http_ready(resp)
 
     def close(self) -> None:
         self.client.close()
@@ -217,7 +278,9 @@ class AsyncHttpTransport:
 
     def __init__(self, endpoint: Endpoint, timeout: float | None) -> None:
         self.endpoint = endpoint
-        self.client = httpx.AsyncClient(base_url=endpoint.url, timeout=timeout)
+        self.client = httpx.AsyncClient(
+            base_url=endpoint.url, timeout=timeout, headers=dict(endpoint.auth())
+        )
 
     async def complete(self, frame: Frame, request_id: str, timeout: float | None) -> Completion:
         body = json.dumps(codec.http_body(frame))
@@ -233,7 +296,8 @@ class AsyncHttpTransport:
     async def stream(
         self, items: AsyncIterator[Item], request_id: str, timeout: float | None
     ) -> AsyncIterator[Answer]:
-        """One POST per frame, in order; an UnavailableError ends the stream."""
+        """One POST per frame, in order; an UnavailableError or UnauthenticatedError (every
+        frame would get it) ends the stream."""
         i = 0
         async for item in items:
             if not isinstance(item, Frame):
@@ -241,7 +305,7 @@ class AsyncHttpTransport:
             else:
                 try:
                     yield await self.complete(item, f"{request_id}-{i}", timeout)
-                except UnavailableError:
+                except (UnavailableError, UnauthenticatedError):
                     raise
                 except SdrGainError as e:
                     yield e
@@ -252,7 +316,7 @@ class AsyncHttpTransport:
             resp = await self.client.get("/readyz", **_timeout(timeout))
         except httpx.TransportError:
             return False
-        return resp.status_code == 200
+        return _http_ready(resp)
 
     async def close(self) -> None:
         await self.client.aclose()
@@ -282,7 +346,7 @@ class GrpcTransport:
             resp, call = self.stub.Complete.with_call(
                 codec.pb_request(frame),
                 timeout=timeout if timeout is not None else self.timeout,
-                metadata=_metadata(request_id),
+                metadata=self.endpoint.metadata(request_id),
             )
         except grpc.RpcError as e:
             raise _grpc_error(e, request_id) from None
@@ -294,7 +358,7 @@ class GrpcTransport:
         """sdrgain.v1.PoseCompletion/CompleteStream: one answer per frame, in order."""
         order = _InOrder()
         call = self.stub.CompleteStream(
-            order.requests(items), timeout=timeout, metadata=_metadata(request_id)
+            order.requests(items), timeout=timeout, metadata=self.endpoint.metadata(request_id)
         )
         try:
             echoed: str | None = None
@@ -316,9 +380,10 @@ class GrpcTransport:
             resp = self.health.Check(
                 health_pb2.HealthCheckRequest(service=SERVICE),
                 timeout=timeout if timeout is not None else self.timeout,
+                metadata=self.endpoint.auth(),
             )
-        except grpc.RpcError:
-            return False
+        except grpc.RpcError as e:
+            return _grpc_unready(e)
         return bool(resp.status == health_pb2.HealthCheckResponse.SERVING)
 
     def close(self) -> None:
@@ -331,6 +396,18 @@ def _echoed_pairs(pairs: Any, sent: str) -> str:
         if key == REQUEST_ID:
             return str(value)
     return sent
+
+
+async def _refused(call: Any) -> bool:
+    """Whether the server ended a stream at its start (a missing or refused token: it answers
+    the call's headers with its status at once), asked before the first frame is written, once
+    the server's headers came (the server sends them at once, before any frame): grpc.aio
+    replaces the server's status with INTERNAL "Internal error from Core" when a write fails
+    because the call has just ended (grpc/grpc#36066), so no write may race that status.
+    Costs one round trip at the start of a stream."""
+    await call.initial_metadata()
+    await asyncio.sleep(0)  # the status comes with the headers: let its callback run
+    return bool(call.done())
 
 
 class AsyncGrpcTransport:
@@ -356,7 +433,7 @@ class AsyncGrpcTransport:
             call = stub.Complete(
                 codec.pb_request(frame),
                 timeout=timeout if timeout is not None else self.timeout,
-                metadata=_metadata(request_id),
+                metadata=self.endpoint.metadata(request_id),
             )
             resp = await call
             echoed = _echoed_pairs(await call.initial_metadata(), request_id)
@@ -373,8 +450,12 @@ class AsyncGrpcTransport:
 
         async def requests() -> AsyncIterator[pb.CompleteStreamRequest]:
             try:
-                i = 0
+                i, started = 0, False
                 async for item in items:
+                    if isinstance(item, Frame) and not started:
+                        started = True
+                        if await _refused(call):
+                            return
                     order.pending.append((i, item))
                     if isinstance(item, Frame):
                         yield pb.CompleteStreamRequest(frame_id=i, request=codec.pb_request(item))
@@ -382,7 +463,9 @@ class AsyncGrpcTransport:
             except Exception as e:  # the caller's: raised again to the caller
                 order.failure.append(e)
 
-        call = stub.CompleteStream(requests(), timeout=timeout, metadata=_metadata(request_id))
+        call = stub.CompleteStream(
+            requests(), timeout=timeout, metadata=self.endpoint.metadata(request_id)
+        )
         try:
             echoed: str | None = None
             async for resp in call:
@@ -406,9 +489,10 @@ class AsyncGrpcTransport:
             resp = await health.Check(
                 health_pb2.HealthCheckRequest(service=SERVICE),
                 timeout=timeout if timeout is not None else self.timeout,
+                metadata=self.endpoint.auth(),
             )
-        except grpc.RpcError:
-            return False
+        except grpc.RpcError as e:
+            return _grpc_unready(e)
         return bool(resp.status == health_pb2.HealthCheckResponse.SERVING)
 
     async def close(self) -> None:
