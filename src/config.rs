@@ -163,6 +163,16 @@ pub struct ServeArgs {
     #[arg(long, env = "SDR_GAIN_GRPC_ADDR", default_value = "0.0.0.0:50051")]
     pub grpc_addr: SocketAddr,
 
+    /// Also serve the HTTP API on this Unix domain socket (clients on the same host; no TLS,
+    /// the file's permissions guard it; a stale socket file is replaced).
+    #[arg(long, env = "SDR_GAIN_HTTP_UDS")]
+    pub http_uds: Option<PathBuf>,
+
+    /// Also serve gRPC on this Unix domain socket (e.g. `unix:///run/sdr-gain/grpc.sock` for
+    /// a gRPC client on the same host).
+    #[arg(long, env = "SDR_GAIN_GRPC_UDS")]
+    pub grpc_uds: Option<PathBuf>,
+
     /// Separate listen address for GET /metrics (it is always on the HTTP port as well).
     #[arg(long, env = "SDR_GAIN_METRICS_ADDR")]
     pub metrics_addr: Option<SocketAddr>,

@@ -81,7 +81,9 @@ fn serve(args: ServeArgs) -> Result<(), StartupError> {
     let options = args.server_options()?;
     let rt = runtime()?;
     rt.block_on(async {
-        let listeners = Listeners::bind(args.http_addr, args.grpc_addr, args.metrics_addr).await?;
+        let listeners = Listeners::bind(args.http_addr, args.grpc_addr, args.metrics_addr)
+            .await?
+            .with_unix(args.http_uds.as_deref(), args.grpc_uds.as_deref())?;
         let core = load(&args.model, Metrics::new())?;
         server::run(core, listeners, options, server::shutdown_signal()).await
     })

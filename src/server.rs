@@ -5,6 +5,7 @@
 use std::{
     future::Future,
     net::SocketAddr,
+    path::Path,
     time::{Duration, Instant},
 };
 
@@ -14,7 +15,7 @@ use tonic_health::ServingStatus;
 pub use crate::http::serve::HttpLimits;
 use crate::{
     auth::Auth,
-    connections::ConnectionLimit,
+    connections::{ConnectionLimit, Listener},
     core::Core,
     error::StartupError,
     grpc::{self, SERVICE_NAME},
@@ -33,6 +34,10 @@ pub struct Listeners {
     pub grpc: TcpListener,
     /// Optional separate /metrics listener.
     pub metrics: Option<TcpListener>,
+    /// Optional Unix domain socket for the HTTP API (clients on the same host).
+    pub http_uds: Option<Listener>,
+    /// Optional Unix domain socket for gRPC.
+    pub grpc_uds: Option<Listener>,
 }
 
 impl Listeners {
@@ -57,7 +62,33 @@ impl Listeners {
                 Some(a) => Some(bind(a, "metrics").await?),
                 None => None,
             },
+            http_uds: None,
+            grpc_uds: None,
         })
+    }
+
+    /// Adds Unix domain sockets for HTTP and/or gRPC (a stale socket file is replaced).
+    pub fn with_unix(
+        mut self,
+        http: Option<&Path>,
+        grpc: Option<&Path>,
+    ) -> Result<Listeners, StartupError> {
+        let bind = |path: &Path, what: &str| {
+            Listener::bind_unix(path).map_err(|source| StartupError::Io {
+                context: format!(
+                    "cannot listen for {what} on the Unix socket {}",
+                    path.display()
+                ),
+                source,
+            })
+        };
+        if let Some(p) = http {
+            self.http_uds = Some(bind(p, "HTTP")?);
+        }
+        if let Some(p) = grpc {
+            self.grpc_uds = Some(bind(p, "gRPC")?);
+        }
+        Ok(self)
     }
 }
 
@@ -160,11 +191,23 @@ pub async fn run(
         .as_ref()
         .map(|files| Tls::start(files, b"http/1.1"))
         .transpose()?;
+    let http_connections = ConnectionLimit::new(options.max_connections, "http", core.metrics());
+    // the Unix socket shares the HTTP listener's connection budget
+    let http_uds_task = listeners.http_uds.map(|l| {
+        tokio::spawn(http::serve::serve(
+            l,
+            app.clone(),
+            options.http,
+            http_connections.clone(),
+            None,
+            stop_rx.clone(),
+        ))
+    });
     let http_task: JoinHandle<std::io::Result<()>> = tokio::spawn(http::serve::serve(
-        listeners.http,
+        Listener::Tcp(listeners.http),
         app,
         options.http,
-        ConnectionLimit::new(options.max_connections, "http", core.metrics()),
+        http_connections,
         http_tls,
         stop_rx.clone(),
     ));
@@ -174,7 +217,7 @@ pub async fn run(
     let metrics_task = listeners.metrics.map(|l| {
         let app = http::metrics_router(core.clone(), options.auth.clone());
         tokio::spawn(http::serve::serve(
-            l,
+            Listener::Tcp(l),
             app,
             options.http,
             ConnectionLimit::new(options.max_connections, "metrics", core.metrics()),
@@ -204,7 +247,9 @@ pub async fn run(
         .map(|files| Tls::start(files, b"h2"))
         .transpose()?;
     let incoming = tls::grpc_incoming(
-        listeners.grpc,
+        std::iter::once(Listener::Tcp(listeners.grpc))
+            .chain(listeners.grpc_uds)
+            .collect(),
         ConnectionLimit::new(options.max_connections, "grpc", core.metrics()),
         grpc_tls,
         options.http.header_read_timeout,
@@ -287,7 +332,7 @@ pub async fn run(
             let _ = grpc_task.await;
         }),
     ];
-    if let Some(t) = metrics_task {
+    for t in [metrics_task, http_uds_task].into_iter().flatten() {
         tasks.push(tokio::spawn(async move {
             let _ = t.await;
         }));

@@ -25,14 +25,13 @@ use rustls::{
 };
 use tokio::{
     io::{AsyncRead, AsyncWrite, ReadBuf},
-    net::{TcpListener, TcpStream},
     sync::mpsc,
 };
 use tokio_rustls::{TlsAcceptor, server::TlsStream};
-use tokio_stream::{Stream, wrappers::ReceiverStream};
+use tokio_stream::wrappers::ReceiverStream;
 
 use crate::{
-    connections::{Admitted, ConnectionLimit},
+    connections::{Admitted, ConnectionLimit, Listener, Stream},
     error::StartupError,
 };
 
@@ -79,7 +78,7 @@ impl Tls {
     }
 
     /// Runs the handshake on `io` within `timeout`; `None` (logged) if it fails or stalls.
-    pub async fn handshake(&self, io: Admitted<TcpStream>, timeout: Duration) -> Option<Conn> {
+    pub async fn handshake(&self, io: Admitted<Stream>, timeout: Duration) -> Option<Conn> {
         match tokio::time::timeout(timeout, self.acceptor().accept(io)).await {
             Ok(Ok(tls)) => Some(Conn::Tls(Box::new(tls))),
             Ok(Err(e)) => {
@@ -195,9 +194,9 @@ async fn watch(
 /// A served connection: plain, or TLS over it.
 pub enum Conn {
     /// No TLS.
-    Plain(Admitted<TcpStream>),
+    Plain(Admitted<Stream>),
     /// TLS (boxed: the session state is large).
-    Tls(Box<TlsStream<Admitted<TcpStream>>>),
+    Tls(Box<TlsStream<Admitted<Stream>>>),
 }
 
 impl AsyncRead for Conn {
@@ -259,60 +258,64 @@ impl AsyncWrite for Conn {
 }
 
 impl tonic::transport::server::Connected for Conn {
-    type ConnectInfo = <TcpStream as tonic::transport::server::Connected>::ConnectInfo;
+    type ConnectInfo = tonic::transport::server::TcpConnectInfo;
 
     fn connect_info(&self) -> Self::ConnectInfo {
         match self {
-            Conn::Plain(c) => c.get_ref().connect_info(),
-            Conn::Tls(c) => c.get_ref().0.get_ref().connect_info(),
+            Conn::Plain(c) => c.connect_info(),
+            Conn::Tls(c) => c.get_ref().0.connect_info(),
         }
     }
 }
 
-/// The gRPC listener's connections: accepted, within `limit`, no Nagle, and with `tls` after
-/// a handshake on a task of its own (bounded by `handshake_timeout`), for tonic's
-/// `serve_with_incoming_shutdown`. Stops accepting when tonic drops the stream.
+/// The gRPC listeners' connections: accepted, within `limit`, and with `tls` (TCP only: a
+/// Unix socket is local) after a handshake on a task of its own (bounded by
+/// `handshake_timeout`), for tonic's `serve_with_incoming_shutdown`. Each listener stops
+/// accepting when tonic drops the stream.
 pub fn grpc_incoming(
-    listener: TcpListener,
+    listeners: Vec<Listener>,
     limit: ConnectionLimit,
     tls: Option<Tls>,
     handshake_timeout: Duration,
-) -> impl Stream<Item = io::Result<Conn>> {
+) -> impl tokio_stream::Stream<Item = io::Result<Conn>> {
     let (tx, rx) = mpsc::channel::<io::Result<Conn>>(64);
-    tokio::spawn(async move {
-        loop {
-            let tcp = tokio::select! {
-                _ = tx.closed() => return,
-                accepted = listener.accept() => match accepted {
-                    Ok((tcp, _)) => tcp,
-                    Err(e) => {
-                        // e.g. out of file descriptors: wait a little instead of spinning
-                        tracing::warn!(error = %e, "cannot accept a gRPC connection");
-                        tokio::time::sleep(Duration::from_millis(10)).await;
-                        continue;
-                    }
-                },
-            };
-            let _ = tcp.set_nodelay(true);
-            let Some(admitted) = limit.admit(tcp) else {
-                continue;
-            };
-            match &tls {
-                None => {
-                    if tx.send(Ok(Conn::Plain(admitted))).await.is_err() {
-                        return;
-                    }
-                }
-                Some(tls) => {
-                    let (tls, tx) = (tls.clone(), tx.clone());
-                    tokio::spawn(async move {
-                        if let Some(conn) = tls.handshake(admitted, handshake_timeout).await {
-                            let _ = tx.send(Ok(conn)).await;
+    for listener in listeners {
+        let tls = tls.clone().filter(|_| matches!(listener, Listener::Tcp(_)));
+        let (tx, limit) = (tx.clone(), limit.clone());
+        tokio::spawn(async move {
+            loop {
+                let stream = tokio::select! {
+                    _ = tx.closed() => return,
+                    accepted = listener.accept() => match accepted {
+                        Ok(stream) => stream,
+                        Err(e) => {
+                            // e.g. out of file descriptors: wait a little instead of spinning
+                            tracing::warn!(error = %e, "cannot accept a gRPC connection");
+                            tokio::time::sleep(Duration::from_millis(10)).await;
+                            continue;
                         }
-                    });
+                    },
+                };
+                let Some(admitted) = limit.admit(stream) else {
+                    continue;
+                };
+                match &tls {
+                    None => {
+                        if tx.send(Ok(Conn::Plain(admitted))).await.is_err() {
+                            return;
+                        }
+                    }
+                    Some(tls) => {
+                        let (tls, tx) = (tls.clone(), tx.clone());
+                        tokio::spawn(async move {
+                            if let Some(conn) = tls.handshake(admitted, handshake_timeout).await {
+                                let _ = tx.send(Ok(conn)).await;
+                            }
+                        });
+                    }
                 }
             }
-        }
-    });
+        });
+    }
     ReceiverStream::new(rx)
 }

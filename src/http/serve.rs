@@ -24,14 +24,13 @@ use hyper::{body::Incoming, server::conn::http1};
 use hyper_util::rt::{TokioIo, TokioTimer};
 use tokio::{
     io::{AsyncRead, AsyncWrite, ReadBuf},
-    net::TcpListener,
     sync::watch,
     task::JoinSet,
 };
 use tower_service::Service;
 
 use crate::{
-    connections::ConnectionLimit,
+    connections::{ConnectionLimit, Listener},
     tls::{Conn, Tls},
 };
 
@@ -50,9 +49,9 @@ pub struct HttpLimits {
 }
 
 /// Serves `app` on `listener` until `stop` turns true, then lets open connections finish
-/// their requests (the caller bounds that wait).
+/// their requests (the caller bounds that wait). TLS applies to TCP listeners only.
 pub async fn serve(
-    listener: TcpListener,
+    listener: Listener,
     app: Router,
     limits: HttpLimits,
     connections: ConnectionLimit,
@@ -66,13 +65,15 @@ pub async fn serve(
         .max_header_size(limits.max_header_bytes)
         // phases are timed by `Activity` (hyper's timer would also close idle connections)
         .header_read_timeout(None);
+    // a Unix socket is local: no TLS on it
+    let tls = tls.filter(|_| matches!(listener, Listener::Tcp(_)));
     let mut open = JoinSet::new();
     loop {
-        let tcp = tokio::select! {
+        let stream = tokio::select! {
             // the guard `wait_for` returns is not Send: dropped inside
             _ = async { let _ = stop.wait_for(|s| *s).await; } => break,
             accepted = listener.accept() => match accepted {
-                Ok((tcp, _)) => tcp,
+                Ok(stream) => stream,
                 Err(e) => {
                     // e.g. out of file descriptors: wait a little instead of spinning
                     tracing::warn!(error = %e, "cannot accept an HTTP connection");
@@ -83,9 +84,7 @@ pub async fn serve(
         };
         // reap finished connections so the set holds only open ones
         while open.try_join_next().is_some() {}
-        // small request/response exchanges: never wait for Nagle
-        let _ = tcp.set_nodelay(true);
-        let Some(admitted) = connections.admit(tcp) else {
+        let Some(admitted) = connections.admit(stream) else {
             continue;
         };
         let activity = Arc::new(Activity::new());

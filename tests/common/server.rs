@@ -85,6 +85,10 @@ pub struct TestConfig {
     pub drain_timeout: Duration,
     /// Also serve /metrics on its own port.
     pub metrics_port: bool,
+    /// Also serve HTTP on this Unix socket.
+    pub http_uds: Option<PathBuf>,
+    /// Also serve gRPC on this Unix socket.
+    pub grpc_uds: Option<PathBuf>,
     /// The model directory (default: the shipped default model).
     pub model: PathBuf,
     /// Open connections per listener.
@@ -107,6 +111,8 @@ impl Default for TestConfig {
             max_body_bytes: 256 * 1024,
             drain_timeout: Duration::from_secs(10),
             metrics_port: false,
+            http_uds: None,
+            grpc_uds: None,
             model: model_dir(),
             max_connections: ServerOptions::default().max_connections,
             http: ServerOptions::default().http,
@@ -181,7 +187,11 @@ pub async fn start(cfg: TestConfig) -> TestServer {
         http,
         grpc,
         metrics,
-    };
+        http_uds: None,
+        grpc_uds: None,
+    }
+    .with_unix(cfg.http_uds.as_deref(), cfg.grpc_uds.as_deref())
+    .expect("bind the Unix sockets");
     let (tx, rx) = oneshot::channel::<()>();
     let options = ServerOptions {
         max_body_bytes: cfg.max_body_bytes,
