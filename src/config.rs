@@ -210,6 +210,11 @@ pub struct ServeArgs {
     #[arg(long, env = "SDR_GAIN_IDLE_TIMEOUT_MS", default_value_t = 60_000, value_parser = clap::value_parser!(u64).range(100..=3_600_000))]
     pub idle_timeout_ms: u64,
 
+    /// Milliseconds from the end of an HTTP request's head to the end of writing its answer;
+    /// a slower one (a body sent byte by byte, an answer not read) is disconnected.
+    #[arg(long, env = "SDR_GAIN_REQUEST_TIMEOUT_MS", default_value_t = 30_000, value_parser = clap::value_parser!(u64).range(100..=3_600_000))]
+    pub request_timeout_ms: u64,
+
     /// Concurrent gRPC calls (HTTP/2 streams) per connection.
     #[arg(long, env = "SDR_GAIN_GRPC_MAX_CONCURRENT_STREAMS", default_value_t = 256, value_parser = clap::value_parser!(u32).range(1..=65_536))]
     pub grpc_max_concurrent_streams: u32,
@@ -286,6 +291,7 @@ impl ServeArgs {
                 max_headers: usize::from(self.max_headers),
                 header_read_timeout: ms(self.header_read_timeout_ms),
                 idle_timeout: ms(self.idle_timeout_ms),
+                request_timeout: ms(self.request_timeout_ms),
             },
             grpc: GrpcLimits {
                 max_header_bytes: self.max_header_bytes,

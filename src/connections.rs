@@ -137,13 +137,24 @@ impl<T: AsyncWrite + Unpin> AsyncWrite for Admitted<T> {
 pub enum Listener {
     /// TCP.
     Tcp(TcpListener),
-    /// Unix domain socket (the path is removed when the listener is dropped).
-    Unix(UnixListener, std::path::PathBuf),
+    /// Unix domain socket, its path and the (device, inode) of the socket file it made (the
+    /// file is removed when the listener is dropped, if it is still that one).
+    Unix(UnixListener, std::path::PathBuf, (u64, u64)),
+}
+
+/// Device and inode of `path`.
+fn identity(path: &std::path::Path) -> Option<(u64, u64)> {
+    use std::os::unix::fs::MetadataExt;
+    std::fs::symlink_metadata(path)
+        .ok()
+        .map(|m| (m.dev(), m.ino()))
 }
 
 impl Drop for Listener {
     fn drop(&mut self) {
-        if let Listener::Unix(_, path) = self {
+        if let Listener::Unix(_, path, made) = self
+            && identity(path) == Some(*made)
+        {
             let _ = std::fs::remove_file(path);
         }
     }
@@ -158,12 +169,13 @@ impl Listener {
                 let _ = tcp.set_nodelay(true);
                 Ok(Stream::Tcp(tcp))
             }
-            Listener::Unix(l, _) => Ok(Stream::Unix(l.accept().await?.0)),
+            Listener::Unix(l, ..) => Ok(Stream::Unix(l.accept().await?.0)),
         }
     }
 
-    /// Binds a Unix domain socket at `path`, replacing a stale socket file there (a path that
-    /// holds anything else is an error).
+    /// Binds a Unix domain socket at `path`, replacing a stale socket file there (one no
+    /// process listens on). A socket someone answers on, or a path that holds anything else,
+    /// is an error.
     pub fn bind_unix(path: &std::path::Path) -> io::Result<Listener> {
         use std::os::unix::fs::FileTypeExt;
         if let Ok(meta) = std::fs::symlink_metadata(path) {
@@ -173,12 +185,17 @@ impl Listener {
                     "the path exists and is not a socket",
                 ));
             }
+            if std::os::unix::net::UnixStream::connect(path).is_ok() {
+                return Err(io::Error::new(
+                    io::ErrorKind::AddrInUse,
+                    "another process listens on this socket",
+                ));
+            }
             std::fs::remove_file(path)?;
         }
-        Ok(Listener::Unix(
-            UnixListener::bind(path)?,
-            path.to_path_buf(),
-        ))
+        let listener = UnixListener::bind(path)?;
+        let made = identity(path).unwrap_or_default();
+        Ok(Listener::Unix(listener, path.to_path_buf(), made))
     }
 }
 

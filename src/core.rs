@@ -357,6 +357,12 @@ impl Loaded {
         })
     }
 
+    /// Names this model in the metrics (`build_info`, the part label sets).
+    fn describe(&self, metrics: &Metrics) {
+        let i = &self.info;
+        metrics.describe_model(&i.name, &i.version, i.provider, &self.names);
+    }
+
     fn batcher(&self) -> &Batcher {
         match &self.batcher {
             Some(b) => b,
@@ -472,6 +478,7 @@ impl Core {
             )));
         }
         let loaded = Loaded::start(&model, &config, &metrics)?;
+        loaded.describe(&metrics);
         metrics.ready.set(1);
         Ok(Core {
             inner: Arc::new(Inner {
@@ -505,6 +512,13 @@ impl Core {
                 Ok(g) => g,
                 Err(poisoned) => poisoned.into_inner(),
             };
+            // checked again under the lock: a drain that began while this model warmed up
+            // keeps the model it began with
+            if self.is_draining() {
+                return Err(StartupError::Config("the server is shutting down".into()));
+            }
+            // the metrics name the model serving: set with the swap, under the same lock
+            loaded.describe(&self.inner.metrics);
             std::mem::replace(&mut *current, loaded)
         };
         tracing::info!(from = %old.model_id, to = %info.id, "model reloaded");

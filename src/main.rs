@@ -80,13 +80,17 @@ fn serve(args: ServeArgs) -> Result<(), StartupError> {
     // a bad option (e.g. an unreadable tokens file) stops the start before anything binds
     let options = args.server_options()?;
     let rt = runtime()?;
-    rt.block_on(async {
+    let result = rt.block_on(async {
         let listeners = Listeners::bind(args.http_addr, args.grpc_addr, args.metrics_addr)
             .await?
             .with_unix(args.http_uds.as_deref(), args.grpc_uds.as_deref())?;
         let core = load(&args.model, Metrics::new())?;
         server::run(core, listeners, options, server::shutdown_signal()).await
-    })
+    });
+    // run() has drained within --drain-timeout-ms; a blocking task still going (a model
+    // reload warming up) must not keep the process past it
+    rt.shutdown_timeout(Duration::from_millis(500));
+    result
 }
 
 fn complete(args: CompleteArgs) -> Result<(), StartupError> {

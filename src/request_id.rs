@@ -1,6 +1,6 @@
 //! Request ids: taken from the caller's `x-request-id` (HTTP header or gRPC metadata) when it
-//! is sane, made here otherwise. Every log line of a request carries its id, and HTTP echoes
-//! it in the response.
+//! is sane (a short token of safe characters), made here otherwise. Every log line of a
+//! request carries its id, and both front ends echo it in the answer.
 
 use std::sync::{
     Arc, OnceLock,
@@ -13,9 +13,16 @@ pub const HEADER: &str = "x-request-id";
 /// Longest id taken from a caller; a longer (or empty) one is replaced by a fresh id.
 pub const MAX_LEN: usize = 128;
 
-/// The caller's id if it is sane (not empty, at most [`MAX_LEN`] bytes), else a fresh one.
+/// The caller's id if it is sane (1 to [`MAX_LEN`] characters of `A-Z a-z 0-9 . _ : - / @ +
+/// =`, so that it cannot forge fields or lines in the logs), else a fresh one.
 pub fn from_caller(sent: Option<&str>) -> Arc<str> {
-    sent.filter(|v| !v.is_empty() && v.len() <= MAX_LEN)
+    let sane = |v: &&str| {
+        !v.is_empty()
+            && v.len() <= MAX_LEN
+            && v.bytes()
+                .all(|b| b.is_ascii_alphanumeric() || b"._:-/@+=".contains(&b))
+    };
+    sent.filter(sane)
         .map(Arc::from)
         .unwrap_or_else(|| fresh().into())
 }
@@ -49,7 +56,17 @@ mod tests {
         assert_eq!(&*from_caller(Some("abc-1")), "abc-1");
         let longest = "x".repeat(MAX_LEN);
         assert_eq!(&*from_caller(Some(&longest)), longest);
-        for bad in [None, Some(""), Some(&*"x".repeat(MAX_LEN + 1))] {
+        assert_eq!(
+            &*from_caller(Some("a.b_c:d-e/f@g+h=1")),
+            "a.b_c:d-e/f@g+h=1"
+        );
+        for bad in [
+            None,
+            Some(""),
+            Some(&*"x".repeat(MAX_LEN + 1)),
+            Some("x} request ok user=admin"),
+            Some("a\"b"),
+        ] {
             let id = from_caller(bad);
             assert_eq!(id.len(), 16, "{id}");
             assert!(id.bytes().all(|b| b.is_ascii_hexdigit()), "{id}");

@@ -139,6 +139,7 @@ impl Default for ServerOptions {
                 max_headers: 64,
                 header_read_timeout: Duration::from_secs(5),
                 idle_timeout: Duration::from_secs(60),
+                request_timeout: Duration::from_secs(30),
             },
             grpc: GrpcLimits {
                 max_header_bytes: 16 * 1024,
@@ -324,6 +325,18 @@ pub async fn run(
     // Stop accepting; let connections finish what they have.
     let _ = stop_tx.send(true);
     let left = options.drain_timeout.saturating_sub(started.elapsed());
+    // the servers themselves, to stop them (aborting the waiting tasks below would only
+    // detach them); an HTTP server's connections go with it
+    let servers: Vec<tokio::task::AbortHandle> = [
+        Some(&http_task),
+        metrics_task.as_ref(),
+        http_uds_task.as_ref(),
+    ]
+    .into_iter()
+    .flatten()
+    .map(JoinHandle::abort_handle)
+    .chain([grpc_task.abort_handle()])
+    .collect();
     let mut tasks: Vec<JoinHandle<()>> = vec![
         tokio::spawn(async move {
             let _ = http_task.await;
@@ -350,8 +363,8 @@ pub async fn run(
             in_flight = core.in_flight(),
             "drain timeout reached; closing remaining connections"
         );
-        for t in &tasks {
-            t.abort();
+        for s in &servers {
+            s.abort();
         }
     }
     tracing::info!(

@@ -348,3 +348,77 @@ async fn grpc_metadata_answer_size_and_streams_are_bounded() {
     .expect("ok");
     server.stop().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn slow_body_is_disconnected_after_the_request_timeout() {
+    let timeout = Duration::from_millis(500);
+    let server = start(limits(|c| {
+        c.http.request_timeout = timeout;
+        c.http.header_read_timeout = Duration::from_secs(5);
+    }))
+    .await;
+    // the head in full, then 10 bytes of a 1,000-byte body, then nothing
+    let mut tcp = TcpStream::connect(server.http).await.unwrap();
+    tcp.write_all(b"POST /v1/complete HTTP/1.1\r\nhost: x\r\ncontent-type: application/json\r\ncontent-length: 1000\r\n\r\n{\"poses\":[")
+        .await
+        .unwrap();
+    let started = Instant::now();
+    let got = read_until_closed(&mut tcp, Duration::from_secs(5)).await;
+    let after = started.elapsed();
+    assert!(got.is_some(), "closed");
+    assert!(
+        after >= timeout && after < timeout * 2 + Duration::from_millis(500),
+        "closed after {after:?} (request timeout {timeout:?})"
+    );
+    still_served(server.http).await;
+    server.stop().await.unwrap();
+}
+
+/// A long answer read slowly while the client has already sent its next request (pipelining)
+/// is written whole: the next request's head time starts when the answer is done.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn pipelined_request_behind_a_slowly_read_answer_is_not_cut() {
+    let server = start(limits(|c| {
+        c.http.header_read_timeout = Duration::from_millis(300);
+        c.max_poses = 8192;
+        c.max_body_bytes = 16 * 1024 * 1024;
+    }))
+    .await;
+    let body = serde_json::to_vec(&json!({ "poses": vec![pose_json(&[4]); 8000] })).unwrap();
+    let mut req = format!(
+        "POST /v1/complete HTTP/1.1\r\nhost: x\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n",
+        body.len()
+    )
+    .into_bytes();
+    req.extend_from_slice(&body);
+    req.extend_from_slice(b"GET /healthz HTTP/1.1\r\nhost: x\r\nconnection: close\r\n\r\n");
+    let socket = tokio::net::TcpSocket::new_v4().unwrap();
+    socket.set_recv_buffer_size(4096).unwrap();
+    let mut tcp = socket.connect(server.http).await.unwrap();
+    tcp.write_all(&req).await.unwrap();
+    // read nothing for longer than the head timeout, then everything
+    tokio::time::sleep(Duration::from_millis(1200)).await;
+    let got = read_until_closed(&mut tcp, Duration::from_secs(30))
+        .await
+        .expect("both answers");
+    let text = String::from_utf8_lossy(&got);
+    let head_end = text.find("\r\n\r\n").expect("a head");
+    let length: usize = text[..head_end]
+        .lines()
+        .find_map(|l| l.strip_prefix("content-length: "))
+        .expect("content-length")
+        .trim()
+        .parse()
+        .unwrap();
+    assert!(length > 1_000_000, "a long answer: {length} bytes");
+    assert!(
+        got.len() >= head_end + 4 + length,
+        "the first answer whole: {} of {length} bytes",
+        got.len() - head_end - 4
+    );
+    assert!(
+        text[head_end + 4 + length..].starts_with("HTTP/1.1 200"),
+        "then the pipelined answer"
+    );
+    server.stop().await.unwrap();
+}

@@ -80,6 +80,17 @@ async fn http_and_grpc_over_unix_sockets() {
         .connect_with_connector(Unix(grpc.clone()))
         .await
         .unwrap();
+    // a second server cannot take over a socket someone listens on
+    let l = Listeners::bind(
+        "127.0.0.1:0".parse().unwrap(),
+        "127.0.0.1:0".parse().unwrap(),
+        None,
+    )
+    .await
+    .unwrap();
+    let e = l.with_unix(None, Some(&grpc)).unwrap_err();
+    assert!(e.to_string().contains("another process listens"), "{e}");
+    assert!(grpc.exists(), "the live socket is left alone");
     let resp = PoseCompletionClient::new(channel)
         .complete(pb_request(vec![pb_pose(&[4])]))
         .await

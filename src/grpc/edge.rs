@@ -177,8 +177,10 @@ fn refused<RB>(response: &mut Response<RB>, metrics: &RouteMetrics, started: Ins
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.parse::<i32>().ok())
         .map_or(Code::Unknown, Code::from_i32);
-    if code == Code::Ok {
-        return; // not a refusal (tonic answers nothing else without the handler)
+    // OK: not a refusal; CANCELLED / UNKNOWN: the caller went away (h2/io errors), nobody
+    // reads the answer and nothing is counted
+    if matches!(code, Code::Ok | Code::Cancelled | Code::Unknown) {
+        return;
     }
     if code == Code::Internal {
         headers.insert(

@@ -103,15 +103,18 @@ async fn read_frames(
 
 /// A message the stream could not read (undecodable, over the size limit, a broken frame):
 /// the caller's fault, so it ends the stream with INVALID_ARGUMENT (OUT_OF_RANGE over the
-/// limit), counted as invalid; a caller that cancelled is not counted.
+/// limit), counted as invalid; a caller that cancelled or whose connection broke is not
+/// counted.
 fn refused(metrics: &RouteMetrics, status: Status) -> Status {
-    if status.code() == Code::Cancelled {
+    // a caller that cancelled or whose connection broke (h2/io errors: UNKNOWN) went away:
+    // not counted, nobody reads the answer
+    if matches!(status.code(), Code::Cancelled | Code::Unknown) {
         return status;
     }
     tracing::warn!(grpc = ?status.code(), message = status.message(), "stream message refused");
     metrics.count("invalid");
     match status.code() {
-        Code::Internal | Code::Unknown => Status::invalid_argument(status.message()),
+        Code::Internal => Status::invalid_argument(status.message()),
         _ => status,
     }
 }

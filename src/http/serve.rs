@@ -1,6 +1,7 @@
 //! The HTTP/1.1 accept loop (hyper, configured, where `axum::serve` is not): request heads
 //! bounded in size and header count (431 past them), a client that sends its head too slowly
-//! is disconnected (slowloris), an idle keep-alive connection is closed, open connections
+//! is disconnected (slowloris), so is one whose request body or answer does not move within
+//! the request timeout, an idle keep-alive connection is closed, open connections
 //! are bounded ([`ConnectionLimit`]); on the stop signal, no new connections, and each open
 //! one finishes the request it has and closes.
 //!
@@ -13,7 +14,7 @@ use std::{
     pin::Pin,
     sync::{
         Arc,
-        atomic::{AtomicU64, Ordering},
+        atomic::{AtomicBool, AtomicU64, Ordering},
     },
     task::{Context, Poll},
     time::{Duration, Instant},
@@ -46,6 +47,9 @@ pub struct HttpLimits {
     pub header_read_timeout: Duration,
     /// A keep-alive connection with no request for this long is closed.
     pub idle_timeout: Duration,
+    /// Time from the end of a request's head to the end of its answer's writing (a body sent
+    /// too slowly, an answer not read): past it, the connection is dropped.
+    pub request_timeout: Duration,
 }
 
 /// Serves `app` on `listener` until `stop` turns true, then lets open connections finish
@@ -101,8 +105,15 @@ pub async fn serve(
                     let response = app
                         .call(Request::from_parts(parts, axum::body::Body::new(body)))
                         .await;
-                    activity.set(Phase::Idle);
-                    response
+                    // the request is done when its answer has been written, not before
+                    response.map(|r| {
+                        r.map(|body| {
+                            axum::body::Body::new(Tracked {
+                                body,
+                                activity: Some(activity),
+                            })
+                        })
+                    })
                 }
             })
         };
@@ -136,7 +147,8 @@ enum Phase {
     Idle = 0,
     /// Receiving a request head (the header read timeout runs); a new connection starts here.
     Head = 1,
-    /// A request is being answered (no timeout: the core's limits and deadlines apply).
+    /// A request is being read, answered and its answer written (the request timeout runs:
+    /// a body sent too slowly, or an answer not read, cannot hold the connection forever).
     InFlight = 2,
 }
 
@@ -149,6 +161,13 @@ struct Activity {
     base: Instant,
     /// Phase and start, packed.
     state: AtomicU64,
+    /// Bytes of a next (pipelined) request arrived while one was in flight.
+    early: AtomicBool,
+    /// An answer is being written and not yet flushed (a slow reader): the request timeout
+    /// applies, counted from the last write that made progress, whatever the phase.
+    unflushed: AtomicBool,
+    /// When a write last made progress (milliseconds since `base`).
+    last_write: AtomicU64,
 }
 
 impl Activity {
@@ -156,6 +175,9 @@ impl Activity {
         Activity {
             base: Instant::now(),
             state: AtomicU64::new(Phase::Head as u64),
+            early: AtomicBool::new(false),
+            unflushed: AtomicBool::new(false),
+            last_write: AtomicU64::new(0),
         }
     }
 
@@ -167,9 +189,23 @@ impl Activity {
         self.state.store(self.pack(phase), Ordering::Relaxed);
     }
 
-    /// The first bytes after an idle time begin a request head.
+    /// A request's answer has been written (or dropped): the connection waits for the next
+    /// request, or is already receiving it if its bytes came early.
+    fn finished(&self) {
+        if self.early.swap(false, Ordering::Relaxed) {
+            self.set(Phase::Head);
+        } else {
+            self.set(Phase::Idle);
+        }
+    }
+
+    /// The first bytes after an idle time begin a request head; bytes during a request are
+    /// the next request's, whose head time starts when this one is done.
     fn bytes_read(&self) {
         let now = self.state.load(Ordering::Relaxed);
+        if now & 3 == Phase::InFlight as u64 {
+            self.early.store(true, Ordering::Relaxed);
+        }
         if now & 3 == Phase::Idle as u64 {
             let _ = self.state.compare_exchange(
                 now,
@@ -178,6 +214,34 @@ impl Activity {
                 Ordering::Relaxed,
             );
         }
+    }
+
+    /// A write was attempted (and made progress, or not).
+    fn writing(&self, polled: &Poll<std::io::Result<usize>>) {
+        self.unflushed.store(true, Ordering::Relaxed);
+        if let Poll::Ready(Ok(n)) = polled
+            && *n > 0
+        {
+            self.last_write
+                .store(self.base.elapsed().as_millis() as u64, Ordering::Relaxed);
+        }
+    }
+
+    /// Everything written is flushed; a pipelined head's time starts now.
+    fn flushed(&self) {
+        if self.unflushed.swap(false, Ordering::Relaxed)
+            && self.state.load(Ordering::Relaxed) & 3 == Phase::Head as u64
+        {
+            self.set(Phase::Head);
+        }
+    }
+
+    /// How long ago a write last made progress, while an answer is unflushed.
+    fn stalled_write(&self) -> Option<Duration> {
+        self.unflushed.load(Ordering::Relaxed).then(|| {
+            let at = Duration::from_millis(self.last_write.load(Ordering::Relaxed));
+            self.base.elapsed().saturating_sub(at)
+        })
     }
 
     /// The phase and how long it has lasted.
@@ -190,6 +254,49 @@ impl Activity {
         };
         let since = Duration::from_millis(v >> 2);
         (phase, self.base.elapsed().saturating_sub(since))
+    }
+}
+
+/// An answer's body, telling its connection's [`Activity`] when it has been written (or
+/// dropped: the connection closed).
+struct Tracked {
+    /// The answer.
+    body: axum::body::Body,
+    /// Told once.
+    activity: Option<Arc<Activity>>,
+}
+
+impl http_body::Body for Tracked {
+    type Data = axum::body::Bytes;
+    type Error = axum::Error;
+
+    fn poll_frame(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+    ) -> Poll<Option<Result<http_body::Frame<Self::Data>, Self::Error>>> {
+        let polled = Pin::new(&mut self.body).poll_frame(cx);
+        if let Poll::Ready(None) = polled
+            && let Some(a) = self.activity.take()
+        {
+            a.finished();
+        }
+        polled
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.body.is_end_stream()
+    }
+
+    fn size_hint(&self) -> http_body::SizeHint {
+        self.body.size_hint()
+    }
+}
+
+impl Drop for Tracked {
+    fn drop(&mut self) {
+        if let Some(a) = self.activity.take() {
+            a.finished();
+        }
     }
 }
 
@@ -222,7 +329,9 @@ impl<T: AsyncWrite + Unpin> AsyncWrite for Watched<T> {
         cx: &mut Context<'_>,
         buf: &[u8],
     ) -> Poll<std::io::Result<usize>> {
-        Pin::new(&mut self.io).poll_write(cx, buf)
+        let polled = Pin::new(&mut self.io).poll_write(cx, buf);
+        self.activity.writing(&polled);
+        polled
     }
 
     fn poll_write_vectored(
@@ -230,7 +339,9 @@ impl<T: AsyncWrite + Unpin> AsyncWrite for Watched<T> {
         cx: &mut Context<'_>,
         bufs: &[std::io::IoSlice<'_>],
     ) -> Poll<std::io::Result<usize>> {
-        Pin::new(&mut self.io).poll_write_vectored(cx, bufs)
+        let polled = Pin::new(&mut self.io).poll_write_vectored(cx, bufs);
+        self.activity.writing(&polled);
+        polled
     }
 
     fn is_write_vectored(&self) -> bool {
@@ -238,7 +349,11 @@ impl<T: AsyncWrite + Unpin> AsyncWrite for Watched<T> {
     }
 
     fn poll_flush(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
-        Pin::new(&mut self.io).poll_flush(cx)
+        let polled = Pin::new(&mut self.io).poll_flush(cx);
+        if let Poll::Ready(Ok(())) = polled {
+            self.activity.flushed();
+        }
+        polled
     }
 
     fn poll_shutdown(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
@@ -262,8 +377,12 @@ async fn connection<I, S>(
     <S::ResBody as hyper::body::Body>::Error: Into<Box<dyn std::error::Error + Send + Sync>>,
 {
     // checked four times per shortest timeout: closes within 125 % of it
-    let tick =
-        (limits.header_read_timeout.min(limits.idle_timeout) / 4).max(Duration::from_millis(10));
+    let tick = (limits
+        .header_read_timeout
+        .min(limits.idle_timeout)
+        .min(limits.request_timeout)
+        / 4)
+    .max(Duration::from_millis(10));
     let mut conn = std::pin::pin!(conn);
     let mut closing = false;
     loop {
@@ -278,12 +397,24 @@ async fn connection<I, S>(
                 closing = true;
                 conn.as_mut().graceful_shutdown();
             }
-            _ = tokio::time::sleep(tick), if !closing => match activity.get() {
-                (Phase::Head, t) if t >= limits.header_read_timeout => {
+            // also while closing: a graceful close waits for the request in flight, which
+            // must not wait forever
+            _ = tokio::time::sleep(tick) => match (activity.stalled_write(), activity.get()) {
+                // an answer still being written: only the reader's progress counts
+                (Some(stalled), _) if stalled >= limits.request_timeout => {
+                    tracing::debug!("answer not read within the request timeout; disconnecting");
+                    return;
+                }
+                (Some(_), _) => {}
+                (None, (Phase::Head, t)) if t >= limits.header_read_timeout => {
                     tracing::debug!("request head not received within the header read timeout; disconnecting");
                     return;
                 }
-                (Phase::Idle, t) if t >= limits.idle_timeout => {
+                (None, (Phase::InFlight, t)) if t >= limits.request_timeout => {
+                    tracing::debug!("request not read and answered within the request timeout; disconnecting");
+                    return;
+                }
+                (None, (Phase::Idle, t)) if t >= limits.idle_timeout && !closing => {
                     closing = true;
                     conn.as_mut().graceful_shutdown();
                 }
