@@ -8,7 +8,7 @@ use sha2::{Digest, Sha256};
 
 use crate::{
     error::StartupError,
-    layout::{OP18_LEN, OPENPOSE18},
+    layout::{MAX_COORDINATE, OP18_LEN, OPENPOSE18},
     transforms::{MAX_LEVELS, PartSpec, intern},
 };
 
@@ -300,6 +300,11 @@ fn check_keypoints(rp: &RawPart) -> Result<(usize, usize), String> {
     }
 }
 
+/// Smallest `min_extent_px` a manifest may set: a pose narrower than a thousandth of a pixel
+/// has no usable frame (its scale would reach the subnormal range, where the inverse loses the
+/// model's precision).
+pub const MIN_EXTENT_FLOOR: f64 = 1e-3;
+
 /// Span, minimum observed keypoints and minimum extent are in range.
 fn check_numbers(rp: &RawPart) -> Result<(), String> {
     let n = rp.indices.len();
@@ -315,9 +320,9 @@ fn check_numbers(rp: &RawPart) -> Result<(), String> {
             rp.min_observed
         ));
     }
-    if !(rp.min_extent_px.is_finite() && rp.min_extent_px > 0.0) {
+    if !(MIN_EXTENT_FLOOR..=MAX_COORDINATE).contains(&rp.min_extent_px) {
         return Err(format!(
-            "min_extent_px must be a finite number > 0, got {}",
+            "min_extent_px must be a number in [{MIN_EXTENT_FLOOR}, {MAX_COORDINATE}] pixels, got {}",
             rp.min_extent_px
         ));
     }
@@ -524,6 +529,10 @@ mod tests {
         rejects(
             |v| v["parts"][1]["anchors"] = serde_json::json!([5, 5]),
             "anchors must be two distinct keypoints",
+        );
+        rejects(
+            |v| v["parts"][1]["min_extent_px"] = serde_json::json!(1e-300),
+            "min_extent_px must be a number in [0.001,",
         );
         rejects(
             |v| v["parts"][1]["anchors"] = serde_json::json!([2, 16]),

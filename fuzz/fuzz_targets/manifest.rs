@@ -16,7 +16,7 @@ use sdr_gain::{
     StartupError,
     core::{CompleteRequest, Pose},
     layout::{Keypoint, Layout, MAX_COORDINATE, OPENPOSE18},
-    manifest::{MAX_SPAN, Manifest},
+    manifest::{MAX_SPAN, MIN_EXTENT_FLOOR, Manifest},
     transforms::PartSpec,
 };
 use sdr_gain_fuzz::check_pipeline;
@@ -117,7 +117,7 @@ fuzz_target!(|data: &[u8]| {
         assert!(c != o && c < s.n() && o < s.n(), "anchors {:?}", s.anchors);
         assert!((1.0..=MAX_SPAN).contains(&s.span), "span {}", s.span);
         assert!((1..=s.n()).contains(&s.min_observed));
-        assert!(s.min_extent_px.is_finite() && s.min_extent_px > 0.0);
+        assert!((MIN_EXTENT_FLOOR..=MAX_COORDINATE).contains(&s.min_extent_px));
         if !s.radius_levels.is_empty() {
             assert_eq!(Some(&s.radius_levels), levels, "one set of radius levels");
             assert!(

@@ -338,8 +338,15 @@ pub fn check_pipeline(
                         let [xr, yr] = transforms::rotate([x, y], cos, sin, f.frame.centre);
                         let k = f.frame.scale;
                         let (u, v) = ((xr - f.frame.origin[0]) / k, (yr - f.frame.origin[1]) / k);
-                        let tol = 1e-9
-                            * (1.0 + f.frame.centre[0].abs() / k + f.frame.centre[1].abs() / k);
+                        // rounding of x = u·k + origin (rotated about the centre) is relative
+                        // to the magnitudes involved, which can dwarf a tiny scale k
+                        let big = f.frame.centre[0].abs()
+                            + f.frame.centre[1].abs()
+                            + f.frame.origin[0].abs()
+                            + f.frame.origin[1].abs()
+                            + x.abs()
+                            + y.abs();
+                        let tol = 1e-9 * (1.0 + big / k);
                         assert!(
                             (u - f64::from(out[j])).abs() <= tol
                                 && (v - f64::from(out[n + j])).abs() <= tol,
