@@ -108,6 +108,8 @@ class Sampler:
         self.xy, self.lab, self.vis, self.diag = xy[keep], labelled[keep], visible[keep], diag[keep]
         self.has_occluded = (self.lab & ~self.vis).any(1)
         self.patterns = M.real_patterns(self.lab)
+        if len(self.patterns) == 0:  # trained on complete persons only: the others' shapes
+            self.patterns = M.real_patterns(labelled)
         self.cfg, self.part, self.chunk = cfg, part, chunk
         self.rng = np.random.default_rng(cfg.seed)
         self.buf, self.pos = None, 0

@@ -36,6 +36,16 @@ def test_sampler_rows_hide_labelled_keypoints_and_target_only_them(real_poses):
     assert np.allclose(values * mask, values)  # missing entries are 0
 
 
+def test_complete_persons_only_still_get_real_pattern_rows(real_poses):
+    # the `complete-persons-only` ablation: no incomplete person is kept, so the "real COCO
+    # patterns" rows take the shapes of the persons given (not their data)
+    cfg = tiny_cfg(min_labelled=18, mix={"real": 1.0})
+    s = W.Sampler(real_poses.xy, real_poses.obs, real_poses.vis, cfg, chunk=512)
+    assert s.lab.all() and len(s.patterns) > 0
+    values, mask, truth, target, weight = (t.numpy() for t in s.batch(64))
+    assert (target.sum(1) > 0).all()
+
+
 def test_occluded_rows_observe_exactly_the_visible_keypoints(real_poses):
     has = real_poses.occluded().any(1)
     p = real_poses.subset(has)
