@@ -543,7 +543,7 @@ impl Core {
             .iter()
             .map(|m| Pose {
                 keypoints: (0..OP18_LEN)
-                    .map(|k| (!m.contains(&k)).then_some(PROBE[k]))
+                    .map(|k| (!m.contains(&k)).then_some(PROBE_POSE[k]))
                     .collect(),
             })
             .collect();
@@ -889,14 +889,14 @@ impl Core {
     }
 }
 
-/// The probe pose of [`Core::reload`]'s self-check: an upright person (OpenPose-18), 200 px
-/// tall.
-const PROBE: [[f64; 3]; OP18_LEN] = [
+/// An upright person (OpenPose-18 x, y, c; 200 px tall, from a COCO pose): the probe of
+/// [`Core::reload`]'s self-check, and the tests' standard pose.
+pub const PROBE_POSE: [[f64; 3]; OP18_LEN] = [
     [169.0, 345.0, 0.9],
     [149.5, 393.5, 0.9],
     [128.0, 398.0, 0.9],
     [121.0, 457.0, 0.8],
-    [118.0, 500.0, 0.8],
+    [115.0, 505.0, 0.7],
     [171.0, 389.0, 0.9],
     [185.0, 431.0, 0.8],
     [190.0, 470.0, 0.7],
@@ -909,7 +909,7 @@ const PROBE: [[f64; 3]; OP18_LEN] = [
     [162.0, 341.0, 0.9],
     [174.0, 339.0, 0.9],
     [150.0, 348.0, 0.8],
-    [180.0, 346.0, 0.8],
+    [184.0, 346.0, 0.8],
 ];
 
 /// Checks every rule a request must meet; the error names the field and the rule.

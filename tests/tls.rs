@@ -10,9 +10,7 @@ mod common;
 use std::{
     net::SocketAddr,
     path::{Path, PathBuf},
-    pin::Pin,
     sync::Arc,
-    task::{Context, Poll},
     time::Duration,
 };
 
@@ -157,31 +155,8 @@ async fn attempt(addr: SocketAddr, config: Arc<ClientConfig>) -> Option<String> 
     post(&mut tls).await
 }
 
-/// tonic's connector over TLS (`h2`).
-#[derive(Clone)]
-struct Connector {
-    addr: SocketAddr,
-    config: Arc<ClientConfig>,
-}
-
-impl tower_service::Service<http::Uri> for Connector {
-    type Response = hyper_util::rt::TokioIo<TlsStream<TcpStream>>;
-    type Error = std::io::Error;
-    type Future = Pin<Box<dyn Future<Output = Result<Self::Response, Self::Error>> + Send>>;
-
-    fn poll_ready(&mut self, _: &mut Context<'_>) -> Poll<Result<(), Self::Error>> {
-        Poll::Ready(Ok(()))
-    }
-
-    fn call(&mut self, _: http::Uri) -> Self::Future {
-        let (addr, config) = (self.addr, self.config.clone());
-        Box::pin(async move { Ok(hyper_util::rt::TokioIo::new(connect(addr, config).await?)) })
-    }
-}
-
 async fn grpc_call(addr: SocketAddr, config: Arc<ClientConfig>) -> Result<(), String> {
-    let channel = tonic::transport::Endpoint::from_static("http://localhost")
-        .connect_with_connector(Connector { addr, config })
+    let channel = common::channel_over(move || connect(addr, config.clone()))
         .await
         .map_err(|e| format!("connect: {e}"))?;
     PoseCompletionClient::new(channel)

@@ -5,12 +5,7 @@
 
 mod common;
 
-use std::{
-    path::PathBuf,
-    pin::Pin,
-    task::{Context, Poll},
-    time::Duration,
-};
+use std::time::Duration;
 
 use common::{TestConfig, pb_pose, pb_request, pose_json, start};
 use sdr_gain::{grpc::pb::pose_completion_client::PoseCompletionClient, server::Listeners};
@@ -19,29 +14,6 @@ use tokio::{
     io::{AsyncReadExt, AsyncWriteExt},
     net::UnixStream,
 };
-
-/// tonic's connector over a Unix socket.
-#[derive(Clone)]
-struct Unix(PathBuf);
-
-impl tower_service::Service<http::Uri> for Unix {
-    type Response = hyper_util::rt::TokioIo<UnixStream>;
-    type Error = std::io::Error;
-    type Future = Pin<Box<dyn Future<Output = Result<Self::Response, Self::Error>> + Send>>;
-
-    fn poll_ready(&mut self, _: &mut Context<'_>) -> Poll<Result<(), Self::Error>> {
-        Poll::Ready(Ok(()))
-    }
-
-    fn call(&mut self, _: http::Uri) -> Self::Future {
-        let path = self.0.clone();
-        Box::pin(async move {
-            Ok(hyper_util::rt::TokioIo::new(
-                UnixStream::connect(path).await?,
-            ))
-        })
-    }
-}
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn http_and_grpc_over_unix_sockets() {
@@ -76,8 +48,8 @@ async fn http_and_grpc_over_unix_sockets() {
     assert!(text.starts_with("HTTP/1.1 200"), "{text}");
     assert!(text.contains("\"imputed\""), "{text}");
 
-    let channel = tonic::transport::Endpoint::from_static("http://localhost")
-        .connect_with_connector(Unix(grpc.clone()))
+    let path = grpc.clone();
+    let channel = common::channel_over(move || UnixStream::connect(path.clone()))
         .await
         .unwrap();
     // a second server cannot take over a socket someone listens on

@@ -39,3 +39,44 @@ pub async fn channel(addr: SocketAddr) -> Channel {
 pub async fn grpc_client(addr: SocketAddr) -> PoseCompletionClient<Channel> {
     PoseCompletionClient::new(channel(addr).await)
 }
+
+/// tonic's connector over the connections a closure makes (TLS, Unix sockets).
+#[derive(Clone)]
+struct Connect<F>(F);
+
+impl<F, Fut, Io> tower_service::Service<http::Uri> for Connect<F>
+where
+    F: Fn() -> Fut,
+    Fut: std::future::Future<Output = std::io::Result<Io>> + Send + 'static,
+    Io: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin + Send + 'static,
+{
+    type Response = hyper_util::rt::TokioIo<Io>;
+    type Error = std::io::Error;
+    type Future = std::pin::Pin<
+        Box<dyn std::future::Future<Output = Result<Self::Response, Self::Error>> + Send>,
+    >;
+
+    fn poll_ready(
+        &mut self,
+        _: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<Result<(), Self::Error>> {
+        std::task::Poll::Ready(Ok(()))
+    }
+
+    fn call(&mut self, _: http::Uri) -> Self::Future {
+        let connecting = (self.0)();
+        Box::pin(async move { Ok(hyper_util::rt::TokioIo::new(connecting.await?)) })
+    }
+}
+
+/// A gRPC channel whose connections `connect` makes.
+pub async fn channel_over<F, Fut, Io>(connect: F) -> Result<Channel, tonic::transport::Error>
+where
+    F: Fn() -> Fut + Clone + Send + Sync + 'static,
+    Fut: std::future::Future<Output = std::io::Result<Io>> + Send + 'static,
+    Io: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin + Send + 'static,
+{
+    tonic::transport::Endpoint::from_static("http://localhost")
+        .connect_with_connector(Connect(connect))
+        .await
+}

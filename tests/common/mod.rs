@@ -14,7 +14,7 @@ pub mod process;
 pub mod raw_grpc;
 pub mod server;
 
-pub use clients::{channel, fresh_connection_client, grpc_client, http_client};
+pub use clients::{channel, channel_over, fresh_connection_client, grpc_client, http_client};
 pub use metrics::{metric, metric_of, metric_settles, metrics_until, scrape};
 pub use poses::{PERSON18, pb_copies, pb_pose, pb_request, person18_missing, pose_json};
 pub use server::{

@@ -3,27 +3,9 @@
 
 use sdr_gain::grpc::pb;
 
-/// A complete standing person in OpenPose-18 order (pixels), taken from a COCO pose.
-pub const PERSON18: [[f64; 3]; 18] = [
-    [169.0, 345.0, 0.9],
-    [149.5, 393.5, 0.9],
-    [128.0, 398.0, 0.9],
-    [121.0, 457.0, 0.8],
-    [115.0, 505.0, 0.7],
-    [171.0, 389.0, 0.9],
-    [185.0, 431.0, 0.8],
-    [190.0, 470.0, 0.7],
-    [133.0, 509.0, 0.9],
-    [130.0, 565.0, 0.8],
-    [128.0, 615.0, 0.8],
-    [160.0, 506.0, 0.9],
-    [164.0, 560.0, 0.8],
-    [166.0, 610.0, 0.7],
-    [162.0, 341.0, 0.9],
-    [174.0, 339.0, 0.9],
-    [150.0, 348.0, 0.8],
-    [184.0, 346.0, 0.8],
-];
+/// A complete standing person in OpenPose-18 order (pixels), taken from a COCO pose (the
+/// server's self-check probe too).
+pub const PERSON18: [[f64; 3]; 18] = sdr_gain::core::PROBE_POSE;
 
 /// PERSON18 with the given OpenPose-18 keypoints missing (null).
 pub fn person18_missing(missing: &[usize]) -> Vec<Option<[f64; 3]>> {
