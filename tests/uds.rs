@@ -15,6 +15,12 @@ use tokio::{
     net::UnixStream,
 };
 
+/// TCP listeners on loopback port 0, to add Unix sockets to.
+async fn loopback() -> Listeners {
+    let any = "127.0.0.1:0".parse().unwrap();
+    Listeners::bind(any, any, None).await.unwrap()
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn http_and_grpc_over_unix_sockets() {
     let dir = std::env::temp_dir().join(format!("sdr-gain-uds-{}", std::process::id()));
@@ -53,13 +59,7 @@ async fn http_and_grpc_over_unix_sockets() {
         .await
         .unwrap();
     // a second server cannot take over a socket someone listens on
-    let l = Listeners::bind(
-        "127.0.0.1:0".parse().unwrap(),
-        "127.0.0.1:0".parse().unwrap(),
-        None,
-    )
-    .await
-    .unwrap();
+    let l = loopback().await;
     let e = l.with_unix(None, Some(&grpc)).unwrap_err();
     assert!(e.to_string().contains("another process listens"), "{e}");
     assert!(grpc.exists(), "the live socket is left alone");
@@ -83,13 +83,7 @@ async fn http_and_grpc_over_unix_sockets() {
     // a path that holds a regular file is not taken over
     let file = dir.join("not-a-socket");
     std::fs::write(&file, "data").unwrap();
-    let l = Listeners::bind(
-        "127.0.0.1:0".parse().unwrap(),
-        "127.0.0.1:0".parse().unwrap(),
-        None,
-    )
-    .await
-    .unwrap();
+    let l = loopback().await;
     let e = l.with_unix(Some(&file), None).unwrap_err();
     assert!(
         e.to_string().contains("not-a-socket") && e.to_string().contains("not a socket"),
