@@ -8,6 +8,10 @@ differ (the proto changed, or the generator version did, without regenerating).
     python generate_stubs.py            # rewrite src/sdrgain_client/_pb/ from the proto
     python generate_stubs.py --check    # exit 1 if the committed stubs are not what it makes
 
+The gRPC module keeps only the client side (the `...Stub` classes): grpcio-tools also writes
+servicer base classes whose methods raise NotImplementedError and server registration helpers,
+which a client never uses.
+
 The proto is mapped to the virtual path sdrgain_client/_pb/sdrgain/v1/sdrgain.proto so that
 the generated imports are `sdrgain_client._pb...`, never a top-level `sdrgain` (the trainer's
 package name).
@@ -17,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import filecmp
+import re
 import shutil
 import sys
 import tempfile
@@ -45,9 +50,17 @@ def generate(out: Path) -> list[Path]:
     if protoc.main(args) != 0:
         raise SystemExit(f"protoc failed on {PROTO_ROOT / PROTO}")
     pkg = out / PACKAGE
+    for grpc_module in pkg.rglob("*_pb2_grpc.py"):
+        grpc_module.write_text(client_side(grpc_module.read_text()))
     for folder in [pkg, *(p for p in pkg.rglob("*") if p.is_dir())]:
         (folder / "__init__.py").write_text(INIT)
     return sorted(p.relative_to(out) for p in pkg.rglob("*") if p.is_file())
+
+
+def client_side(text: str) -> str:
+    """The generated gRPC module up to its first servicer class: imports and the stubs."""
+    cut = re.search(r"^class \w+Servicer\b", text, flags=re.MULTILINE)
+    return text if cut is None else text[: cut.start()].rstrip() + "\n"
 
 
 def differences() -> list[str]:

@@ -173,8 +173,9 @@ def rmse(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> dict:
 
 # ----------------------------------------------------------------------------- methods over the 36 columns
 
-class MatrixSampler:
-    """train.train's sampler over fixed rows (one part's columns), with per-coordinate masks."""
+class MatrixSampler(Sampler):
+    """train.train's sampler over fixed rows (one part's columns), with per-coordinate masks
+    (its own rows and masks; batching as train.Sampler's)."""
 
     def __init__(self, rows: np.ndarray, part: T.PartParams, cfg: TrainConfig, chunk: int):
         self.rows, self.part, self.cfg, self.chunk = rows, part, cfg, chunk
@@ -188,14 +189,6 @@ class MatrixSampler:
         keep = m.min(axis=1) < 1
         self.buf = (truth[keep].astype(np.float32), m[keep].astype(np.float32))
         self.pos = 0
-
-    def batch(self, size: int):
-        if self.buf is None or self.pos + size > len(self.buf[0]):
-            self.refill()
-        x, m = self.buf
-        sl = slice(self.pos, self.pos + size)
-        self.pos += size
-        return torch.from_numpy(x[sl]), torch.from_numpy(m[sl])
 
 
 def gain_per_part(rows: np.ndarray, S: Settings, overrides: dict, per_part: dict | None = None):
