@@ -1,5 +1,8 @@
 //! In-process stage benchmark: validation, preprocessing, inference, postprocessing and a
-//! whole completion, at 1, 8, 64, 512 and 4096 poses a call, on real held-out poses.
+//! whole completion, at 1, 8, 64, 512 and 4096 poses a call, on real held-out poses; and the
+//! same stages at 1 pose with an idle gap before every call (`IDLE_GAP`), as a server sees
+//! them under a moderate open-loop load: a hot loop keeps caches, branch predictors and the
+//! CPU's clock warm, which one call per millisecond does not.
 //!
 //! Run: `cargo bench --bench pipeline` (add `-- --quick` for a short pass, `-- --model
 //! models/sdr-gain-paper` for the paper model instead of the default one, `-- --json PATH`
@@ -28,6 +31,10 @@ use serde_json::json;
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 const BATCHES: [usize; 5] = [1, 8, 64, 512, 4096];
+
+/// The idle time before each call of the idle-gap cells (one call per ~millisecond, as at
+/// 1,000 req/s open loop).
+const IDLE_GAP: Duration = Duration::from_millis(1);
 
 /// The golden fixture file's cases, as far as the benchmark needs them.
 #[derive(Deserialize)]
@@ -83,6 +90,8 @@ fn request(poses: &[Pose], n: usize) -> CompleteRequest {
 struct Cell {
     stage: &'static str,
     batch: usize,
+    /// Calls with [`IDLE_GAP`] before each (else back to back).
+    idle: bool,
     times: Vec<Duration>,
 }
 
@@ -108,6 +117,22 @@ fn measure(budget: Duration, min_iters: usize, mut f: impl FnMut()) -> Vec<Durat
         times.push(t.elapsed());
     }
     times
+}
+
+/// Calls `f` `iters` times, each after sleeping `gap` (the thread leaves the CPU), timing
+/// only the calls.
+fn measure_idle(gap: Duration, iters: usize, mut f: impl FnMut()) -> Vec<Duration> {
+    for _ in 0..3 {
+        f();
+    }
+    (0..iters)
+        .map(|_| {
+            std::thread::sleep(gap);
+            let t = Instant::now();
+            f();
+            t.elapsed()
+        })
+        .collect()
 }
 
 fn core(model_dir: &std::path::Path, inline_max_poses: usize) -> Core {
@@ -171,82 +196,83 @@ fn main() {
     );
     println!("  times per call (one thread calls, one at a time); per pose = per call / batch");
 
+    let idle_iters = if quick { 200 } else { 1000 };
     let mut cells = Vec::new();
-    for &n in &BATCHES {
+    // (batch, idle gaps): every batch back to back, and 1 pose after idle gaps
+    let plan = BATCHES
+        .iter()
+        .map(|&n| (n, false))
+        .chain(std::iter::once((1, true)));
+    for (n, idle) in plan {
         let req = request(&poses, n);
-        let min = 20;
-        cells.push(Cell {
-            stage: "validate",
-            batch: n,
-            times: measure(budget, min, || validate(&req, 4096).expect("valid")),
-        });
-        cells.push(Cell {
-            stage: "preprocess",
-            batch: n,
-            times: measure(budget, min, || {
-                std::hint::black_box(batched.preprocess(&req));
-            }),
+        let mut cell = |stage: &'static str, f: &mut dyn FnMut()| {
+            let times = if idle {
+                measure_idle(IDLE_GAP, idle_iters, f)
+            } else {
+                measure(budget, 20, f)
+            };
+            cells.push(Cell {
+                stage,
+                batch: n,
+                idle,
+                times,
+            });
+        };
+        cell("validate", &mut || validate(&req, 4096).expect("valid"));
+        cell("preprocess", &mut || {
+            std::hint::black_box(batched.preprocess(&req));
         });
         let prepared = batched.preprocess(&req);
         let mut outputs: Vec<Vec<f32>> = vec![Vec::new(); sessions.parts.len()];
-        cells.push(Cell {
-            stage: "inference (1 thread, every part)",
-            batch: n,
-            times: measure(budget, min, || {
-                for ((s, rows), out) in sessions
-                    .parts
-                    .iter_mut()
-                    .zip(prepared.part_rows())
-                    .zip(outputs.iter_mut())
-                {
-                    out.clear();
-                    s.run_chunked(
-                        &rows.values,
-                        &rows.mask,
-                        rows.rows,
-                        defaults.max_batch,
-                        out,
-                        |_| {},
-                    )
-                    .expect("inference");
-                }
-            }),
+        cell("inference (1 thread, every part)", &mut || {
+            for ((s, rows), out) in sessions
+                .parts
+                .iter_mut()
+                .zip(prepared.part_rows())
+                .zip(outputs.iter_mut())
+            {
+                out.clear();
+                s.run_chunked(
+                    &rows.values,
+                    &rows.mask,
+                    rows.rows,
+                    defaults.max_batch,
+                    out,
+                    |_| {},
+                )
+                .expect("inference");
+            }
         });
-        cells.push(Cell {
-            stage: "postprocess",
-            batch: n,
-            times: measure(budget, min, || {
-                std::hint::black_box(
-                    batched
-                        .postprocess(&req, &prepared, &outputs)
-                        .expect("post"),
-                );
-            }),
+        cell("postprocess", &mut || {
+            std::hint::black_box(
+                batched
+                    .postprocess(&req, &prepared, &outputs)
+                    .expect("post"),
+            );
         });
-        cells.push(Cell {
-            stage: "complete (server default)",
-            batch: n,
-            times: measure(budget, min, || {
-                batched.complete_blocking(&req).expect("complete");
-            }),
+        cell("complete (server default)", &mut || {
+            batched.complete_blocking(&req).expect("complete");
         });
-        cells.push(Cell {
-            stage: "complete via inference thread",
-            batch: n,
-            times: measure(budget, min, || {
-                queued.complete_blocking(&req).expect("complete");
-            }),
+        cell("complete via inference thread", &mut || {
+            queued.complete_blocking(&req).expect("complete");
         });
     }
 
     println!();
     println!(
-        "| {:<33} | {:>5} | {:>12} | {:>12} | {:>11} | {:>11} | {:>12} |",
-        "stage", "batch", "call p50 µs", "call p99 µs", "pose p50 µs", "pose p99 µs", "poses/s p50"
+        "| {:<33} | {:>5} | {:>8} | {:>12} | {:>12} | {:>11} | {:>11} | {:>12} |",
+        "stage",
+        "batch",
+        "idle gap",
+        "call p50 µs",
+        "call p99 µs",
+        "pose p50 µs",
+        "pose p99 µs",
+        "poses/s p50"
     );
     println!(
-        "|{:-<35}|{:->7}|{:->14}|{:->14}|{:->13}|{:->13}|{:->14}|",
-        "", "", "", "", "", "", ""
+        "|{:-<35}|{:->7}|{:->10}|{:->14}|{:->14}|{:->13}|{:->13}|{:->14}|",
+        "", "", "", "", "", "", "", ""
     );
     let mut rows = Vec::new();
     for c in &cells {
@@ -254,9 +280,14 @@ fn main() {
         let us = |d: Duration| d.as_secs_f64() * 1e6;
         let rate = c.batch as f64 / p50.as_secs_f64();
         println!(
-            "| {:<33} | {:>5} | {:>12.2} | {:>12.2} | {:>11.3} | {:>11.3} | {:>12.0} |",
+            "| {:<33} | {:>5} | {:>8} | {:>12.2} | {:>12.2} | {:>11.3} | {:>11.3} | {:>12.0} |",
             c.stage,
             c.batch,
+            if c.idle {
+                format!("{} ms", IDLE_GAP.as_millis())
+            } else {
+                "—".into()
+            },
             us(p50),
             us(p99),
             us(p50) / c.batch as f64,
@@ -265,29 +296,56 @@ fn main() {
         );
         rows.push(json!({
             "stage": c.stage, "batch": c.batch, "iterations": c.times.len(),
+            "idle_gap_ms": if c.idle { IDLE_GAP.as_secs_f64() * 1e3 } else { 0.0 },
             "call_p50_us": us(p50), "call_p99_us": us(p99),
             "pose_p50_us": us(p50) / c.batch as f64, "pose_p99_us": us(p99) / c.batch as f64,
             "poses_per_s_p50": rate,
         }));
     }
-    let find = |stage: &str, batch: usize| {
+    let cell = |stage: &str, batch: usize, idle: bool| {
         cells
             .iter()
-            .find(|c| c.stage == stage && c.batch == batch)
-            .map(|c| c.quantile(0.5))
+            .find(|c| c.stage == stage && c.batch == batch && c.idle == idle)
     };
+    let find = |stage: &str, batch: usize| cell(stage, batch, false).map(|c| c.quantile(0.5));
+    let paper = model_dir.ends_with("sdr-gain-paper");
     println!();
     if let Some(d) = find("complete (server default)", 1) {
         let us = d.as_secs_f64() * 1e6;
+        // the paper model (the issue's "today's model") is held to 10 µs, the default model
+        // to its serving budget
+        let want = if paper { 10.0 } else { 20.0 };
         println!(
-            "target: completion of 1 pose ≤ 20 µs median: {us:.1} µs ({})",
-            verdict(us <= 20.0)
+            "target: completion of 1 pose ≤ {want} µs median: {us:.1} µs ({})",
+            verdict(us <= want)
+        );
+    }
+    let stage = "complete (server default)";
+    if let (Some(hot), Some(idle)) = (cell(stage, 1, false), cell(stage, 1, true)) {
+        let hot50 = hot.quantile(0.5).as_secs_f64() * 1e6;
+        let (idle50, idle99) = (
+            idle.quantile(0.5).as_secs_f64() * 1e6,
+            idle.quantile(0.99).as_secs_f64() * 1e6,
+        );
+        println!(
+            "target: 1 pose after {} ms idle, p50 ≤ 1.3 × the hot loop's p50 ({hot50:.1} µs): \
+             {idle50:.1} µs = {:.2} × ({})",
+            IDLE_GAP.as_millis(),
+            idle50 / hot50,
+            verdict(idle50 <= 1.3 * hot50)
+        );
+        println!(
+            "target: 1 pose after {} ms idle, p99 ≤ 2 × the hot loop's p50: {idle99:.1} µs = \
+             {:.2} × ({})",
+            IDLE_GAP.as_millis(),
+            idle99 / hot50,
+            verdict(idle99 <= 2.0 * hot50)
         );
     }
     if let Some(d) = find("inference (1 thread, every part)", 512) {
         // The serving budgets: the default model (whole pose, 256 × 4) ≥ 250 k poses/s; the
         // paper model's small generators ≥ 1 M.
-        let want = if model_dir.ends_with("sdr-gain-paper") {
+        let want = if paper {
             1e6
         } else {
             2.5e5
@@ -304,7 +362,8 @@ fn main() {
         "ort": model.ort_build_info,
         "settings": {"intra_op_threads": 1, "inference_threads": defaults.threads,
                      "max_batch": defaults.max_batch, "inline_max_poses": defaults.inline_max_poses,
-                     "cpus": cpus, "budget_ms_per_cell": budget.as_millis() as u64},
+                     "cpus": cpus, "budget_ms_per_cell": budget.as_millis() as u64,
+                     "idle_gap_ms": IDLE_GAP.as_secs_f64() * 1e3, "idle_iterations": idle_iters},
         "cells": rows,
     });
     if let Some(dir) = json_path.parent() {

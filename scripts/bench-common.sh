@@ -119,3 +119,17 @@ print("null" if v is None else v)
 PY
   fi
 }
+
+# oha, the third-party HTTP load generator the wire-gap comparison also uses (so the figures
+# do not rest on sdr-gain-load alone): this exact version, built from crates.io into
+# target/tools once (no TLS: the benchmark is plain HTTP on loopback). 1.17.0 does not
+# install with --locked (its lock names an actix-web release the registry no longer has). Sets OHA.
+OHA_VERSION=1.16.0
+OHA=target/tools/bin/oha
+bench_ensure_oha() {
+  if [ ! -x "$OHA" ] || [ "$("$OHA" --version 2>/dev/null | awk '{print $2}')" != "$OHA_VERSION" ]; then
+    echo "== cargo install oha $OHA_VERSION (once, into target/tools)"
+    cargo install --quiet --locked oha --version "=$OHA_VERSION" --no-default-features \
+      --root target/tools
+  fi
+}

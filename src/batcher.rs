@@ -238,6 +238,18 @@ impl Batcher {
         self.admitted.load(Ordering::Acquire)
     }
 
+    /// Refuses at once ([`Error::Overloaded`]) when `poses` more poses would not fit in the
+    /// queue now: the cheap check before a request's preprocessing, so that an overloaded
+    /// server spends nothing on work it will refuse. It reserves nothing; [`Batcher::submit`]
+    /// does, for the poses that need the model.
+    pub fn check_room(&self, poses: usize) -> Result<(), Error> {
+        let capacity = self.config.queue_capacity;
+        if self.admitted() + poses > capacity {
+            return Err(Error::Overloaded { capacity });
+        }
+        Ok(())
+    }
+
     /// Admits a job of `poses` poses or refuses it at once when the queue is full. A small
     /// job that finds nothing admitted runs here, on the caller's thread (see the module doc).
     pub fn submit(

@@ -722,6 +722,21 @@ impl Core {
     ) -> Result<(Prepared, Option<Admitted>), Error> {
         let started = Instant::now();
         validate(req, self.inner.max_poses)?;
+        // Admission before preprocessing: under overload, a request that cannot be admitted
+        // is refused before its transforms are computed (the reservation itself is made at
+        // submission, below, for the poses that need the model).
+        // A pose with every keypoint observed never needs the model, so it counts for nothing
+        // here; the rest are an upper bound of the poses submitted below.
+        let may_need_model = req
+            .poses
+            .iter()
+            .filter(|p| {
+                !p.keypoints
+                    .iter()
+                    .all(|k| layout::is_observed(k, req.min_confidence))
+            })
+            .count();
+        loaded.batcher().check_room(may_need_model)?;
         let prepared = Self::preprocess_on(loaded, req);
         self.inner
             .metrics

@@ -806,6 +806,7 @@ async fn over_capacity_is_refused_at_once_with_429() {
         async move { post(&url, &body).await }
     });
     tokio::time::sleep(Duration::from_millis(150)).await;
+    let preprocessed = preprocess_count(&server).await;
     let t = Instant::now();
     let (status, v) = post(&url, &body).await;
     assert_eq!(status, StatusCode::TOO_MANY_REQUESTS, "{v}");
@@ -814,6 +815,11 @@ async fn over_capacity_is_refused_at_once_with_429() {
         "refused at once, not queued"
     );
     assert_eq!(error_of(&v).0, "overloaded");
+    assert_eq!(
+        preprocess_count(&server).await,
+        preprocessed,
+        "refused before its preprocessing"
+    );
     // A pose with nothing missing needs no queue slot and is answered meanwhile.
     let (status, _) = post(&url, &json!({"poses": [pose_json(&[])]})).await;
     assert_eq!(status, StatusCode::OK);
@@ -987,6 +993,13 @@ async fn metrics_can_have_their_own_port() {
         .unwrap();
     assert_eq!(r.status(), StatusCode::NOT_FOUND, "only /metrics there");
     server.stop().await.unwrap();
+}
+
+async fn preprocess_count(server: &common::TestServer) -> f64 {
+    common::metric_of(
+        &common::scrape(server.http).await,
+        "sdr_gain_stage_duration_seconds_count{stage=\"preprocess\"}",
+    )
 }
 
 async fn inline_jobs(server: &common::TestServer) -> f64 {

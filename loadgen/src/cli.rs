@@ -103,6 +103,13 @@ pub struct Args {
     /// A name for this run, copied into the report (e.g. the scenario).
     #[arg(long, value_name = "NAME")]
     pub label: Option<String>,
+
+    /// http only: send every request with a layout the server does not know, so that it is
+    /// refused in validation (422) before preprocessing and inference; a 422 is then the
+    /// expected answer and counts as a success. The same bodies otherwise: this run is the
+    /// floor of the HTTP path that a completion is compared with.
+    #[arg(long)]
+    pub refused: bool,
 }
 
 /// Wire protocol of a run.
@@ -181,6 +188,8 @@ pub struct Settings {
     pub json: Option<PathBuf>,
     /// Run name.
     pub label: Option<String>,
+    /// Requests are meant to be refused in validation (`--refused`).
+    pub refused: bool,
 }
 
 impl Settings {
@@ -232,6 +241,12 @@ impl Settings {
                 a.duration.as_secs_f64()
             ));
         }
+        if a.refused && a.protocol != Protocol::Http {
+            return Err(format!(
+                "--refused: only with --protocol http (got {})",
+                a.protocol.name()
+            ));
+        }
         let poses = match a.poses {
             Some(p) => p,
             None => crate::poses::default_path().ok_or(
@@ -257,6 +272,7 @@ impl Settings {
             report_interval: a.report_interval,
             json: a.json,
             label: a.label,
+            refused: a.refused,
         })
     }
 }

@@ -96,15 +96,28 @@ fn pb_request(set: &PoseSet, k: usize, j: usize) -> pb::CompleteRequest {
     }
 }
 
-/// Encodes the bodies of a run for `protocol`, `k` poses per request.
-pub fn encode(set: &PoseSet, k: usize, protocol: Protocol) -> Result<Bodies, String> {
+/// The layout name `--refused` bodies carry: no layout of the service, so it refuses them.
+pub const REFUSED_LAYOUT: &str = "refused-by-validation";
+
+/// Encodes the bodies of a run for `protocol`, `k` poses per request; `refused` (HTTP): with
+/// [`REFUSED_LAYOUT`] instead of the poses' layout.
+pub fn encode(
+    set: &PoseSet,
+    k: usize,
+    protocol: Protocol,
+    refused: bool,
+) -> Result<Bodies, String> {
     let count = distinct_requests(set.poses.len(), k);
     let mut list = Vec::with_capacity(count);
     for j in 0..count {
         let body = match protocol {
             Protocol::Http => {
                 let req = JsonRequest {
-                    layout: set.layout.as_str(),
+                    layout: if refused {
+                        REFUSED_LAYOUT
+                    } else {
+                        set.layout.as_str()
+                    },
                     min_confidence: set.min_confidence,
                     poses: poses_of(set, k, j)
                         .map(|keypoints| JsonPose { keypoints })
@@ -159,7 +172,7 @@ mod tests {
 
     #[test]
     fn json_bodies_are_service_requests_cycling_through_the_poses() {
-        let b = encode(&set(5), 3, Protocol::Http).unwrap();
+        let b = encode(&set(5), 3, Protocol::Http, false).unwrap();
         assert_eq!(b.list.len(), 5);
         let second: CompleteRequest = parse_json(&b.list[1]).unwrap();
         assert_eq!(second.layout, Layout::Coco17);
@@ -174,9 +187,22 @@ mod tests {
     }
 
     #[test]
+    fn refused_bodies_differ_only_in_the_layout() {
+        let good = encode(&set(2), 1, Protocol::Http, false).unwrap();
+        let bad = encode(&set(2), 1, Protocol::Http, true).unwrap();
+        let text = String::from_utf8(bad.list[0].to_vec()).unwrap();
+        assert!(text.contains(REFUSED_LAYOUT), "{text}");
+        let swapped = String::from_utf8(good.list[0].to_vec())
+            .unwrap()
+            .replace("\"coco17\"", &format!("\"{REFUSED_LAYOUT}\""));
+        assert_eq!(text, swapped);
+        assert!(parse_json::<CompleteRequest>(&bad.list[0]).is_err());
+    }
+
+    #[test]
     fn protobuf_bodies_decode_to_the_same_poses() {
         let s = set(4);
-        let b = encode(&s, 2, Protocol::Grpc).unwrap();
+        let b = encode(&s, 2, Protocol::Grpc, false).unwrap();
         let req = pb::CompleteRequest::decode(b.list[1].clone()).unwrap();
         assert_eq!(req.layout, pb::Layout::Coco17 as i32);
         assert_eq!(req.poses.len(), 2);
@@ -184,7 +210,7 @@ mod tests {
         let missing = &req.poses[0].keypoints[1];
         assert_eq!((missing.x, missing.y, missing.c), (0.0, 0.0, 0.0));
 
-        let frames = encode(&s, 2, Protocol::GrpcStream).unwrap();
+        let frames = encode(&s, 2, Protocol::GrpcStream, false).unwrap();
         let frame = pb::CompleteStreamRequest::decode(frames.list[1].clone()).unwrap();
         assert_eq!(frame.frame_id, 0);
         assert_eq!(frame.request, Some(req));

@@ -93,6 +93,8 @@ pub struct HttpTarget {
     opened: Arc<AtomicU64>,
     /// Most time a TCP connect may take.
     connect_timeout: Duration,
+    /// The answer status that counts as a success (200, or 422 with `--refused`).
+    expect: StatusCode,
 }
 
 impl HttpTarget {
@@ -103,6 +105,7 @@ impl HttpTarget {
         max_connections: usize,
         connect_timeout: Duration,
         opened: Arc<AtomicU64>,
+        expect: StatusCode,
     ) -> Result<HttpTarget, String> {
         let host = HeaderValue::from_str(&url.authority)
             .map_err(|e| format!("--url: bad host {:?}: {e}", url.authority))?;
@@ -117,6 +120,7 @@ impl HttpTarget {
             slots: Semaphore::new(max_connections.clamp(1, Semaphore::MAX_PERMITS)),
             opened,
             connect_timeout,
+            expect,
         })
     }
 
@@ -195,7 +199,7 @@ impl Unary for HttpTarget {
             frame.map_err(Failure::transport)?;
         }
         self.put_idle(conn);
-        if status == StatusCode::OK {
+        if status == self.expect {
             Ok(())
         } else {
             Err(Failure::http_status(

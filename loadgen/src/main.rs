@@ -46,7 +46,12 @@ fn main() -> ExitCode {
         Ok(p) => p,
         Err(e) => return fail(BAD_INPUT, &e),
     };
-    let bodies = match encode::encode(&poses, settings.poses_per_request, settings.protocol) {
+    let bodies = match encode::encode(
+        &poses,
+        settings.poses_per_request,
+        settings.protocol,
+        settings.refused,
+    ) {
         Ok(b) => b,
         Err(e) => return fail(BAD_INPUT, &e),
     };

@@ -79,6 +79,8 @@ pub struct SettingsReport {
     pub request_bytes_mean: f64,
     /// Soak window length (s).
     pub report_interval_s: Option<f64>,
+    /// Requests sent to be refused in validation (`--refused`; a 422 is a success).
+    pub refused: bool,
 }
 
 /// Request counts (measured requests only).
@@ -210,12 +212,17 @@ pub fn table(r: &Report) -> String {
     };
     let _ = writeln!(
         out,
-        "sdr-gain-load{}: {} {load}, {} pose(s)/request, {} s (+{} s warm-up), {} thread(s) → {}",
+        "sdr-gain-load{}: {}{} {load}, {} pose(s)/request, {} s (+{} s warm-up), {} thread(s) → {}",
         r.label
             .as_deref()
             .map(|l| format!(" [{l}]"))
             .unwrap_or_default(),
         s.protocol.name(),
+        if s.refused {
+            " (refused in validation: 422 expected)"
+        } else {
+            ""
+        },
         s.poses_per_request,
         s.duration_s,
         s.warmup_s,

@@ -168,6 +168,11 @@ async fn drive(s: &Settings, shared: &Shared) -> Result<(), String> {
                 connections,
                 s.timeout,
                 shared.opened.clone(),
+                if s.refused {
+                    hyper::StatusCode::UNPROCESSABLE_ENTITY
+                } else {
+                    hyper::StatusCode::OK
+                },
             )?;
             drive_unary(Arc::new(target), s, shared).await
         }
@@ -292,6 +297,7 @@ fn report(s: &Settings, inputs: &Inputs, shared: &Shared, rss_report: Option<Rss
             distinct_requests: inputs.bodies.list.len(),
             request_bytes_mean: inputs.bodies.mean_bytes().round(),
             report_interval_s: s.report_interval.map(|d| d.as_secs_f64()),
+            refused: s.refused,
         },
         requests: Requests {
             scheduled: shared
