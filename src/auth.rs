@@ -3,7 +3,8 @@
 //! configured, every route needs one, sent as `authorization: Bearer <token>` or
 //! `x-api-key: <token>` (HTTP header or gRPC metadata); health and metrics stay open unless
 //! `--auth-health` / `--auth-metrics` say otherwise (probes and scrapers often carry no
-//! secrets). A presented token is hashed and compared with every configured token's hash
+//! secrets), and the demo page (`GET /demo`) is always open: it holds no data, and its calls
+//! to the API carry the token typed into it. A presented token is hashed and compared with every configured token's hash
 //! without an early exit, so the time taken says nothing about how much of it matched, or
 //! which token it was close to.
 
@@ -22,6 +23,9 @@ pub enum RouteKind {
     Health,
     /// Prometheus `/metrics`.
     Metrics,
+    /// A page that holds no data (`GET /demo`): a browser cannot send a token with a
+    /// navigation, and the API calls the page makes need one like any other.
+    Open,
 }
 
 /// The authentication policy of a server (cheap to clone).
@@ -115,6 +119,7 @@ impl Auth {
             RouteKind::Api => false,
             RouteKind::Health => !self.health,
             RouteKind::Metrics => !self.metrics,
+            RouteKind::Open => true,
         };
         if exempt {
             return Ok(());
@@ -221,6 +226,7 @@ mod tests {
         // health open, metrics not (as configured)
         assert!(ok(&[], RouteKind::Health).is_ok());
         assert!(ok(&[], RouteKind::Metrics).is_err());
+        assert!(ok(&[], RouteKind::Open).is_ok());
         // off: everything open
         assert!(Auth::off().check(RouteKind::Api, &headers(&[])).is_ok());
     }

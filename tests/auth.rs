@@ -86,9 +86,10 @@ async fn http_routes_need_an_accepted_token() {
             assert!(!text.contains(TOKEN), "{what}: the token is never echoed");
         }
     }
-    // health and metrics are open by default, the rest of the API is not
+    // health and metrics are open by default, the demo page always, the rest of the API is not
     for (path, status) in [
         ("/healthz", 200),
+        ("/demo", 200),
         ("/readyz", 200),
         ("/metrics", 200),
         ("/v1/models", 401),
@@ -125,6 +126,13 @@ async fn health_and_metrics_can_need_a_token_too() {
         let r = client.get(&url).bearer_auth(TOKEN).send().await.unwrap();
         assert_eq!(r.status(), 200, "{url}");
     }
+    // the demo page holds no data: open still (its calls to the API need the token)
+    let r = client
+        .get(format!("http://{}/demo", server.http))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
     // gRPC health too
     let channel = common::channel(server.grpc).await;
     let e = HealthClient::new(channel.clone())

@@ -641,6 +641,34 @@ async fn health_readiness_models_openapi_and_metrics() {
     server.stop().await.unwrap();
 }
 
+/// `GET /demo`: the page, with a policy that allows nothing from another origin.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn demo_page_is_served_with_its_content_security_policy() {
+    let server = start(TestConfig::default()).await;
+    let r = http_client().get(server.url("/demo")).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::OK);
+    let h = r.headers().clone();
+    assert_eq!(h["content-type"], "text/html; charset=utf-8");
+    assert_eq!(h["x-content-type-options"], "nosniff");
+    let csp = h["content-security-policy"].to_str().unwrap();
+    assert_eq!(csp, sdr_gain::http::demo::content_security_policy());
+    assert!(
+        csp.starts_with("default-src 'self'; script-src 'sha256-"),
+        "{csp}"
+    );
+    let (_, body) = answer("GET", &server.url("/demo"), r).await;
+    assert_eq!(String::from_utf8(body).unwrap(), sdr_gain::http::demo::PAGE);
+    let (_, index) = get(&server.url("/")).await;
+    let index: Value = serde_json::from_slice(&index).unwrap();
+    assert!(
+        index["endpoints"]
+            .as_array()
+            .unwrap()
+            .contains(&json!("GET /demo"))
+    );
+    server.stop().await.unwrap();
+}
+
 /// The OpenAPI document (`docs/openapi.json`) names every route of the API and no other, is
 /// served with the package's version, and every answer it documents is checked against a
 /// live one (status, content type, body schema): 200, 400, 413, 415 and 422 on an idle
@@ -754,7 +782,14 @@ async fn openapi_document_matches_every_route() {
                 .map_or(json!({}), |(_, b)| b.clone());
             post(&url, &body).await.0
         };
-        assert_eq!(status, StatusCode::UNAUTHORIZED, "{method} {route}");
+        // a route open to everyone (`security: [{}]`: the demo page) answers without one
+        let open = api().doc()["paths"][&route][method.to_lowercase()]["security"] == json!([{}]);
+        let want = if open {
+            StatusCode::OK
+        } else {
+            StatusCode::UNAUTHORIZED
+        };
+        assert_eq!(status, want, "{method} {route}");
     }
     // ... and the admin route, with the token: a reload, a body that is not JSON, a refusal
     let url = server.url("/v1/admin/reload");

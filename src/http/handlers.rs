@@ -1,5 +1,6 @@
 //! The route handlers of the HTTP API: `/v1/complete`, `/v1/openpose`, `/v1/models`,
-//! health, readiness, metrics, the OpenAPI document, the index and the fallbacks. Every
+//! health, readiness, metrics, the OpenAPI document, the index and the fallbacks (the demo
+//! page: `super::demo`). Every
 //! failure goes through [`fail`].
 
 use axum::{
@@ -189,7 +190,7 @@ pub(super) async fn index(State(state): State<AppState>) -> Response {
         "version": env!("CARGO_PKG_VERSION"),
         "model": state.core.info().id,
         "endpoints": ["POST /v1/complete", "POST /v1/openpose", "GET /v1/models", "GET /healthz",
-                      "GET /readyz", "GET /metrics", "GET /openapi.json"],
+                      "GET /readyz", "GET /metrics", "GET /openapi.json", "GET /demo"],
     }))
 }
 

@@ -1,9 +1,10 @@
 //! HTTP front end (axum): the JSON API, health, readiness, metrics and the OpenAPI document.
 //!
 //! `handlers` answers the routes, [`openpose`] adapts OpenPose documents, [`openapi`] serves
-//! the API description, [`serve`] is the accept loop with the connection limits. Here: the router, the request-id and metrics middleware, and the one
+//! the API description, [`demo`] the demo page, [`serve`] is the accept loop with the connection limits. Here: the router, the request-id and metrics middleware, and the one
 //! failure path (`fail`) that every error response goes through.
 
+pub mod demo;
 mod handlers;
 pub mod openapi;
 pub mod openpose;
@@ -33,7 +34,7 @@ use crate::{
 
 /// Every route of the API (each one is in `docs/openapi.json`); their latency and outcomes
 /// are recorded.
-pub const ROUTES: [&str; 9] = [
+pub const ROUTES: [&str; 10] = [
     "/v1/complete",
     "/v1/openpose",
     "/v1/models",
@@ -42,6 +43,7 @@ pub const ROUTES: [&str; 9] = [
     "/readyz",
     "/metrics",
     "/openapi.json",
+    "/demo",
     "/",
 ];
 
@@ -61,7 +63,7 @@ struct AppState {
 }
 
 /// The API router: `/v1/complete`, `/v1/openpose`, `/v1/models`, `/healthz`, `/readyz`,
-/// `/metrics`, `/openapi.json`.
+/// `/metrics`, `/openapi.json`, `/demo`.
 pub fn router(core: Core, max_body_bytes: usize, auth: Auth, reloader: Option<Reloader>) -> Router {
     let routes: HashMap<&'static str, RouteMetrics> = ROUTES
         .iter()
@@ -88,6 +90,7 @@ pub fn router(core: Core, max_body_bytes: usize, auth: Auth, reloader: Option<Re
         .route("/readyz", get(handlers::readyz))
         .route("/metrics", get(handlers::metrics))
         .route("/openapi.json", get(handlers::openapi_json))
+        .route("/demo", get(demo::page))
         .route("/", get(handlers::index))
         // auth inside track: a refused request is recorded on its route
         .route_layer(middleware::from_fn_with_state(state.clone(), authenticate))
@@ -163,7 +166,7 @@ async fn track(State(state): State<AppState>, req: Request, next: Next) -> Respo
 }
 
 /// Refuses a request without an accepted token (when authentication is on); health and
-/// metrics routes by the policy's exemptions.
+/// metrics routes by the policy's exemptions; the demo page never.
 async fn authenticate(State(state): State<AppState>, req: Request, next: Next) -> Response {
     let kind = match req
         .extensions()
@@ -172,6 +175,7 @@ async fn authenticate(State(state): State<AppState>, req: Request, next: Next) -
     {
         Some("/healthz" | "/readyz") => RouteKind::Health,
         Some("/metrics") => RouteKind::Metrics,
+        Some("/demo") => RouteKind::Open,
         _ => RouteKind::Api,
     };
     match state.auth.check(kind, req.headers()) {
