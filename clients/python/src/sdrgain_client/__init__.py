@@ -11,7 +11,8 @@ supervision ``KeyPoints``, an MMPose ``PoseDataSample`` / ``pred_instances`` or 
 frame dict (see `sdrgain_client.inputs`). `complete_stream()` takes a camera's frames and
 gives one answer per frame, in order. `AsyncClient` is the asyncio twin. A server with
 authentication on needs ``token=`` (default: the ``SDR_GAIN_TOKEN`` environment variable).
-Errors are the typed exceptions of `sdrgain_client.errors`.
+Errors are the typed exceptions of `sdrgain_client.errors`. `sdrgain_client.render` draws a
+completion as a picture (Pillow: the ``render`` extra; also ``sdr-gain-client render``).
 """
 
 from .client import AsyncClient, Client
@@ -27,13 +28,14 @@ from .errors import (
     UnavailableError,
 )
 from .inputs import Frame, to_frame
-from .layouts import BODY25, COCO17, KEYPOINT_NAMES, LAYOUTS, OPENPOSE18, Layout
+from .layouts import BODY25, BONES, COCO17, KEYPOINT_NAMES, LAYOUTS, OPENPOSE18, Layout
 from .result import Completion, PartStatus
 
 __version__ = "0.1.0"
 
 __all__ = [
     "BODY25",
+    "BONES",
     "COCO17",
     "KEYPOINT_NAMES",
     "LAYOUTS",

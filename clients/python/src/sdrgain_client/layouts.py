@@ -53,3 +53,31 @@ def layout_for(count: int) -> Layout:
             return layout
     sizes = ", ".join(f"{name} {len(names)}" for name, names in KEYPOINT_NAMES.items())
     raise ValueError(f"keypoints: {count} keypoints per pose match no layout ({sizes})")
+
+
+_LIMBS: Final = (
+    ("nose", "l_eye"), ("l_eye", "l_ear"), ("nose", "r_eye"), ("r_eye", "r_ear"),
+    ("l_shoulder", "l_elbow"), ("l_elbow", "l_wrist"), ("r_shoulder", "r_elbow"),
+    ("r_elbow", "r_wrist"), ("l_hip", "l_knee"), ("l_knee", "l_ankle"), ("r_hip", "r_knee"),
+    ("r_knee", "r_ankle"),
+)  # fmt: skip
+_NECK: Final = (("neck", "nose"), ("neck", "l_shoulder"), ("neck", "r_shoulder"))
+_BONE_NAMES: Final[dict[Layout, tuple[tuple[str, str], ...]]] = {
+    "openpose18": (*_LIMBS, *_NECK, ("neck", "l_hip"), ("neck", "r_hip")),
+    "coco17": (
+        *_LIMBS, ("l_shoulder", "r_shoulder"), ("l_shoulder", "l_hip"), ("r_shoulder", "r_hip"),
+        ("l_hip", "r_hip"), ("l_ear", "l_shoulder"), ("r_ear", "r_shoulder"),
+    ),
+    "body25": (
+        *_LIMBS, *_NECK, ("neck", "mid_hip"), ("mid_hip", "l_hip"), ("mid_hip", "r_hip"),
+        ("l_ankle", "l_heel"), ("l_ankle", "l_big_toe"), ("l_big_toe", "l_small_toe"),
+        ("r_ankle", "r_heel"), ("r_ankle", "r_big_toe"), ("r_big_toe", "r_small_toe"),
+    ),
+}  # fmt: skip
+
+BONES: Final[dict[Layout, tuple[tuple[int, int], ...]]] = {
+    layout: tuple((names.index(a), names.index(b)) for a, b in _BONE_NAMES[layout])
+    for layout, names in KEYPOINT_NAMES.items()
+}
+"""The skeleton of every layout: pairs of keypoint indices joined by a bone (what
+`sdrgain_client.render` and the service's demo page, ``GET /demo``, draw)."""
