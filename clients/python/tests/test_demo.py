@@ -15,6 +15,7 @@ import json
 import os
 import re
 import shutil
+import socket
 import subprocess
 import tempfile
 import threading
@@ -41,8 +42,11 @@ class Page:
     """One Chromium tab over the DevTools protocol: commands answered in order, events kept."""
 
     def __init__(self, ws_url: str) -> None:
-        # no Origin header: Chromium refuses DevTools connections from other origins
-        self.ws = websocket.create_connection(ws_url, timeout=30, suppress_origin=True)
+        # no Origin header: Chromium refuses DevTools connections from other origins; our own
+        # socket, so that a proxy of the environment is never asked for loopback
+        host, port = ws_url.split("/")[2].rsplit(":", 1)
+        sock = socket.create_connection((host, int(port)), timeout=30)
+        self.ws = websocket.create_connection(ws_url, timeout=30, suppress_origin=True, socket=sock)
         self.next_id = 0
         self.events: list[dict[str, Any]] = []
 
@@ -107,7 +111,8 @@ def page(server: Server) -> Iterator[Page]:
     # --no-sandbox: CI runs as root, where Chromium's sandbox cannot start
     browser = subprocess.Popen(
         [_chromium(), "--headless=new", "--no-sandbox", "--disable-gpu", "--no-first-run",
-         "--disable-extensions", "--disable-background-networking", "--remote-debugging-port=0",
+         "--disable-extensions", "--disable-background-networking", "--no-proxy-server",
+         "--remote-debugging-port=0",
          f"--user-data-dir={profile}", f"--window-size={WIDTH},{HEIGHT}", "about:blank"],
         stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
         env={**os.environ, "HOME": profile},
@@ -128,7 +133,8 @@ def page(server: Server) -> Iterator[Page]:
         # the rest of its output is read away, so that a full pipe never blocks it
         stderr = browser.stderr
         threading.Thread(target=lambda: [None for _ in stderr], daemon=True).start()
-        with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=10) as r:
+        direct = urllib.request.build_opener(urllib.request.ProxyHandler({}))
+        with direct.open(f"http://127.0.0.1:{port}/json/list", timeout=10) as r:
             targets = json.load(r)
         target = next(t for t in targets if t["type"] == "page")
         tab = Page(target["webSocketDebuggerUrl"])

@@ -127,7 +127,8 @@ def test_the_command_renders_a_request_over_an_image(server: Server, tmp_path: P
 
 
 def test_the_command_draws_an_answer_offline(server: Server, tmp_path: Path) -> None:
-    answer = httpx.post(f"{server.http}/v1/complete", json=REQUEST, timeout=10).json()
+    sent = httpx.post(f"{server.http}/v1/complete", json=REQUEST, timeout=10, trust_env=False)
+    answer = sent.json()
     path = tmp_path / "answer.json"
     path.write_text(json.dumps(answer))
     out = tmp_path / "answer.png"
