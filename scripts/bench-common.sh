@@ -122,14 +122,14 @@ PY
 
 # oha, the third-party HTTP load generator the wire-gap comparison also uses (so the figures
 # do not rest on sdr-gain-load alone): this exact version, built from crates.io into
-# target/tools once (no TLS: the benchmark is plain HTTP on loopback). 1.17.0 does not
+# target/tools once (its default features: it does not build without TLS). 1.17.0 does not
 # install with --locked (its lock names an actix-web release the registry no longer has). Sets OHA.
 OHA_VERSION=1.16.0
 OHA=target/tools/bin/oha
 bench_ensure_oha() {
   if [ ! -x "$OHA" ] || [ "$("$OHA" --version 2>/dev/null | awk '{print $2}')" != "$OHA_VERSION" ]; then
     echo "== cargo install oha $OHA_VERSION (once, into target/tools)"
-    cargo install --quiet --locked oha --version "=$OHA_VERSION" --no-default-features \
-      --root target/tools
+    cargo install --quiet --locked oha --version "=$OHA_VERSION" --root target/tools \
+      --target-dir target/tools-build
   fi
 }

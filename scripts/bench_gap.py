@@ -20,8 +20,11 @@ TARGET_P50_US, TARGET_P99_US, TARGET_CLOSED = 30.0, 100.0, 0.8
 
 def bodies(golden: Path, out: Path) -> None:
     case = json.loads(golden.read_text())["cases"][0]
-    body = {"layout": case["layout"], "min_confidence": case["min_confidence"],
-            "poses": [{"keypoints": case["keypoints"]}]}
+    body = {
+        "layout": case["layout"],
+        "min_confidence": case["min_confidence"],
+        "poses": [{"keypoints": case["keypoints"]}],
+    }
     (out / "body-200.json").write_text(json.dumps(body))
     (out / "body-422.json").write_text(json.dumps({**body, "layout": REFUSED_LAYOUT}))
 
@@ -29,17 +32,24 @@ def bodies(golden: Path, out: Path) -> None:
 def oha(report: dict) -> dict:
     """p50/p99 (µs), answers per second and statuses of an oha JSON report."""
     pct = report["latencyPercentiles"]
-    return {"p50_us": pct["p50"] * 1e6, "p99_us": pct["p99"] * 1e6,
-            "per_s": report["summary"]["requestsPerSec"],
-            "statuses": report.get("statusCodeDistribution", {}),
-            "errors": sum(report.get("errorDistribution", {}).values())}
+    return {
+        "p50_us": pct["p50"] * 1e6,
+        "p99_us": pct["p99"] * 1e6,
+        "per_s": report["summary"]["requestsPerSec"],
+        "statuses": report.get("statusCodeDistribution", {}),
+        "errors": sum(report.get("errorDistribution", {}).values()),
+    }
 
 
 def load(report: dict) -> dict:
     """The same from a sdr-gain-load report."""
-    return {"p50_us": report["latency_us"]["p50"], "p99_us": report["latency_us"]["p99"],
-            "per_s": report["achieved"]["ok_per_s"], "statuses": {},
-            "errors": report["requests"]["errors"]}
+    return {
+        "p50_us": report["latency_us"]["p50"],
+        "p99_us": report["latency_us"]["p99"],
+        "per_s": report["achieved"]["ok_per_s"],
+        "statuses": {},
+        "errors": report["requests"]["errors"],
+    }
 
 
 def read(out: Path, name: str) -> dict | None:
@@ -56,63 +66,75 @@ def read(out: Path, name: str) -> dict | None:
     return r
 
 
-def spread(values: list[float]) -> str:
-    """median [min–max] over the repeats."""
+def spread(values: list[float], unit: str = "") -> str:
+    """median [min-max] over the repeats."""
     if not values:
         return "?"
     med = statistics.median(values)
-    return f"{med:.0f}" if len(values) == 1 else f"{med:.0f} [{min(values):.0f}–{max(values):.0f}]"
+    if len(values) == 1:
+        return f"{med:.0f}{unit}"
+    return f"{med:.0f}{unit} [{min(values):.0f}-{max(values):.0f}]"
+
+
+def pairs(out: Path, repeat: int, stem: str) -> tuple[list[tuple[dict, dict]], int]:
+    """(422 run, completion run) of every repeat that has both, and their errors."""
+    found, errors = [], 0
+    for rep in range(1, repeat + 1):
+        r422, r200 = read(out, f"gap-{rep}-{stem}-422"), read(out, f"gap-{rep}-{stem}-200")
+        if r422 and r200:
+            found.append((r422, r200))
+            errors += r422["errors"] + r200["errors"]
+    return found, errors
+
+
+def verdict(value: float | None, ok: bool) -> str:
+    return "?" if value is None else ("yes" if ok else "no")
 
 
 def table(out: Path, repeat: int, rates: list[str], connections: str) -> None:
     rows, record = [], []
-    for tool in ("load", "oha"):
-        name = {"load": "sdr-gain-load", "oha": "oha"}[tool]
+    for tool, name in (("load", "sdr-gain-load"), ("oha", "oha")):
         for rate in rates:
-            gaps50, gaps99, base50, base99, done50, done99, bad = [], [], [], [], [], [], 0
-            for rep in range(1, repeat + 1):
-                r422 = read(out, f"gap-{rep}-{tool}-open{rate}-422")
-                r200 = read(out, f"gap-{rep}-{tool}-open{rate}-200")
-                if not r422 or not r200:
-                    continue
-                bad += r422["errors"] + r200["errors"]
-                base50.append(r422["p50_us"]); base99.append(r422["p99_us"])
-                done50.append(r200["p50_us"]); done99.append(r200["p99_us"])
-                gaps50.append(r200["p50_us"] - r422["p50_us"])
-                gaps99.append(r200["p99_us"] - r422["p99_us"])
-            g50 = statistics.median(gaps50) if gaps50 else None
-            g99 = statistics.median(gaps99) if gaps99 else None
-            rows.append((f"{name}, open {rate}/s, p50 (µs)", spread(base50), spread(done50),
-                         spread(gaps50), f"<= {TARGET_P50_US:.0f}",
-                         "?" if g50 is None else ("yes" if g50 <= TARGET_P50_US else "no"), bad))
-            rows.append((f"{name}, open {rate}/s, p99 (µs)", spread(base99), spread(done99),
-                         spread(gaps99), f"<= {TARGET_P99_US:.0f}",
-                         "?" if g99 is None else ("yes" if g99 <= TARGET_P99_US else "no"), bad))
-            record.append({"tool": name, "rate": float(rate), "p50_422_us": base50,
-                           "p50_200_us": done50, "p99_422_us": base99, "p99_200_us": done99,
-                           "gap_p50_us": gaps50, "gap_p99_us": gaps99, "errors": bad})
-        ratios, base, done, bad = [], [], [], 0
-        for rep in range(1, repeat + 1):
-            r422 = read(out, f"gap-{rep}-{tool}-closed-422")
-            r200 = read(out, f"gap-{rep}-{tool}-closed-200")
-            if not r422 or not r200:
-                continue
-            bad += r422["errors"] + r200["errors"]
-            base.append(r422["per_s"]); done.append(r200["per_s"])
-            ratios.append(r200["per_s"] / r422["per_s"])
+            found, bad = pairs(out, repeat, f"{tool}-open{rate}")
+            entry = {"tool": name, "rate": float(rate), "errors": bad}
+            for q, target in (("p50", TARGET_P50_US), ("p99", TARGET_P99_US)):
+                base = [a[f"{q}_us"] for a, _ in found]
+                done = [b[f"{q}_us"] for _, b in found]
+                gaps = [d - b for b, d in zip(base, done, strict=True)]
+                gap = statistics.median(gaps) if gaps else None
+                ok = gap is not None and gap <= target
+                what = f"{name}, open {rate}/s, {q} (us)"
+                rows.append((what, spread(base), spread(done), spread(gaps), f"<= {target:.0f}", verdict(gap, ok), bad))
+                entry |= {f"{q}_422_us": base, f"{q}_200_us": done, f"gap_{q}_us": gaps}
+            record.append(entry)
+        found, bad = pairs(out, repeat, f"{tool}-closed")
+        base = [a["per_s"] for a, _ in found]
+        done = [b["per_s"] for _, b in found]
+        ratios = [d / b for b, d in zip(base, done, strict=True)]
         ratio = statistics.median(ratios) if ratios else None
-        rows.append((f"{name}, closed {connections} conn. (req/s)", spread(base), spread(done),
-                     "?" if ratio is None else f"{ratio:.2f} × [{min(ratios):.2f}–{max(ratios):.2f}]",
-                     f">= {TARGET_CLOSED} ×",
-                     "?" if ratio is None else ("yes" if ratio >= TARGET_CLOSED else "no"), bad))
-        record.append({"tool": name, "closed_connections": int(connections), "per_s_422": base,
-                       "per_s_200": done, "ratio": ratios, "errors": bad})
+        shown = "?" if ratio is None else f"{ratio:.2f} x [{min(ratios):.2f}-{max(ratios):.2f}]"
+        ok = ratio is not None and ratio >= TARGET_CLOSED
+        what = f"{name}, closed {connections} conn. (req/s)"
+        rows.append((what, spread(base), spread(done), shown, f">= {TARGET_CLOSED} x", verdict(ratio, ok), bad))
+        record.append(
+            {
+                "tool": name,
+                "closed_connections": int(connections),
+                "per_s_422": base,
+                "per_s_200": done,
+                "ratio": ratios,
+                "errors": bad,
+            }
+        )
     head = ("what", "422 path", "completion", "gap", "target", "met?", "errors")
-    widths = [max(len(str(r[i])) for r in rows + [head]) for i in range(len(head))]
-    print(f"wire gap: 1 pose per request, HTTP, median [min–max] over {repeat} run(s); "
-          "open loop 64 connections (oha: --latency-correction)")
-    for r in [head, tuple("-" * w for w in widths)] + rows:
-        print("  ".join(str(v).ljust(w) for v, w in zip(r, widths)))
+    lines = [head, *rows]
+    widths = [max(len(str(r[i])) for r in lines) for i in range(len(head))]
+    print(
+        f"wire gap: 1 pose per request, HTTP, median [min-max] over {repeat} run(s); "
+        "open loop 64 connections (oha: --latency-correction)"
+    )
+    for r in [head, tuple("-" * w for w in widths), *rows]:
+        print("  ".join(str(v).ljust(w) for v, w in zip(r, widths, strict=True)))
     (out / "gap.json").write_text(json.dumps({"repeat": repeat, "rows": record}, indent=2) + "\n")
 
 
@@ -122,8 +144,10 @@ def main(argv: list[str]) -> None:
         bodies(Path(argv[2]), Path(argv[3]))
     elif cmd == "oha-line":
         r = oha(json.loads(Path(argv[2]).read_text()))
-        print(f"p50 {r['p50_us']:.0f} us  p99 {r['p99_us']:.0f} us  {r['per_s']:.0f} req/s  "
-              f"statuses {r['statuses']}  errors {r['errors']}")
+        print(
+            f"p50 {r['p50_us']:.0f} us  p99 {r['p99_us']:.0f} us  {r['per_s']:.0f} req/s  "
+            f"statuses {r['statuses']}  errors {r['errors']}"
+        )
     elif cmd == "table":
         table(Path(argv[2]), int(argv[3]), argv[4].split(), argv[5])
     else:
