@@ -53,6 +53,10 @@ pub enum Error {
     /// No such route.
     #[error("no route {0}")]
     NotFound(String),
+    /// The Open Inference Protocol names a model (or version) this server does not serve;
+    /// the message says which one it serves.
+    #[error("{0}")]
+    ModelNotFound(String),
     /// The model or the server failed; the message says where.
     #[error("internal error: {0}")]
     Internal(String),
@@ -78,8 +82,19 @@ impl Error {
             Error::ShuttingDown => StatusCode::SERVICE_UNAVAILABLE,
             Error::DeadlineExceeded => StatusCode::GATEWAY_TIMEOUT,
             Error::Unauthenticated(_) => StatusCode::UNAUTHORIZED,
-            Error::NotFound(_) => StatusCode::NOT_FOUND,
+            Error::NotFound(_) | Error::ModelNotFound(_) => StatusCode::NOT_FOUND,
             Error::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+        }
+    }
+
+    /// HTTP status for this error on the Open Inference Protocol's routes (`/v2`): a bad
+    /// request is 400 there (the protocol has no 415 or 422); the rest as [`Error::http_status`].
+    pub fn oip_http_status(&self) -> StatusCode {
+        match self {
+            Error::InvalidArgument { .. }
+            | Error::InvalidJson(_)
+            | Error::UnsupportedMediaType(_) => StatusCode::BAD_REQUEST,
+            other => other.http_status(),
         }
     }
 
@@ -95,6 +110,7 @@ impl Error {
             Error::DeadlineExceeded => tonic::Code::DeadlineExceeded,
             Error::Unauthenticated(_) => tonic::Code::Unauthenticated,
             Error::NotFound(_) => tonic::Code::Unimplemented,
+            Error::ModelNotFound(_) => tonic::Code::NotFound,
             Error::Internal(_) => tonic::Code::Internal,
         }
     }
@@ -111,6 +127,7 @@ impl Error {
             Error::DeadlineExceeded => "deadline_exceeded",
             Error::Unauthenticated(_) => "unauthenticated",
             Error::NotFound(_) => "not_found",
+            Error::ModelNotFound(_) => "model_not_found",
             Error::Internal(_) => "internal",
         }
     }
@@ -122,7 +139,8 @@ impl Error {
             | Error::InvalidJson(_)
             | Error::PayloadTooLarge { .. }
             | Error::UnsupportedMediaType(_)
-            | Error::NotFound(_) => "invalid",
+            | Error::NotFound(_)
+            | Error::ModelNotFound(_) => "invalid",
             Error::Overloaded { .. } => "overloaded",
             Error::ShuttingDown => "shutting_down",
             Error::DeadlineExceeded => "deadline_exceeded",
@@ -164,9 +182,26 @@ impl From<&Error> for ErrorBody {
     }
 }
 
-impl IntoResponse for Error {
-    fn into_response(self) -> Response {
-        let mut response = (self.http_status(), Json(ErrorBody::from(&self))).into_response();
+/// JSON error body of the Open Inference Protocol's routes: `{"error": "..."}`.
+#[derive(Debug, Serialize)]
+pub struct OipErrorBody {
+    /// The error's message, naming the field and the rule where there is one.
+    pub error: String,
+}
+
+impl Error {
+    /// The response of this error on the Open Inference Protocol's routes: its status
+    /// ([`Error::oip_http_status`]), `{"error": "..."}`, and the headers of every error answer.
+    pub fn into_oip_response(self) -> Response {
+        let body = OipErrorBody {
+            error: self.to_string(),
+        };
+        let response = (self.oip_http_status(), Json(body)).into_response();
+        self.with_headers(response)
+    }
+
+    /// Adds the headers an error answer carries (`WWW-Authenticate`, `Retry-After`).
+    fn with_headers(&self, mut response: Response) -> Response {
         if matches!(self, Error::Unauthenticated(_)) {
             // RFC 6750: the scheme the route wants
             response.headers_mut().insert(
@@ -182,6 +217,13 @@ impl IntoResponse for Error {
             );
         }
         response
+    }
+}
+
+impl IntoResponse for Error {
+    fn into_response(self) -> Response {
+        let response = (self.http_status(), Json(ErrorBody::from(&self))).into_response();
+        self.with_headers(response)
     }
 }
 

@@ -5,7 +5,8 @@
 //! [`layout`] (layouts and conversions), [`transforms`] (the preprocessing contract, f64),
 //! [`manifest`] (model manifest and digests), [`model`] (ONNX Runtime sessions),
 //! [`batcher`] (bounded queue and inference threads), [`core`] (the shared inference core),
-//! [`http`] and [`grpc`] (the front ends, one folder each), [`json`] (the JSON request parser
+//! [`http`] and [`grpc`] (the front ends, one folder each), [`oip`] (the Open Inference
+//! Protocol's meaning, which both front ends serve beside the service's own API), [`json`] (the JSON request parser
 //! of the HTTP API, the `complete` command, the load generator and the fuzz targets),
 //! [`request_id`], [`metrics`], [`error`] (one mapping of errors to protocol codes and
 //! metrics outcomes), [`config`] (flags and environment), [`server`] (run and drain).
@@ -25,6 +26,7 @@ pub mod layout;
 pub mod manifest;
 pub mod metrics;
 pub mod model;
+pub mod oip;
 pub mod reload;
 pub mod request_id;
 pub mod server;

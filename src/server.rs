@@ -232,13 +232,18 @@ pub async fn run(
     health
         .set_service_status(SERVICE_NAME, ServingStatus::Serving)
         .await;
+    health
+        .set_service_status(grpc::oip::SERVICE_NAME, ServingStatus::Serving)
+        .await;
     let reflection_v1 = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(grpc::pb::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(grpc::oip::pb::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()
         .map_err(|e| StartupError::Config(format!("gRPC reflection: {e}")))?;
     let reflection_v1alpha = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(grpc::pb::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(grpc::oip::pb::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1alpha()
         .map_err(|e| StartupError::Config(format!("gRPC reflection: {e}")))?;
@@ -258,11 +263,14 @@ pub async fn run(
     let limits = options.grpc;
     let grpc_service = grpc::Service::new(core.clone())
         .into_server(options.max_body_bytes, limits.max_response_bytes);
+    let oip_service = grpc::oip::OipService::new(core.clone());
     let edge = grpc::edge::EdgeLayer::new(
         core.metrics().route("grpc", "Complete"),
         core.metrics().route("grpc", "CompleteStream"),
         options.auth.clone(),
-    );
+    )
+    .with_unary(grpc::oip::INFER_PATH, oip_service.infer_metrics());
+    let oip_service = oip_service.into_server(options.max_body_bytes, limits.max_response_bytes);
     let grpc_task = tokio::spawn(
         tonic::transport::Server::builder()
             .http2_max_header_list_size(limits.max_header_bytes)
@@ -274,6 +282,7 @@ pub async fn run(
             .add_service(reflection_v1)
             .add_service(reflection_v1alpha)
             .add_service(grpc_service)
+            .add_service(oip_service)
             .serve_with_incoming_shutdown(incoming, until_true(stop_rx.clone())),
     );
 
@@ -318,9 +327,11 @@ pub async fn run(
     health
         .set_service_status("", ServingStatus::NotServing)
         .await;
-    health
-        .set_service_status(SERVICE_NAME, ServingStatus::NotServing)
-        .await;
+    for service in [SERVICE_NAME, grpc::oip::SERVICE_NAME] {
+        health
+            .set_service_status(service, ServingStatus::NotServing)
+            .await;
+    }
     let idle = core.wait_idle(options.drain_timeout).await;
     // Stop accepting; let connections finish what they have.
     let _ = stop_tx.send(true);

@@ -1,6 +1,7 @@
 //! The gRPC edge: a tower layer in front of every gRPC service. It gives each call a request
 //! id (the caller's `x-request-id` when sane, else a fresh one) that the handler logs with and
-//! the answer echoes, as HTTP does; and it accounts for `Complete` calls refused before their
+//! the answer echoes, as HTTP does; and it accounts for unary calls (`Complete`, the Open
+//! Inference Protocol's `ModelInfer`) refused before their
 //! handler ran (a message that cannot be decoded, one over the size limit, a missing one):
 //! those are the caller's fault, so they are answered INVALID_ARGUMENT where tonic would say
 //! INTERNAL (which `proto/` reserves for model failures) and counted under
@@ -37,7 +38,13 @@ const STREAM_PATH: &str = "/sdrgain.v1.PoseCompletion/CompleteStream";
 /// The prefix of the health service's methods.
 const HEALTH_PREFIX: &str = "/grpc.health.v1.Health/";
 
-/// Set by the `Complete` handler when it runs; an answer without it was made by tonic before
+/// The Open Inference Protocol's health methods (health routes, as `/v2/health/*`).
+const OIP_HEALTH: [&str; 2] = [
+    "/inference.GRPCInferenceService/ServerLive",
+    "/inference.GRPCInferenceService/ServerReady",
+];
+
+/// Set by a unary handler (`Complete`, `ModelInfer`) when it runs; an answer without it was made by tonic before
 /// the handler (the request message was refused).
 #[derive(Clone, Debug, Default)]
 pub struct Reached(Arc<AtomicBool>);
@@ -54,8 +61,9 @@ impl Reached {
 /// The layer ([`tonic::transport::Server::layer`]).
 #[derive(Clone)]
 pub struct EdgeLayer {
-    /// Metrics of `Complete`, for calls refused before the handler.
-    unary: RouteMetrics,
+    /// Metrics of the unary calls by path (`Complete`, `ModelInfer`), for calls refused
+    /// before the handler.
+    unary: Arc<[(&'static str, RouteMetrics)]>,
     /// Metrics of `CompleteStream`, for streams refused unauthenticated.
     stream: RouteMetrics,
     /// The authentication policy.
@@ -63,13 +71,27 @@ pub struct EdgeLayer {
 }
 
 impl EdgeLayer {
-    /// A layer recording refused calls in `unary` / `stream`, checking tokens with `auth`.
+    /// A layer recording refused calls in `unary` (`Complete`) / `stream`, checking tokens
+    /// with `auth`.
     pub fn new(unary: RouteMetrics, stream: RouteMetrics, auth: Auth) -> EdgeLayer {
         EdgeLayer {
-            unary,
+            unary: Arc::from([(COMPLETE_PATH, unary)]),
             stream,
             auth,
         }
+    }
+
+    /// Also accounts for the unary method at `path` (`/package.Service/Method`) in `metrics`.
+    pub fn with_unary(mut self, path: &'static str, metrics: RouteMetrics) -> EdgeLayer {
+        let mut all = self.unary.to_vec();
+        all.push((path, metrics));
+        self.unary = Arc::from(all);
+        self
+    }
+
+    /// The metrics of the unary method at `path`, if it is accounted for.
+    fn unary(&self, path: &str) -> Option<&RouteMetrics> {
+        self.unary.iter().find(|(p, _)| *p == path).map(|(_, m)| m)
     }
 }
 
@@ -123,17 +145,17 @@ where
             // the handler reads the id from the metadata: give it the one we echo
             req.headers_mut().insert(request_id::HEADER, v.clone());
         }
-        let path = req.uri().path();
-        let kind = if path.starts_with(HEALTH_PREFIX) {
+        let method = req.uri().path().to_string();
+        let path = method.as_str();
+        let kind = if path.starts_with(HEALTH_PREFIX) || OIP_HEALTH.contains(&path) {
             RouteKind::Health
         } else {
             RouteKind::Api
         };
         if let Err(e) = self.layer.auth.check(kind, req.headers()) {
             let route = match path {
-                COMPLETE_PATH => Some(&self.layer.unary),
                 STREAM_PATH => Some(&self.layer.stream),
-                _ => None,
+                _ => self.layer.unary(path),
             };
             tracing::warn!(request_id = %id, path, error = %e, "call refused");
             if let Some(m) = route {
@@ -145,32 +167,38 @@ where
             }
             return Box::pin(std::future::ready(Ok(response)));
         }
-        let reached = (path == COMPLETE_PATH).then(Reached::default);
+        let unary = self.layer.unary(path).cloned();
+        let reached = unary.as_ref().map(|_| Reached::default());
         if let Some(r) = &reached {
             req.extensions_mut().insert(r.clone());
         }
         // the clone that was made ready is the one that serves (tower's usual swap)
         let clone = self.inner.clone();
         let mut inner = std::mem::replace(&mut self.inner, clone);
-        let unary = self.layer.unary.clone();
         Box::pin(async move {
             let mut response = inner.call(req).await?;
             if let Some(v) = echo {
                 response.headers_mut().insert(request_id::HEADER, v);
             }
-            if let Some(r) = reached
+            if let (Some(r), Some(unary)) = (reached, unary)
                 && !r.0.load(Ordering::Relaxed)
             {
-                refused(&mut response, &unary, started, &id);
+                refused(&mut response, &unary, started, &id, &method);
             }
             Ok(response)
         })
     }
 }
 
-/// A `Complete` call tonic answered before the handler: its (trailers-only) status is the
+/// A unary call tonic answered before the handler: its (trailers-only) status is the
 /// caller's fault, so INTERNAL becomes INVALID_ARGUMENT; logged and counted as invalid.
-fn refused<RB>(response: &mut Response<RB>, metrics: &RouteMetrics, started: Instant, id: &str) {
+fn refused<RB>(
+    response: &mut Response<RB>,
+    metrics: &RouteMetrics,
+    started: Instant,
+    id: &str,
+    method: &str,
+) {
     let headers = response.headers_mut();
     let code = headers
         .get("grpc-status")
@@ -192,6 +220,6 @@ fn refused<RB>(response: &mut Response<RB>, metrics: &RouteMetrics, started: Ins
         .get("grpc-message")
         .and_then(|v| v.to_str().ok())
         .unwrap_or("");
-    tracing::warn!(request_id = %id, method = "Complete", grpc = ?code, message, "request message refused");
+    tracing::warn!(request_id = %id, method, grpc = ?code, message, "request message refused");
     metrics.record(started.elapsed(), "invalid");
 }

@@ -1,5 +1,6 @@
 //! gRPC front end (tonic): `sdrgain.v1.PoseCompletion` (unary `Complete` and bidirectional
-//! `CompleteStream`), `grpc.health.v1` and server reflection.
+//! `CompleteStream`), the Open Inference Protocol's `inference.GRPCInferenceService`
+//! ([`oip`]), `grpc.health.v1` and server reflection.
 //!
 //! [`convert`] maps the protobuf messages to the core's types and back, `stream` runs
 //! `CompleteStream`, [`codec`] is the protobuf codec the generated code uses, [`edge`] the
@@ -10,6 +11,7 @@
 pub mod codec;
 pub mod convert;
 pub mod edge;
+pub mod oip;
 mod stream;
 
 use std::{

@@ -15,7 +15,7 @@ use serde::Serialize;
 use serde_json::Value;
 
 use super::{
-    AppState, Outcome, fail, json, openapi,
+    AppState, Outcome, fail, fail_for, json, openapi,
     openpose::{OpenPoseQuery, complete_openpose},
 };
 use crate::{core::CompleteRequest, error::Error, json::parse_json};
@@ -46,7 +46,7 @@ fn check_json_content_type(headers: &HeaderMap) -> Result<(), Error> {
 }
 
 /// The body, or 413 over the limit.
-fn body(body: Result<Bytes, BytesRejection>, limit: usize) -> Result<Bytes, Error> {
+pub(super) fn body(body: Result<Bytes, BytesRejection>, limit: usize) -> Result<Bytes, Error> {
     body.map_err(|rejection| {
         if rejection.status() == StatusCode::PAYLOAD_TOO_LARGE {
             Error::PayloadTooLarge { limit }
@@ -189,21 +189,20 @@ pub(super) async fn index(State(state): State<AppState>) -> Response {
         "version": env!("CARGO_PKG_VERSION"),
         "model": state.core.info().id,
         "endpoints": ["POST /v1/complete", "POST /v1/openpose", "GET /v1/models", "GET /healthz",
-                      "GET /readyz", "GET /metrics", "GET /openapi.json"],
+                      "GET /readyz", "GET /metrics", "GET /openapi.json", "GET /v2",
+                      "POST /v2/models/{name}/infer"],
     }))
 }
 
 pub(super) async fn not_found(req: Request) -> Response {
-    fail(Error::NotFound(format!(
-        "{} {}",
-        req.method(),
-        req.uri().path()
-    )))
+    let path = req.uri().path();
+    fail_for(path, Error::NotFound(format!("{} {path}", req.method())))
 }
 
 pub(super) async fn method_not_allowed(req: Request) -> Response {
-    let e = Error::NotFound(format!("{} {}", req.method(), req.uri().path()));
-    let mut r = fail(e);
+    let path = req.uri().path();
+    let e = Error::NotFound(format!("{} {path}", req.method()));
+    let mut r = fail_for(path, e);
     *r.status_mut() = StatusCode::METHOD_NOT_ALLOWED;
     r
 }

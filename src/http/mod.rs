@@ -1,10 +1,11 @@
 //! HTTP front end (axum): the JSON API, health, readiness, metrics and the OpenAPI document.
 //!
-//! `handlers` answers the routes, [`openpose`] adapts OpenPose documents, [`openapi`] serves
+//! `handlers` answers the routes, `oip` the Open Inference Protocol's (`/v2`), [`openpose`] adapts OpenPose documents, [`openapi`] serves
 //! the API description, [`serve`] is the accept loop with the connection limits. Here: the router, the request-id and metrics middleware, and the one
 //! failure path (`fail`) that every error response goes through.
 
 mod handlers;
+mod oip;
 pub mod openapi;
 pub mod openpose;
 pub mod serve;
@@ -33,7 +34,7 @@ use crate::{
 
 /// Every route of the API (each one is in `docs/openapi.json`); their latency and outcomes
 /// are recorded.
-pub const ROUTES: [&str; 9] = [
+pub const ROUTES: [&str; 18] = [
     "/v1/complete",
     "/v1/openpose",
     "/v1/models",
@@ -43,7 +44,19 @@ pub const ROUTES: [&str; 9] = [
     "/metrics",
     "/openapi.json",
     "/",
+    "/v2/health/live",
+    "/v2/health/ready",
+    "/v2",
+    "/v2/models/{name}",
+    "/v2/models/{name}/versions/{version}",
+    "/v2/models/{name}/ready",
+    "/v2/models/{name}/versions/{version}/ready",
+    "/v2/models/{name}/infer",
+    "/v2/models/{name}/versions/{version}/infer",
 ];
+
+/// The prefix of the Open Inference Protocol's routes, whose errors are `{"error": "..."}`.
+const OIP_PREFIX: &str = "/v2";
 
 /// Shared state of the HTTP handlers.
 #[derive(Clone)]
@@ -89,6 +102,24 @@ pub fn router(core: Core, max_body_bytes: usize, auth: Auth, reloader: Option<Re
         .route("/metrics", get(handlers::metrics))
         .route("/openapi.json", get(handlers::openapi_json))
         .route("/", get(handlers::index))
+        .route("/v2/health/live", get(oip::live))
+        .route("/v2/health/ready", get(oip::ready))
+        .route("/v2", get(oip::server_metadata))
+        .route("/v2/models/{name}", get(oip::model_metadata))
+        .route(
+            "/v2/models/{name}/versions/{version}",
+            get(oip::model_metadata),
+        )
+        .route("/v2/models/{name}/ready", get(oip::model_ready))
+        .route(
+            "/v2/models/{name}/versions/{version}/ready",
+            get(oip::model_ready),
+        )
+        .route("/v2/models/{name}/infer", post(oip::infer))
+        .route(
+            "/v2/models/{name}/versions/{version}/infer",
+            post(oip::infer),
+        )
         // auth inside track: a refused request is recorded on its route
         .route_layer(middleware::from_fn_with_state(state.clone(), authenticate))
         .route_layer(middleware::from_fn_with_state(state.clone(), track))
@@ -165,31 +196,59 @@ async fn track(State(state): State<AppState>, req: Request, next: Next) -> Respo
 /// Refuses a request without an accepted token (when authentication is on); health and
 /// metrics routes by the policy's exemptions.
 async fn authenticate(State(state): State<AppState>, req: Request, next: Next) -> Response {
-    let kind = match req
+    let route = req
         .extensions()
         .get::<MatchedPath>()
-        .map(MatchedPath::as_str)
-    {
-        Some("/healthz" | "/readyz") => RouteKind::Health,
-        Some("/metrics") => RouteKind::Metrics,
+        .map_or("", MatchedPath::as_str);
+    let kind = match route {
+        "/healthz" | "/readyz" | "/v2/health/live" | "/v2/health/ready" => RouteKind::Health,
+        "/metrics" => RouteKind::Metrics,
         _ => RouteKind::Api,
     };
     match state.auth.check(kind, req.headers()) {
         Ok(()) => next.run(req).await,
-        Err(e) => fail(e),
+        Err(e) => fail_for(route, e),
     }
+}
+
+/// Whether `path` is one of the Open Inference Protocol's.
+fn is_oip(path: &str) -> bool {
+    path == OIP_PREFIX || path.starts_with("/v2/")
+}
+
+/// [`fail`] or [`fail_oip`], by the shape of errors that `path` answers.
+fn fail_for(path: &str, e: Error) -> Response {
+    if is_oip(path) { fail_oip(e) } else { fail(e) }
 }
 
 /// The failure path of the HTTP front end: logs one line for the failed request (with its
 /// cause), renders the error body and marks the response with the error's outcome.
 fn fail(e: Error) -> Response {
+    let status = e.http_status();
+    failed(e, status, Error::into_response)
+}
+
+/// The failure path of the Open Inference Protocol's routes: as [`fail`], with the
+/// protocol's status and `{"error": "..."}` body.
+fn fail_oip(e: Error) -> Response {
+    let status = e.oip_http_status();
+    failed(e, status, Error::into_oip_response)
+}
+
+/// Logs one line for the failed request, renders it and marks the response with the
+/// error's outcome.
+fn failed(
+    e: Error,
+    status: axum::http::StatusCode,
+    render: impl FnOnce(Error) -> Response,
+) -> Response {
     if e.is_server_fault() {
         tracing::error!(code = e.code(), error = %e, "request failed");
     } else {
-        tracing::warn!(code = e.code(), status = e.http_status().as_u16(), error = %e, "request rejected");
+        tracing::warn!(code = e.code(), status = status.as_u16(), error = %e, "request rejected");
     }
     let outcome = Outcome::of(&e);
-    let mut response = e.into_response();
+    let mut response = render(e);
     response.extensions_mut().insert(outcome);
     response
 }

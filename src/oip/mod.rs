@@ -1,0 +1,393 @@
+//! The Open Inference Protocol (KServe v2) beside the service's own API, one meaning for both
+//! transports (REST in `http::oip`, gRPC `inference.GRPCInferenceService` in `grpc::oip`):
+//! the model's identity and metadata, the request parameters, and one inference call that
+//! goes through the same core (validation, limits, batching, metrics) as `/v1/complete`.
+//! [`tensor`] converts between tensors and poses.
+
+pub mod tensor;
+
+use std::collections::BTreeMap;
+
+use serde::Serialize;
+
+use crate::{
+    core::{CompleteRequest, Core, ModelInfo},
+    error::Error,
+    layout::Layout,
+};
+use tensor::{IMPUTED, InputTensor, KEYPOINTS, OutputTensor, PART_STATUS};
+
+/// The server's name in the server metadata.
+pub const SERVER_NAME: &str = "sdr-gain";
+
+/// The protocol extensions served: the REST binary tensor data extension.
+pub const EXTENSIONS: [&str; 1] = ["binary_tensor_data"];
+
+/// The model platform reported in the metadata: not a bare ONNX model (the service's
+/// transforms run around it), so named after the service.
+pub const PLATFORM: &str = "sdr-gain";
+
+/// A request or tensor parameter value (the protocol's `InferParameter`).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Param {
+    /// `bool_param`, a JSON boolean.
+    Bool(bool),
+    /// `int64_param`, a JSON integer.
+    Int(i64),
+    /// `uint64_param`.
+    Uint(u64),
+    /// `double_param`, a JSON number with a fraction.
+    Double(f64),
+    /// `string_param`, a JSON string.
+    Str(String),
+    /// A JSON value of no parameter type (an array, an object, null).
+    Other,
+}
+
+impl Param {
+    /// As a number, if it is one.
+    fn as_f64(&self) -> Option<f64> {
+        match *self {
+            Param::Int(v) => Some(v as f64),
+            Param::Uint(v) => Some(v as f64),
+            Param::Double(v) => Some(v),
+            _ => None,
+        }
+    }
+}
+
+/// What an inference request asks, in the protocol's terms (both transports make one).
+#[derive(Debug, Clone)]
+pub struct InferRequest {
+    /// The request's `id`, echoed in the answer.
+    pub id: String,
+    /// Request parameters by name (`layout`, `min_confidence`; others are ignored: clients
+    /// add their own, such as `binary_data_output`).
+    pub parameters: BTreeMap<String, Param>,
+    /// Input tensors.
+    pub inputs: Vec<InputTensor>,
+    /// Requested outputs by name (empty: all of them).
+    pub outputs: Vec<String>,
+}
+
+/// The answer: the model that answered and the requested outputs, in the requested order
+/// (the metadata's order when none was requested).
+#[derive(Debug, Clone)]
+pub struct InferAnswer {
+    /// Model name.
+    pub model_name: String,
+    /// Model version.
+    pub model_version: String,
+    /// The request's id.
+    pub id: String,
+    /// Output tensors.
+    pub outputs: Vec<OutputTensor>,
+}
+
+/// Tensor metadata.
+#[derive(Debug, Clone, Serialize)]
+pub struct TensorMetadata {
+    /// Tensor name.
+    pub name: String,
+    /// OIP datatype.
+    pub datatype: &'static str,
+    /// Shape, -1 for a variable dimension.
+    pub shape: Vec<i64>,
+}
+
+/// Model metadata (`GET /v2/models/{name}`, `ModelMetadata`).
+#[derive(Debug, Clone, Serialize)]
+pub struct ModelMetadata {
+    /// Model name.
+    pub name: String,
+    /// Its one version.
+    pub versions: Vec<String>,
+    /// [`PLATFORM`].
+    pub platform: &'static str,
+    /// Input tensors.
+    pub inputs: Vec<TensorMetadata>,
+    /// Output tensors.
+    pub outputs: Vec<TensorMetadata>,
+    /// `parts` (PART_STATUS's columns), `layouts`, `default_layout`, `radius_levels`,
+    /// `max_poses_per_request`.
+    pub properties: BTreeMap<String, String>,
+}
+
+/// Server metadata (`GET /v2`, `ServerMetadata`).
+#[derive(Debug, Clone, Serialize)]
+pub struct ServerMetadata {
+    /// [`SERVER_NAME`].
+    pub name: &'static str,
+    /// The package version.
+    pub version: &'static str,
+    /// [`EXTENSIONS`].
+    pub extensions: Vec<&'static str>,
+}
+
+/// The server metadata.
+pub fn server_metadata() -> ServerMetadata {
+    ServerMetadata {
+        name: SERVER_NAME,
+        version: env!("CARGO_PKG_VERSION"),
+        extensions: EXTENSIONS.to_vec(),
+    }
+}
+
+/// Checks that `name` (and `version`, when given and not empty) is the model served; the
+/// error (404, NOT_FOUND) says which one is.
+pub fn check_model(info: &ModelInfo, name: &str, version: Option<&str>) -> Result<(), Error> {
+    if name != info.name {
+        return Err(Error::ModelNotFound(format!(
+            "unknown model {name:?}; this server serves {:?} (version {:?})",
+            info.name, info.version
+        )));
+    }
+    match version {
+        Some(v) if !v.is_empty() && v != info.version => Err(Error::ModelNotFound(format!(
+            "model {name:?} has no version {v:?}; it has {:?}",
+            info.version
+        ))),
+        _ => Ok(()),
+    }
+}
+
+/// The radius levels of the model (empty without radii).
+fn radius_levels(info: &ModelInfo) -> &[f64] {
+    info.parts
+        .iter()
+        .map(|p| p.radius_levels.as_slice())
+        .find(|l| !l.is_empty())
+        .unwrap_or_default()
+}
+
+/// The output tensors the model gives, in order.
+fn output_metadata(info: &ModelInfo) -> Vec<TensorMetadata> {
+    let tensor = |name: String, datatype, shape: &[i64]| TensorMetadata {
+        name,
+        datatype,
+        shape: shape.to_vec(),
+    };
+    let mut out = vec![
+        tensor(KEYPOINTS.into(), "FP32", &[-1, -1, 3]),
+        tensor(IMPUTED.into(), "BOOL", &[-1, -1]),
+        tensor(PART_STATUS.into(), "BYTES", &[-1, info.parts.len() as i64]),
+    ];
+    for l in radius_levels(info) {
+        out.push(tensor(tensor::radius_name(*l), "FP32", &[-1, -1]));
+    }
+    out
+}
+
+/// The model metadata of `name` (and `version`, when given).
+pub fn model_metadata(
+    info: &ModelInfo,
+    name: &str,
+    version: Option<&str>,
+) -> Result<ModelMetadata, Error> {
+    check_model(info, name, version)?;
+    let join = |items: Vec<String>| items.join(",");
+    let properties = BTreeMap::from([
+        (
+            "parts".to_string(),
+            join(info.parts.iter().map(|p| p.name.to_string()).collect()),
+        ),
+        (
+            "layouts".to_string(),
+            join(info.layouts.iter().map(|l| l.to_string()).collect()),
+        ),
+        ("default_layout".to_string(), info.layout.to_string()),
+        (
+            "radius_levels".to_string(),
+            join(radius_levels(info).iter().map(|l| l.to_string()).collect()),
+        ),
+        (
+            "max_poses_per_request".to_string(),
+            info.max_poses_per_request.to_string(),
+        ),
+    ]);
+    Ok(ModelMetadata {
+        name: info.name.clone(),
+        versions: vec![info.version.clone()],
+        platform: PLATFORM,
+        inputs: vec![TensorMetadata {
+            name: KEYPOINTS.into(),
+            datatype: "FP32",
+            shape: vec![-1, -1, 3],
+        }],
+        outputs: output_metadata(info),
+        properties,
+    })
+}
+
+/// The layout and the threshold from the request parameters (defaults: openpose18, 0).
+fn settings(parameters: &BTreeMap<String, Param>) -> Result<(Layout, f64), Error> {
+    let layout = match parameters.get("layout") {
+        None => Layout::default(),
+        Some(Param::Str(s)) => Layout::parse(s).ok_or_else(|| {
+            Error::invalid(
+                "parameters.layout",
+                format!("unknown layout {s:?}; expected openpose18, coco17 or body25"),
+            )
+        })?,
+        Some(other) => {
+            return Err(Error::invalid(
+                "parameters.layout",
+                format!("must be a string (openpose18, coco17 or body25), got {other:?}"),
+            ));
+        }
+    };
+    let min_confidence = match parameters.get("min_confidence") {
+        None => 0.0,
+        Some(p) => p.as_f64().ok_or_else(|| {
+            Error::invalid(
+                "parameters.min_confidence",
+                format!("must be a number, got {p:?}"),
+            )
+        })?,
+    };
+    Ok((layout, min_confidence))
+}
+
+/// The core's field names in the protocol's terms: the poses are `KEYPOINTS`
+/// (`poses[i].keypoints[j][a]` is `KEYPOINTS[i][j][a]`), the threshold a parameter.
+fn in_oip_terms(e: Error) -> Error {
+    match e {
+        Error::InvalidArgument { field, rule } => {
+            let field = if field == "min_confidence" {
+                "parameters.min_confidence".to_string()
+            } else if let Some(rest) = field.strip_prefix("poses") {
+                format!("{KEYPOINTS}{}", rest.replacen(".keypoints", "", 1))
+            } else {
+                field
+            };
+            Error::InvalidArgument { field, rule }
+        }
+        other => other,
+    }
+}
+
+/// The core's request of an inference request: parameters, the one input, checked as the
+/// core checks `/v1/complete` (then in [`Core::complete_with_deadline`]).
+fn to_complete(req: &InferRequest) -> Result<CompleteRequest, Error> {
+    let (layout, min_confidence) = settings(&req.parameters)?;
+    for (i, t) in req.inputs.iter().enumerate() {
+        if t.name != KEYPOINTS {
+            return Err(Error::invalid(
+                format!("inputs[{i}].name"),
+                format!("unknown input {:?}; the model's one input is {KEYPOINTS}", t.name),
+            ));
+        }
+        if i > 0 {
+            return Err(Error::invalid(
+                format!("inputs[{i}].name"),
+                format!("{KEYPOINTS} given more than once"),
+            ));
+        }
+    }
+    let Some(input) = req.inputs.first() else {
+        return Err(Error::invalid(
+            "inputs",
+            format!("needs the input {KEYPOINTS} ([N, K, 3] FP32)"),
+        ));
+    };
+    Ok(CompleteRequest {
+        layout,
+        min_confidence,
+        poses: tensor::poses_of(input, 0, layout)?,
+    })
+}
+
+/// Runs an inference request on the model `name` (`version` when given) through the core,
+/// as `/v1/complete` does, and answers the requested outputs.
+pub async fn infer(
+    core: &Core,
+    name: &str,
+    version: Option<&str>,
+    req: &InferRequest,
+    deadline: Option<std::time::Instant>,
+) -> Result<InferAnswer, Error> {
+    let (model_name, model_version, names, parts) = {
+        let info = core.info();
+        check_model(&info, name, version)?;
+        let names: Vec<String> = output_metadata(&info).into_iter().map(|t| t.name).collect();
+        (
+            info.name.clone(),
+            info.version.clone(),
+            names,
+            info.parts.len(),
+        )
+    };
+    // unknown outputs are refused before the model runs
+    for (i, o) in req.outputs.iter().enumerate() {
+        if !names.contains(o) {
+            return Err(Error::invalid(
+                format!("outputs[{i}].name"),
+                format!("unknown output {o:?}; the model's outputs are {}", names.join(", ")),
+            ));
+        }
+    }
+    let complete = to_complete(req).map_err(in_oip_terms)?;
+    let resp = core
+        .complete_with_deadline(&complete, deadline)
+        .await
+        .map_err(in_oip_terms)?;
+    let mut all = tensor::outputs_of(&resp, complete.layout.len(), parts);
+    let outputs = if req.outputs.is_empty() {
+        all
+    } else {
+        req.outputs
+            .iter()
+            .filter_map(|o| {
+                let at = all.iter().position(|t| &t.name == o)?;
+                Some(all.swap_remove(at))
+            })
+            .collect()
+    };
+    Ok(InferAnswer {
+        model_name,
+        model_version,
+        id: req.id.clone(),
+        outputs,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parameters() {
+        let p = |pairs: &[(&str, Param)]| {
+            pairs
+                .iter()
+                .map(|(k, v)| (k.to_string(), v.clone()))
+                .collect::<BTreeMap<_, _>>()
+        };
+        assert_eq!(settings(&p(&[])).unwrap(), (Layout::Openpose18, 0.0));
+        assert_eq!(
+            settings(&p(&[
+                ("layout", Param::Str("coco17".into())),
+                ("min_confidence", Param::Double(0.25)),
+                ("binary_data_output", Param::Bool(true)),
+            ]))
+            .unwrap(),
+            (Layout::Coco17, 0.25)
+        );
+        assert_eq!(
+            settings(&p(&[("min_confidence", Param::Int(1))])).unwrap().1,
+            1.0
+        );
+        let e = settings(&p(&[("layout", Param::Str("coco18".into()))])).unwrap_err();
+        assert!(e.to_string().starts_with("parameters.layout: unknown layout"));
+        let e = settings(&p(&[("min_confidence", Param::Str("x".into()))])).unwrap_err();
+        assert!(e.to_string().starts_with("parameters.min_confidence: must be a number"));
+    }
+
+    #[test]
+    fn field_names_in_oip_terms() {
+        let f = |field: &str| in_oip_terms(Error::invalid(field, "r")).to_string();
+        assert_eq!(f("poses[2].keypoints[5][1]"), "KEYPOINTS[2][5][1]: r");
+        assert_eq!(f("poses"), "KEYPOINTS: r");
+        assert_eq!(f("min_confidence"), "parameters.min_confidence: r");
+    }
+}
