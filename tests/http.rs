@@ -9,7 +9,7 @@ use std::{
 };
 
 use common::{
-    PERSON18, TestConfig, holding, http_client, openapi::OpenApi, paper_model_dir,
+    PERSON18, TestConfig, TestServer, holding, http_client, openapi::OpenApi, paper_model_dir,
     person18_missing, pose_json, start,
 };
 use reqwest::{Client, StatusCode};
@@ -23,15 +23,50 @@ fn api() -> &'static OpenApi {
     API.get_or_init(OpenApi::load)
 }
 
-/// The route of `url` (`http://host:port/route?query`), if it is one of the API's.
+/// The route of `url` (`http://host:port/route?query`), if it is one of the API's (a
+/// `{parameter}` of a route matches any one path segment).
 fn route_of(url: &str) -> Option<&'static str> {
     let path = url
         .splitn(4, '/')
         .nth(3)
         .map_or("", |p| p.split('?').next().unwrap_or(""));
-    sdr_gain::http::ROUTES
-        .into_iter()
-        .find(|r| r.strip_prefix('/') == Some(path))
+    let segments: Vec<&str> = path.split('/').collect();
+    sdr_gain::http::ROUTES.into_iter().find(|r| {
+        let template: Vec<&str> = r.trim_start_matches('/').split('/').collect();
+        template.len() == segments.len()
+            && template
+                .iter()
+                .zip(&segments)
+                .all(|(t, s)| t == s || (t.starts_with('{') && !s.is_empty()))
+    })
+}
+
+/// `route` with its parameters filled in: the model `server` serves (`{name}`,
+/// `{version}`).
+fn concrete(route: &str, server: &TestServer) -> String {
+    let info = server.core.info();
+    route
+        .replace("{name}", &info.name)
+        .replace("{version}", &info.version)
+}
+
+/// The Open Inference Protocol's inference routes.
+const OIP_INFER: [&str; 2] = [
+    "/v2/models/{name}/infer",
+    "/v2/models/{name}/versions/{version}/infer",
+];
+
+/// The Open Inference Protocol's model routes answered with GET.
+const OIP_MODEL_GETS: [&str; 4] = [
+    "/v2/models/{name}",
+    "/v2/models/{name}/versions/{version}",
+    "/v2/models/{name}/ready",
+    "/v2/models/{name}/versions/{version}/ready",
+];
+
+/// A good Open Inference Protocol request: one pose (`flat`, OpenPose-18).
+fn oip_request(flat: &[f64]) -> Value {
+    json!({"inputs": [{"name": "KEYPOINTS", "datatype": "FP32", "shape": [1, 18, 3], "data": flat}]})
 }
 
 /// Status and body of an answer to `method url`, checked against the document (when the
@@ -663,7 +698,7 @@ async fn openapi_document_matches_every_route() {
         .into_iter()
         .filter(|(method, _, status)| method == "GET" && status == "200")
     {
-        let (status, _) = get(&server.url(&route)).await;
+        let (status, _) = get(&server.url(&concrete(&route, &server))).await;
         assert_eq!(status, StatusCode::OK, "{route}");
     }
     let (_, served) = get(&server.url("/openapi.json")).await;
@@ -711,6 +746,35 @@ async fn openapi_document_matches_every_route() {
             assert_eq!(status, want, "{route}: {v}");
         }
     }
+    // the Open Inference Protocol's: 400 for any bad request, 404 for a model not served
+    let mut bad_shape = oip_request(&flat);
+    bad_shape["inputs"][0]["shape"] = json!([1, 17, 3]);
+    for route in OIP_INFER {
+        let url = server.url(&concrete(route, &server));
+        let json = Some("application/json");
+        for (body, want) in [
+            (serde_json::to_vec(&oip_request(&flat)).unwrap(), StatusCode::OK),
+            (b"{".to_vec(), StatusCode::BAD_REQUEST),
+            (serde_json::to_vec(&bad_shape).unwrap(), StatusCode::BAD_REQUEST),
+            (too_large.clone(), StatusCode::PAYLOAD_TOO_LARGE),
+        ] {
+            let (status, v) = post_raw(&url, json, body).await;
+            assert_eq!(status, want, "{route}: {v}");
+        }
+        let unknown = server.url(&route.replace("{name}", "nope").replace("{version}", "1"));
+        let (status, v) = post(&unknown, &oip_request(&flat)).await;
+        assert_eq!(status, StatusCode::NOT_FOUND, "{route}: {v}");
+    }
+    for route in OIP_MODEL_GETS {
+        // an unknown version of the model served, or an unknown model
+        let unknown = if route.contains("{version}") {
+            concrete(&route.replace("{version}", "0.0.0"), &server)
+        } else {
+            route.replace("{name}", "nope")
+        };
+        let (status, _) = get(&server.url(&unknown)).await;
+        assert_eq!(status, StatusCode::NOT_FOUND, "{route}");
+    }
     server.stop().await.unwrap();
 
     // Capacity 1 pose, and the inference thread holds the first job for a second.
@@ -720,16 +784,31 @@ async fn openapi_document_matches_every_route() {
         async move { post(&url, &json!({"poses": [pose_json(&[3])]})).await }
     });
     tokio::time::sleep(Duration::from_millis(150)).await;
-    for (route, body) in &good {
-        let (status, v) = post(&server.url(route), body).await;
+    let oip_good: Vec<(String, Value)> = OIP_INFER
+        .iter()
+        .map(|r| (concrete(r, &server), oip_request(&flat)))
+        .collect();
+    let all_good = || {
+        good.iter()
+            .map(|(r, b)| (r.to_string(), b.clone()))
+            .chain(oip_good.iter().cloned())
+    };
+    for (route, body) in all_good() {
+        let (status, v) = post(&server.url(&route), &body).await;
         assert_eq!(status, StatusCode::TOO_MANY_REQUESTS, "{route}: {v}");
     }
     server.begin_shutdown();
     tokio::time::sleep(Duration::from_millis(100)).await;
-    let (status, _) = get(&server.url("/readyz")).await;
-    assert_eq!(status, StatusCode::SERVICE_UNAVAILABLE);
-    for (route, body) in &good {
-        let (status, v) = post(&server.url(route), body).await;
+    let readiness = ["/readyz", "/v2/health/ready"]
+        .into_iter()
+        .map(String::from)
+        .chain(OIP_MODEL_GETS.iter().filter(|r| r.ends_with("/ready")).map(|r| concrete(r, &server)));
+    for route in readiness {
+        let (status, _) = get(&server.url(&route)).await;
+        assert_eq!(status, StatusCode::SERVICE_UNAVAILABLE, "{route}");
+    }
+    for (route, body) in all_good() {
+        let (status, v) = post(&server.url(&route), &body).await;
         assert_eq!(status, StatusCode::SERVICE_UNAVAILABLE, "{route}: {v}");
     }
     let (status, v) = held.await.unwrap();
@@ -744,7 +823,7 @@ async fn openapi_document_matches_every_route() {
     })
     .await;
     for (method, route, _) in api().documented() {
-        let url = server.url(&route);
+        let url = server.url(&concrete(&route, &server));
         let status = if method == "GET" {
             get(&url).await.0
         } else {

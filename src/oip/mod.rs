@@ -45,12 +45,14 @@ pub enum Param {
 }
 
 impl Param {
-    /// As a number, if it is one.
+    /// As a number, if it is one or a string of one (the KServe SDK's gRPC client sends no
+    /// doubles: only strings, booleans and integers).
     fn as_f64(&self) -> Option<f64> {
-        match *self {
-            Param::Int(v) => Some(v as f64),
-            Param::Uint(v) => Some(v as f64),
-            Param::Double(v) => Some(v),
+        match self {
+            Param::Int(v) => Some(*v as f64),
+            Param::Uint(v) => Some(*v as f64),
+            Param::Double(v) => Some(*v),
+            Param::Str(s) => s.trim().parse().ok(),
             _ => None,
         }
     }
@@ -241,7 +243,7 @@ fn settings(parameters: &BTreeMap<String, Param>) -> Result<(Layout, f64), Error
         Some(p) => p.as_f64().ok_or_else(|| {
             Error::invalid(
                 "parameters.min_confidence",
-                format!("must be a number, got {p:?}"),
+                format!("must be a number (or a string of one), got {p:?}"),
             )
         })?,
     };
@@ -377,9 +379,15 @@ mod tests {
             settings(&p(&[("min_confidence", Param::Int(1))])).unwrap().1,
             1.0
         );
+        assert_eq!(
+            settings(&p(&[("min_confidence", Param::Str("0.5".into()))]))
+                .unwrap()
+                .1,
+            0.5
+        );
         let e = settings(&p(&[("layout", Param::Str("coco18".into()))])).unwrap_err();
         assert!(e.to_string().starts_with("parameters.layout: unknown layout"));
-        let e = settings(&p(&[("min_confidence", Param::Str("x".into()))])).unwrap_err();
+        let e = settings(&p(&[("min_confidence", Param::Bool(true))])).unwrap_err();
         assert!(e.to_string().starts_with("parameters.min_confidence: must be a number"));
     }
 
