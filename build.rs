@@ -9,7 +9,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let protoc = protoc_bin_vendored::protoc_bin_path()?;
     let out = PathBuf::from(env::var("OUT_DIR")?);
     for (proto, include, descriptor) in [
-        ("proto/sdrgain/v1/sdrgain.proto", "proto", "sdrgain_descriptor.bin"),
+        (
+            "proto/sdrgain/v1/sdrgain.proto",
+            "proto",
+            "sdrgain_descriptor.bin",
+        ),
         (
             "proto/vendor/kserve/open_inference_grpc.proto",
             "proto/vendor/kserve",

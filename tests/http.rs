@@ -753,9 +753,15 @@ async fn openapi_document_matches_every_route() {
         let url = server.url(&concrete(route, &server));
         let json = Some("application/json");
         for (body, want) in [
-            (serde_json::to_vec(&oip_request(&flat)).unwrap(), StatusCode::OK),
+            (
+                serde_json::to_vec(&oip_request(&flat)).unwrap(),
+                StatusCode::OK,
+            ),
             (b"{".to_vec(), StatusCode::BAD_REQUEST),
-            (serde_json::to_vec(&bad_shape).unwrap(), StatusCode::BAD_REQUEST),
+            (
+                serde_json::to_vec(&bad_shape).unwrap(),
+                StatusCode::BAD_REQUEST,
+            ),
             (too_large.clone(), StatusCode::PAYLOAD_TOO_LARGE),
         ] {
             let (status, v) = post_raw(&url, json, body).await;
@@ -802,7 +808,12 @@ async fn openapi_document_matches_every_route() {
     let readiness = ["/readyz", "/v2/health/ready"]
         .into_iter()
         .map(String::from)
-        .chain(OIP_MODEL_GETS.iter().filter(|r| r.ends_with("/ready")).map(|r| concrete(r, &server)));
+        .chain(
+            OIP_MODEL_GETS
+                .iter()
+                .filter(|r| r.ends_with("/ready"))
+                .map(|r| concrete(r, &server)),
+        );
     for route in readiness {
         let (status, _) = get(&server.url(&route)).await;
         assert_eq!(status, StatusCode::SERVICE_UNAVAILABLE, "{route}");

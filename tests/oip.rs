@@ -8,7 +8,8 @@ mod common;
 use common::{PERSON18, TestConfig, http_client, metric, scrape, start};
 use reqwest::StatusCode;
 use sdr_gain::grpc::oip::pb::{
-    self, grpc_inference_service_client::GrpcInferenceServiceClient,
+    self,
+    grpc_inference_service_client::GrpcInferenceServiceClient,
     model_infer_request::{InferInputTensor, InferRequestedOutputTensor},
 };
 use serde_json::{Value, json};
@@ -110,8 +111,13 @@ fn expected(v1: &Value) -> Expected {
         for k in pose["keypoints"].as_array().unwrap() {
             e.keypoints.extend(f32s(k));
         }
-        e.imputed
-            .extend(pose["imputed"].as_array().unwrap().iter().map(|b| b.as_bool().unwrap()));
+        e.imputed.extend(
+            pose["imputed"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|b| b.as_bool().unwrap()),
+        );
         for (_, part) in pose["parts"].as_object().unwrap() {
             e.status.push(part["status"].as_str().unwrap().to_string());
         }
@@ -163,7 +169,13 @@ async fn rest_health_metadata_and_readiness() {
             .collect();
         assert_eq!(
             outputs,
-            ["KEYPOINTS", "IMPUTED", "PART_STATUS", "RADIUS_50", "RADIUS_90"]
+            [
+                "KEYPOINTS",
+                "IMPUTED",
+                "PART_STATUS",
+                "RADIUS_50",
+                "RADIUS_90"
+            ]
         );
         assert_eq!(m["properties"]["parts"], "pose");
         assert_eq!(m["properties"]["radius_levels"], "0.5,0.9");
@@ -240,7 +252,8 @@ async fn rest_infer_answers_as_v1_complete() {
     // flat data, requested outputs in the order asked, one of them binary
     let mut body = infer_body(&poses);
     body["inputs"][0]["data"] = json!(flat(&poses));
-    body["outputs"] = json!([{"name": "IMPUTED"}, {"name": "KEYPOINTS", "parameters": {"binary_data": true}}]);
+    body["outputs"] =
+        json!([{"name": "IMPUTED"}, {"name": "KEYPOINTS", "parameters": {"binary_data": true}}]);
     let url = server.url(&format!("/v2/models/{name}/infer"));
     let r = http_client().post(&url).json(&body).send().await.unwrap();
     assert_eq!(r.status(), StatusCode::OK);
@@ -422,7 +435,10 @@ async fn rest_errors_name_the_field() {
         let (status, e) = post(&url, &body).await;
         assert_eq!(status, want, "{e}");
         let message = e["error"].as_str().unwrap_or_else(|| panic!("{e}"));
-        assert!(message.starts_with(starts), "{message} should start with {starts}");
+        assert!(
+            message.starts_with(starts),
+            "{message} should start with {starts}"
+        );
     }
     // too many poses: the core's limit (64 in the tests), in the protocol's terms
     let many = vec![pose32(&[3]); 65];
@@ -440,7 +456,12 @@ async fn rest_errors_name_the_field() {
     assert_eq!(r.status(), StatusCode::BAD_REQUEST);
     let (status, e) = post(&server.url("/v2/models/nope/infer"), &good).await;
     assert_eq!(status, StatusCode::NOT_FOUND, "{e}");
-    assert!(e["error"].as_str().unwrap().contains("unknown model \"nope\""));
+    assert!(
+        e["error"]
+            .as_str()
+            .unwrap()
+            .contains("unknown model \"nope\"")
+    );
     let (status, _) = post(
         &server.url(&format!("/v2/models/{name}/versions/0/infer")),
         &good,
@@ -495,8 +516,20 @@ async fn grpc_inference_service() {
         (info.name.clone(), info.version.clone())
     };
     let mut c = GrpcInferenceServiceClient::new(common::channel(server.grpc).await);
-    assert!(c.server_live(pb::ServerLiveRequest {}).await.unwrap().into_inner().live);
-    assert!(c.server_ready(pb::ServerReadyRequest {}).await.unwrap().into_inner().ready);
+    assert!(
+        c.server_live(pb::ServerLiveRequest {})
+            .await
+            .unwrap()
+            .into_inner()
+            .live
+    );
+    assert!(
+        c.server_ready(pb::ServerReadyRequest {})
+            .await
+            .unwrap()
+            .into_inner()
+            .ready
+    );
     let meta = c
         .server_metadata(pb::ServerMetadataRequest {})
         .await
@@ -549,11 +582,9 @@ async fn grpc_inference_service() {
                 parameters: [(
                     "layout".to_string(),
                     pb::InferParameter {
-                        parameter_choice: Some(
-                            pb::infer_parameter::ParameterChoice::StringParam(
-                                "openpose18".into(),
-                            ),
-                        ),
+                        parameter_choice: Some(pb::infer_parameter::ParameterChoice::StringParam(
+                            "openpose18".into(),
+                        )),
                     },
                 )]
                 .into(),
@@ -568,7 +599,13 @@ async fn grpc_inference_service() {
         let names: Vec<&str> = r.outputs.iter().map(|o| o.name.as_str()).collect();
         assert_eq!(
             names,
-            ["KEYPOINTS", "IMPUTED", "PART_STATUS", "RADIUS_50", "RADIUS_90"]
+            [
+                "KEYPOINTS",
+                "IMPUTED",
+                "PART_STATUS",
+                "RADIUS_50",
+                "RADIUS_90"
+            ]
         );
         assert_eq!(r.raw_output_contents.len(), 5);
         let f32s = |b: &[u8]| -> Vec<f32> {
@@ -632,16 +669,36 @@ async fn grpc_inference_service() {
     let mut unknown_version = base.clone();
     unknown_version.model_version = "0.0.1".into();
     for (req, code, starts) in [
-        (bad_shape, Code::InvalidArgument, "inputs[0].shape: KEYPOINTS must be"),
-        (bad_type, Code::InvalidArgument, "inputs[0].datatype: KEYPOINTS must be FP32"),
-        (short_raw, Code::InvalidArgument, "raw_input_contents[0]: KEYPOINTS of shape"),
-        (no_input, Code::InvalidArgument, "inputs: needs the input KEYPOINTS"),
+        (
+            bad_shape,
+            Code::InvalidArgument,
+            "inputs[0].shape: KEYPOINTS must be",
+        ),
+        (
+            bad_type,
+            Code::InvalidArgument,
+            "inputs[0].datatype: KEYPOINTS must be FP32",
+        ),
+        (
+            short_raw,
+            Code::InvalidArgument,
+            "raw_input_contents[0]: KEYPOINTS of shape",
+        ),
+        (
+            no_input,
+            Code::InvalidArgument,
+            "inputs: needs the input KEYPOINTS",
+        ),
         (unknown_model, Code::NotFound, "unknown model \"nope\""),
         (unknown_version, Code::NotFound, "model "),
     ] {
         let e = c.model_infer(req).await.unwrap_err();
         assert_eq!(e.code(), code, "{e:?}");
-        assert!(e.message().starts_with(starts), "{} should start with {starts}", e.message());
+        assert!(
+            e.message().starts_with(starts),
+            "{} should start with {starts}",
+            e.message()
+        );
     }
 
     let text = scrape(server.http).await;
@@ -652,5 +709,82 @@ async fn grpc_inference_service() {
     };
     assert_eq!(metric(&text, &series("ok")), Some(3.0), "{text}");
     assert_eq!(metric(&text, &series("invalid")), Some(6.0), "{text}");
+    server.stop().await.unwrap();
+}
+
+/// Authentication applies as to the service's own routes (the health routes and methods
+/// open by default), and every answer carries the request id.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn authentication_and_request_ids() {
+    let token = "oip-test-token-0123456789";
+    let server = start(TestConfig {
+        auth: sdr_gain::auth::Auth::new([token], false, false),
+        ..TestConfig::default()
+    })
+    .await;
+    let name = server.core.info().name.clone();
+    let url = server.url(&format!("/v2/models/{name}/infer"));
+    let r = http_client()
+        .post(&url)
+        .json(&infer_body(&poses()))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::UNAUTHORIZED);
+    let e: Value = r.json().await.unwrap();
+    assert!(
+        e["error"].as_str().unwrap().starts_with("unauthenticated"),
+        "{e}"
+    );
+    let r = http_client()
+        .post(&url)
+        .bearer_auth(token)
+        .header("x-request-id", "oip-42")
+        .json(&infer_body(&poses()))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::OK);
+    assert_eq!(r.headers()["x-request-id"], "oip-42");
+    let (status, _) = get(&server.url("/v2/health/ready")).await;
+    assert_eq!(status, StatusCode::OK, "health is open");
+    let (status, _) = get(&server.url("/v2")).await;
+    assert_eq!(status, StatusCode::UNAUTHORIZED);
+
+    let mut c = GrpcInferenceServiceClient::new(common::channel(server.grpc).await);
+    assert!(
+        c.server_live(pb::ServerLiveRequest {})
+            .await
+            .unwrap()
+            .into_inner()
+            .live
+    );
+    let (input, raw) = grpc_input(&poses(), false);
+    let req = pb::ModelInferRequest {
+        model_name: name.clone(),
+        inputs: vec![input],
+        raw_input_contents: raw,
+        ..Default::default()
+    };
+    let e = c.model_infer(req.clone()).await.unwrap_err();
+    assert_eq!(e.code(), Code::Unauthenticated, "{e:?}");
+    let mut authed = tonic::Request::new(req);
+    authed
+        .metadata_mut()
+        .insert("authorization", format!("Bearer {token}").parse().unwrap());
+    authed
+        .metadata_mut()
+        .insert("x-request-id", "oip-43".parse().unwrap());
+    let r = c.model_infer(authed).await.unwrap();
+    assert_eq!(r.metadata().get("x-request-id").unwrap(), "oip-43");
+    let text = scrape(server.http).await;
+    assert_eq!(
+        metric(
+            &text,
+            "sdr_gain_requests_total{outcome=\"unauthenticated\",route=\"inference.GRPCInferenceService/ModelInfer\",transport=\"grpc\"}"
+        ),
+        Some(1.0),
+        "{text}"
+    );
     server.stop().await.unwrap();
 }

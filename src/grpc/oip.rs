@@ -82,7 +82,12 @@ impl OipService {
 
     /// Runs one call of method `m` ([`METHODS`] index): a span with its request id, the
     /// outcome recorded, the error logged and answered as its gRPC status.
-    async fn call<T, R, F>(&self, m: usize, request: Request<T>, f: F) -> Result<Response<R>, Status>
+    async fn call<T, R, F>(
+        &self,
+        m: usize,
+        request: Request<T>,
+        f: F,
+    ) -> Result<Response<R>, Status>
     where
         F: AsyncFnOnce(Request<T>) -> Result<R, Error>,
     {
@@ -210,8 +215,10 @@ impl GrpcInferenceService for OipService {
         &self,
         request: Request<pb::ServerLiveRequest>,
     ) -> Result<Response<pb::ServerLiveResponse>, Status> {
-        self.call(0, request, async |_| Ok(pb::ServerLiveResponse { live: true }))
-            .await
+        self.call(0, request, async |_| {
+            Ok(pb::ServerLiveResponse { live: true })
+        })
+        .await
     }
 
     async fn server_ready(
@@ -300,7 +307,10 @@ mod tests {
             ..Default::default()
         };
         let e = from_pb(req.clone()).unwrap_err();
-        assert!(e.to_string().starts_with("raw_input_contents: has 2 entries for 1 inputs"));
+        assert!(
+            e.to_string()
+                .starts_with("raw_input_contents: has 2 entries for 1 inputs")
+        );
         req.raw_input_contents.pop();
         let r = from_pb(req).unwrap();
         assert_eq!(

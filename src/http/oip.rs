@@ -15,7 +15,7 @@ use axum::{
 use serde::Deserialize;
 use serde_json::{Map, Value, json};
 
-use super::{AppState, Outcome, fail_oip, json, handlers::body};
+use super::{AppState, Outcome, fail_oip, handlers::body, json};
 use crate::{
     error::Error,
     json::parse_json,
@@ -299,11 +299,8 @@ fn render(
     };
     let json_length = bytes.len();
     bytes.extend(tail);
-    let mut response = (
-        [(header::CONTENT_TYPE, "application/octet-stream")],
-        bytes,
-    )
-        .into_response();
+    let mut response =
+        ([(header::CONTENT_TYPE, "application/octet-stream")], bytes).into_response();
     response
         .headers_mut()
         .insert(HEADER_LENGTH, HeaderValue::from(json_length));
@@ -373,7 +370,10 @@ mod tests {
         let e = parse_request(&body, Some(head.len())).unwrap_err();
         assert!(e.to_string().starts_with("body: 1 binary bytes"), "{e}");
         let e = parse_request(&body, Some(10_000)).unwrap_err();
-        assert!(e.to_string().starts_with("Inference-Header-Content-Length"), "{e}");
+        assert!(
+            e.to_string().starts_with("Inference-Header-Content-Length"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -381,6 +381,10 @@ mod tests {
         let body = br#"{"inputs": [{"name": "KEYPOINTS", "datatype": "FP32", "shape": [2],
             "data": [1, "x"]}]}"#;
         let e = parse_request(body, None).unwrap_err();
-        assert!(e.to_string().starts_with("inputs[0].data[1]: must be a number"), "{e}");
+        assert!(
+            e.to_string()
+                .starts_with("inputs[0].data[1]: must be a number"),
+            "{e}"
+        );
     }
 }

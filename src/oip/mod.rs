@@ -276,7 +276,10 @@ fn to_complete(req: &InferRequest) -> Result<CompleteRequest, Error> {
         if t.name != KEYPOINTS {
             return Err(Error::invalid(
                 format!("inputs[{i}].name"),
-                format!("unknown input {:?}; the model's one input is {KEYPOINTS}", t.name),
+                format!(
+                    "unknown input {:?}; the model's one input is {KEYPOINTS}",
+                    t.name
+                ),
             ));
         }
         if i > 0 {
@@ -324,7 +327,10 @@ pub async fn infer(
         if !names.contains(o) {
             return Err(Error::invalid(
                 format!("outputs[{i}].name"),
-                format!("unknown output {o:?}; the model's outputs are {}", names.join(", ")),
+                format!(
+                    "unknown output {o:?}; the model's outputs are {}",
+                    names.join(", ")
+                ),
             ));
         }
     }
@@ -376,7 +382,9 @@ mod tests {
             (Layout::Coco17, 0.25)
         );
         assert_eq!(
-            settings(&p(&[("min_confidence", Param::Int(1))])).unwrap().1,
+            settings(&p(&[("min_confidence", Param::Int(1))]))
+                .unwrap()
+                .1,
             1.0
         );
         assert_eq!(
@@ -386,9 +394,15 @@ mod tests {
             0.5
         );
         let e = settings(&p(&[("layout", Param::Str("coco18".into()))])).unwrap_err();
-        assert!(e.to_string().starts_with("parameters.layout: unknown layout"));
+        assert!(
+            e.to_string()
+                .starts_with("parameters.layout: unknown layout")
+        );
         let e = settings(&p(&[("min_confidence", Param::Bool(true))])).unwrap_err();
-        assert!(e.to_string().starts_with("parameters.min_confidence: must be a number"));
+        assert!(
+            e.to_string()
+                .starts_with("parameters.min_confidence: must be a number")
+        );
     }
 
     #[test]
