@@ -6,8 +6,9 @@
 //! [`manifest`] (model manifest and digests), [`model`] (ONNX Runtime sessions),
 //! [`batcher`] (bounded queue and inference threads), [`core`] (the shared inference core),
 //! [`http`] and [`grpc`] (the front ends, one folder each), [`oip`] (the Open Inference
-//! Protocol's meaning, which both front ends serve beside the service's own API), [`json`] (the JSON request parser
-//! of the HTTP API, the `complete` command, the load generator and the fuzz targets),
+//! Protocol's meaning, which both front ends serve beside the service's own API), [`json`]
+//! (the JSON request parser of the HTTP API, the `complete` command, the load generator and
+//! the fuzz targets),
 //! [`request_id`], [`metrics`], [`error`] (one mapping of errors to protocol codes and
 //! metrics outcomes), [`config`] (flags and environment), [`server`] (run and drain).
 

@@ -788,3 +788,35 @@ async fn authentication_and_request_ids() {
     );
     server.stop().await.unwrap();
 }
+
+/// A `ModelInfer` message tonic refuses before the handler (not protobuf, over the size
+/// limit) is INVALID_ARGUMENT / OUT_OF_RANGE, never INTERNAL, and counted as invalid on
+/// its route, as for `Complete`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn refused_messages_are_the_callers_fault() {
+    let server = start(TestConfig::default()).await;
+    let method = "inference.GRPCInferenceService/ModelInfer";
+    for (what, body, code) in [
+        ("not protobuf", common::raw_grpc::frame(&[0xff; 16]), 3),
+        (
+            "over the limit",
+            common::raw_grpc::frame(&vec![0u8; 300 * 1024]),
+            11,
+        ),
+    ] {
+        let a = common::raw_grpc::call(server.grpc, method, &[], body).await;
+        assert_eq!(a.status, code, "{what}: {a:?}");
+    }
+    let text = scrape(server.http).await;
+    assert_eq!(
+        metric(
+            &text,
+            &format!(
+                "sdr_gain_requests_total{{outcome=\"invalid\",route=\"{method}\",transport=\"grpc\"}}"
+            )
+        ),
+        Some(2.0),
+        "{text}"
+    );
+    server.stop().await.unwrap();
+}

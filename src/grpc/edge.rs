@@ -1,13 +1,14 @@
 //! The gRPC edge: a tower layer in front of every gRPC service. It gives each call a request
 //! id (the caller's `x-request-id` when sane, else a fresh one) that the handler logs with and
 //! the answer echoes, as HTTP does; and it accounts for unary calls (`Complete`, the Open
-//! Inference Protocol's `ModelInfer`) refused before their
-//! handler ran (a message that cannot be decoded, one over the size limit, a missing one):
+//! Inference Protocol's `ModelInfer`) refused before their handler ran (a message that cannot
+//! be decoded, one over the size limit, a missing one):
 //! those are the caller's fault, so they are answered INVALID_ARGUMENT where tonic would say
 //! INTERNAL (which `proto/` reserves for model failures) and counted under
 //! `outcome="invalid"`. (`CompleteStream` reads its messages inside the handler: `stream`
 //! accounts for those.) With authentication on, it refuses calls without an accepted token
-//! (UNAUTHENTICATED) before any service sees them; `grpc.health.v1` counts as a health route.
+//! (UNAUTHENTICATED) before any service sees them; `grpc.health.v1` and the protocol's
+//! `ServerLive` / `ServerReady` count as health routes.
 
 use std::{
     future::Future,
@@ -44,8 +45,8 @@ const OIP_HEALTH: [&str; 2] = [
     "/inference.GRPCInferenceService/ServerReady",
 ];
 
-/// Set by a unary handler (`Complete`, `ModelInfer`) when it runs; an answer without it was made by tonic before
-/// the handler (the request message was refused).
+/// Set by a unary handler (`Complete`, `ModelInfer`) when it runs; an answer without it was
+/// made by tonic before the handler (the request message was refused).
 #[derive(Clone, Debug, Default)]
 pub struct Reached(Arc<AtomicBool>);
 

@@ -1,8 +1,10 @@
 //! HTTP front end (axum): the JSON API, health, readiness, metrics and the OpenAPI document.
 //!
-//! `handlers` answers the routes, `oip` the Open Inference Protocol's (`/v2`), [`openpose`] adapts OpenPose documents, [`openapi`] serves
-//! the API description, [`serve`] is the accept loop with the connection limits. Here: the router, the request-id and metrics middleware, and the one
-//! failure path (`fail`) that every error response goes through.
+//! `handlers` answers the routes, `oip` the Open Inference Protocol's (`/v2`), [`openpose`]
+//! adapts OpenPose documents, [`openapi`] serves the API description, [`serve`] is the accept
+//! loop with the connection limits. Here: the router, the request-id and metrics middleware,
+//! and the failure paths (`fail`, and `fail_oip` for the `/v2` routes' error shape) that every
+//! error response goes through.
 
 mod handlers;
 mod oip;

@@ -317,6 +317,7 @@ pub(super) async fn infer(
 ) -> Response {
     let result = async {
         let p = model_path(path)?;
+        // a model not served is 404 whatever the body (oip::infer checks it again, for gRPC)
         oip::check_model(&state.core.info(), &p.name, p.version.as_deref())?;
         let bytes = body(raw, state.max_body_bytes)?;
         let json_length = match headers.get(HEADER_LENGTH) {
@@ -356,7 +357,7 @@ mod tests {
         assert_eq!(req.inputs[0].data, InputData::Fp32(vec![1.0, 2.5, 3.0]));
         assert_eq!(req.parameters["min_confidence"], Param::Double(0.5));
         assert_eq!(req.outputs, vec!["IMPUTED"]);
-        assert_eq!(binary["IMPUTED"], true);
+        assert!(binary["IMPUTED"]);
         assert!(!all);
 
         let head = br#"{"inputs": [{"name": "KEYPOINTS", "datatype": "FP32", "shape": [1],
