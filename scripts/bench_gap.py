@@ -37,7 +37,8 @@ def oha(report: dict) -> dict:
         "p99_us": pct["p99"] * 1e6,
         "per_s": report["summary"]["requestsPerSec"],
         "statuses": report.get("statusCodeDistribution", {}),
-        "errors": sum(report.get("errorDistribution", {}).values()),
+        # the requests in flight when -z ends are cut off by oha itself, not failed
+        "errors": sum(n for e, n in report.get("errorDistribution", {}).items() if e != "aborted due to deadline"),
     }
 
 
