@@ -26,11 +26,13 @@ use std::{
 };
 
 use tokio::sync::oneshot;
+use tracing::Span;
 
 use crate::{
     error::{Error, StartupError},
     metrics::{Metrics, Stage},
     model::{Model, Sessions},
+    telemetry,
 };
 
 /// Batching settings.
@@ -124,6 +126,30 @@ struct Job {
     enqueued: Instant,
     /// Past this instant the job is answered with DeadlineExceeded instead of being run.
     deadline: Option<Instant>,
+    /// The trace spans of the job (all `Span::none()` with traces off).
+    spans: JobSpans,
+}
+
+/// A job's trace spans: its request's span (their parent), the wait in the queue (closed when
+/// an inference thread takes the job) and its inference (closed when it is answered).
+struct JobSpans {
+    /// The request's span at submission.
+    request: Span,
+    /// Open while the job is queued.
+    queue_wait: Span,
+    /// Open while the job's batch runs.
+    inference: Span,
+}
+
+impl JobSpans {
+    /// No spans (traces off).
+    fn none() -> JobSpans {
+        JobSpans {
+            request: Span::none(),
+            queue_wait: Span::none(),
+            inference: Span::none(),
+        }
+    }
 }
 
 impl Job {
@@ -131,8 +157,13 @@ impl Job {
     /// moment it has its answer finds the capacity free (a send error means it went away).
     fn answer(self, reply: Reply) {
         let Job {
-            reply: tx, _permit, ..
+            reply: tx,
+            _permit,
+            spans,
+            ..
         } = self;
+        // the inference span ends when the answer is ready, not when the caller resumes
+        drop(spans);
         drop(_permit);
         let _ = tx.send(reply);
     }
@@ -277,6 +308,13 @@ impl Batcher {
             }
             self.metrics.stage(Stage::QueueWait, Duration::ZERO);
             self.metrics.inline_jobs.inc();
+            let span = crate::stage_span!(
+                "inference",
+                inline = true,
+                batch_jobs = 1,
+                batch_poses = poses
+            );
+            let _entered = span.enter();
             let mut runner = inline.lock().unwrap_or_else(|p| p.into_inner());
             let started = Instant::now();
             let reply = guarded(|| runner.run_one(&parts)).map_err(|reason| {
@@ -320,6 +358,14 @@ impl Batcher {
             metrics: self.metrics.clone(),
         };
         let (reply, rx) = oneshot::channel();
+        let spans = match telemetry::enabled() {
+            true => JobSpans {
+                request: Span::current(),
+                queue_wait: tracing::info_span!("queue_wait"),
+                inference: Span::none(),
+            },
+            false => JobSpans::none(),
+        };
         let job = Job {
             parts,
             poses,
@@ -327,6 +373,7 @@ impl Batcher {
             enqueued: Instant::now(),
             deadline,
             _permit: permit,
+            spans,
         };
         match self.tx.as_ref() {
             Some(tx) => tx
@@ -393,6 +440,19 @@ impl Worker {
             if batch.is_empty() {
                 continue;
             }
+            if telemetry::enabled() {
+                // each job's own span for the run of the whole batch, under its request
+                let (jobs, poses) = (batch.len(), batch.iter().map(|j| j.poses).sum::<usize>());
+                for job in batch.iter_mut() {
+                    job.spans.inference = tracing::info_span!(
+                        parent: &job.spans.request,
+                        "inference",
+                        inline = false,
+                        batch_jobs = jobs,
+                        batch_poses = poses
+                    );
+                }
+            }
             let started = Instant::now();
             let outcome = guarded(|| self.runner.run_batch(&mut batch));
             self.metrics.stage(Stage::Inference, started.elapsed());
@@ -406,7 +466,9 @@ impl Worker {
     }
 
     /// Whether a job should be run; answers or drops it otherwise.
-    fn live(&self, job: Job) -> Option<Job> {
+    fn live(&self, mut job: Job) -> Option<Job> {
+        // taken off the queue: its wait ends here, whatever happens to it next
+        job.spans.queue_wait = Span::none();
         if job.reply.is_closed() {
             self.metrics.cancelled.inc();
             return None;

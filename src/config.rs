@@ -13,6 +13,7 @@ use crate::{
     model::ModelOptions,
     model::Provider,
     server::{GrpcLimits, HttpLimits, ServerOptions},
+    telemetry::TelemetryOptions,
     tls::TlsFiles,
 };
 
@@ -265,6 +266,30 @@ pub struct ServeArgs {
     /// Largest gRPC answer message in bytes (the call fails with OUT_OF_RANGE beyond).
     #[arg(long, env = "SDR_GAIN_MAX_RESPONSE_BYTES", default_value_t = 64 * 1024 * 1024, value_parser = clap::value_parser!(u64).range(1024..=4_294_967_295))]
     pub max_response_bytes: u64,
+
+    /// OpenTelemetry traces: the OTLP/gRPC collector to export them to (e.g.
+    /// `http://localhost:4317`). A span per request with a child span per stage; a W3C
+    /// `traceparent` from the caller (HTTP header or gRPC metadata) is the parent. Unset: no
+    /// traces (the OTEL_EXPORTER_OTLP_* variables alone do not turn them on).
+    #[arg(long, env = "SDR_GAIN_OTLP_ENDPOINT")]
+    pub otlp_endpoint: Option<String>,
+
+    /// `service.name` of the exported traces.
+    #[arg(long, env = "SDR_GAIN_OTLP_SERVICE_NAME", default_value = "sdr-gain")]
+    pub otlp_service_name: String,
+
+    /// Fraction of new traces sampled, 0 to 1; a request whose caller sent a `traceparent`
+    /// follows the caller's sampled flag instead.
+    #[arg(long, env = "SDR_GAIN_OTLP_SAMPLE_RATIO", default_value_t = 1.0, value_parser = parse_ratio)]
+    pub otlp_sample_ratio: f64,
+}
+
+/// A number in [0, 1].
+fn parse_ratio(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(r) if (0.0..=1.0).contains(&r) => Ok(r),
+        _ => Err(format!("expected a number from 0 to 1, got {s:?}")),
+    }
 }
 
 /// The environment variable with API tokens (comma-separated); read from the environment only,
@@ -272,6 +297,15 @@ pub struct ServeArgs {
 pub const AUTH_TOKENS_ENV: &str = "SDR_GAIN_AUTH_TOKENS";
 
 impl ServeArgs {
+    /// Trace export settings.
+    pub fn telemetry_options(&self) -> TelemetryOptions {
+        TelemetryOptions {
+            endpoint: self.otlp_endpoint.clone().filter(|e| !e.trim().is_empty()),
+            service_name: self.otlp_service_name.clone(),
+            sample_ratio: self.otlp_sample_ratio,
+        }
+    }
+
     /// The server's options (reads the auth tokens).
     pub fn server_options(&self) -> Result<ServerOptions, StartupError> {
         let ms = Duration::from_millis;
@@ -370,5 +404,15 @@ mod tests {
         assert!(matches!(cli.into_command(), Command::Complete(c) if c.model.max_batch == 8));
         assert!(Cli::try_parse_from(["sdr-gain", "--max-batch", "0"]).is_err());
         assert!(Cli::try_parse_from(["sdr-gain", "--provider", "tpu"]).is_err());
+        assert!(Cli::try_parse_from(["sdr-gain", "--otlp-sample-ratio", "1.5"]).is_err());
+        let cli = Cli::try_parse_from(["sdr-gain", "--otlp-sample-ratio", "0.25"]).unwrap();
+        match cli.into_command() {
+            Command::Serve(s) => {
+                let t = s.telemetry_options();
+                assert_eq!((t.endpoint, t.sample_ratio), (None, 0.25));
+                assert_eq!(t.service_name, "sdr-gain");
+            }
+            other => panic!("{other:?}"),
+        }
     }
 }

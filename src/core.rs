@@ -25,6 +25,7 @@ use crate::{
     layout::{self, CanonicalPose, Keypoint, Layout, MAX_COORDINATE, OP18_LEN},
     metrics::{Metrics, Stage, Tally},
     model::Model,
+    telemetry,
     transforms::{self, Frame, PartSpec, Status},
 };
 
@@ -662,7 +663,7 @@ impl Core {
                 Self::unwrap_reply(reply)?
             }
         };
-        self.postprocess(req, &prepared, &outputs)
+        crate::stage_span!("postprocess").in_scope(|| self.postprocess(req, &prepared, &outputs))
     }
 
     /// Blocking variant of [`Core::complete`] for callers outside an async runtime (benchmarks,
@@ -720,6 +721,14 @@ impl Core {
         req: &CompleteRequest,
         deadline: Option<Instant>,
     ) -> Result<(Prepared, Option<Admitted>), Error> {
+        if telemetry::enabled() {
+            // the request's span (the front end's) says what it was run on
+            let span = tracing::Span::current();
+            span.record("model", &*loaded.model_id);
+            span.record("poses", req.poses.len());
+        }
+        let preprocess = crate::stage_span!("preprocess");
+        let entered = preprocess.enter();
         let started = Instant::now();
         validate(req, self.inner.max_poses)?;
         // Admission before preprocessing: under overload, a request that cannot be admitted
@@ -741,6 +750,9 @@ impl Core {
         self.inner
             .metrics
             .stage(Stage::Preprocess, started.elapsed());
+        // the stages that follow are the request's children, not this one's
+        drop(entered);
+        drop(preprocess);
         if prepared.poses_to_run == 0 {
             return Ok((prepared, None));
         }

@@ -8,7 +8,8 @@
 //! [`http`] and [`grpc`] (the front ends, one folder each), [`json`] (the JSON request parser
 //! of the HTTP API, the `complete` command, the load generator and the fuzz targets),
 //! [`request_id`], [`metrics`], [`error`] (one mapping of errors to protocol codes and
-//! metrics outcomes), [`config`] (flags and environment), [`server`] (run and drain).
+//! metrics outcomes), [`config`] (flags and environment), [`server`] (run and drain),
+//! [`telemetry`] (optional OpenTelemetry traces).
 
 #![warn(missing_docs)]
 
@@ -28,6 +29,7 @@ pub mod model;
 pub mod reload;
 pub mod request_id;
 pub mod server;
+pub mod telemetry;
 pub mod tls;
 pub mod transforms;
 

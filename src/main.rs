@@ -13,34 +13,54 @@ use sdr_gain::{
     config::{Cli, Command, CompleteArgs, HealthArgs, LogFormat, ModelArgs, ServeArgs},
     json::parse_json,
     server::{self, Listeners},
+    telemetry::Telemetry,
 };
-use tracing_subscriber::EnvFilter;
+use tracing_subscriber::{EnvFilter, Layer, layer::SubscriberExt, util::SubscriberInitExt};
 
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn main() -> ExitCode {
     match Cli::parse().into_command() {
-        Command::Serve(args) => report(init_logging(&args.model).and_then(|()| serve(*args))),
-        Command::Complete(args) => report(init_logging(&args.model).and_then(|()| complete(args))),
+        Command::Serve(args) => report(serve(*args)),
+        Command::Complete(args) => {
+            report(init_logging(&args.model, None).and_then(|()| complete(args)))
+        }
         Command::Health(args) => health(&args),
     }
 }
 
 /// Logs to stderr (stdout is the `complete` command's output). A bad filter is refused, not
-/// silently replaced, so a typo cannot hide the logs someone asked for.
-fn init_logging(args: &ModelArgs) -> Result<(), StartupError> {
+/// silently replaced, so a typo cannot hide the logs someone asked for. With `telemetry`, the
+/// spans also go to the trace exporter, which has a filter of its own (so the log filter
+/// applies to the log lines only); without, the subscriber is exactly the logging one.
+fn init_logging(args: &ModelArgs, telemetry: Option<&Telemetry>) -> Result<(), StartupError> {
     let filter = EnvFilter::try_new(&args.log)
         .map_err(|e| StartupError::Config(format!("--log / SDR_GAIN_LOG {:?}: {e}", args.log)))?;
-    let builder = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_ansi(std::io::stderr().is_terminal())
+    let ansi = std::io::stderr().is_terminal();
+    let Some(telemetry) = telemetry else {
+        let builder = tracing_subscriber::fmt()
+            .with_env_filter(filter)
+            .with_ansi(ansi)
+            .with_writer(std::io::stderr);
+        match args.log_format {
+            LogFormat::Text => builder.init(),
+            LogFormat::Json => builder.json().flatten_event(true).init(),
+        }
+        return Ok(());
+    };
+    let fmt = tracing_subscriber::fmt::layer()
+        .with_ansi(ansi)
         .with_writer(std::io::stderr);
-    match args.log_format {
-        LogFormat::Text => builder.init(),
-        LogFormat::Json => builder.json().flatten_event(true).init(),
-    }
-    Ok(())
+    let fmt = match args.log_format {
+        LogFormat::Text => fmt.with_filter(filter).boxed(),
+        LogFormat::Json => fmt.json().flatten_event(true).with_filter(filter).boxed(),
+    };
+    tracing_subscriber::registry()
+        .with(fmt)
+        .with(telemetry.layer())
+        .try_init()
+        .map_err(|e| StartupError::Config(format!("cannot start logging: {e}")))
 }
 
 fn report(result: Result<(), StartupError>) -> ExitCode {
@@ -77,9 +97,18 @@ fn load(args: &ModelArgs, metrics: Metrics) -> Result<Core, StartupError> {
 }
 
 fn serve(args: ServeArgs) -> Result<(), StartupError> {
+    let rt = runtime()?;
+    // the exporter's gRPC channel runs on the runtime, so it is made inside it
+    let telemetry = {
+        let _in_runtime = rt.enter();
+        Telemetry::start(&args.telemetry_options())?
+    };
+    init_logging(&args.model, telemetry.as_ref())?;
     // a bad option (e.g. an unreadable tokens file) stops the start before anything binds
     let options = args.server_options()?;
-    let rt = runtime()?;
+    if let Some(endpoint) = &args.otlp_endpoint {
+        tracing::info!(endpoint, service_name = %args.otlp_service_name, sample_ratio = args.otlp_sample_ratio, "exporting traces");
+    }
     let result = rt.block_on(async {
         let listeners = Listeners::bind(args.http_addr, args.grpc_addr, args.metrics_addr)
             .await?
@@ -87,6 +116,11 @@ fn serve(args: ServeArgs) -> Result<(), StartupError> {
         let core = load(&args.model, Metrics::new())?;
         server::run(core, listeners, options, server::shutdown_signal()).await
     });
+    // the spans of the drained requests are exported before the runtime (which runs the
+    // exporter's connection) stops
+    if let Some(t) = telemetry {
+        t.shutdown();
+    }
     // run() has drained within --drain-timeout-ms; a blocking task still going (a model
     // reload warming up) must not keep the process past it
     rt.shutdown_timeout(Duration::from_millis(500));

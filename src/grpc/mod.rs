@@ -18,9 +18,9 @@ use std::{
 };
 
 use tonic::{Request, Response, Status, Streaming};
-use tracing::Instrument;
+use tracing::{Instrument, field::Empty};
 
-use crate::{core::Core, error::Error, metrics::RouteMetrics, request_id};
+use crate::{core::Core, error::Error, metrics::RouteMetrics, request_id, telemetry};
 
 /// Generated protobuf types and service stubs for `sdrgain.v1`.
 #[allow(missing_docs, clippy::all)]
@@ -102,6 +102,36 @@ fn id_of<T>(req: &Request<T>) -> Arc<str> {
     request_id::from_caller(sent)
 }
 
+/// The span of a call, carrying its request id. With traces on, it is the call's server span
+/// (a child of the caller's `traceparent` metadata, if any); the empty fields cost nothing
+/// otherwise.
+fn call_span<T>(req: &Request<T>, id: &str, method: &'static str) -> tracing::Span {
+    let span = tracing::info_span!(
+        "grpc",
+        request_id = %id,
+        method,
+        otel.name = Empty,
+        otel.kind = Empty,
+        otel.status_code = Empty,
+        rpc.system = Empty,
+        rpc.service = Empty,
+        rpc.method = Empty,
+        rpc.grpc.status_code = Empty,
+        outcome = Empty,
+        model = Empty,
+        poses = Empty,
+    );
+    if telemetry::enabled() {
+        telemetry::adopt_caller(&span, req.metadata().as_ref());
+        span.record("otel.kind", "server");
+        span.record("otel.name", format!("{SERVICE_NAME}/{method}"));
+        span.record("rpc.system", "grpc");
+        span.record("rpc.service", SERVICE_NAME);
+        span.record("rpc.method", method);
+    }
+    span
+}
+
 /// Records an answered call or stream frame.
 fn answered(metrics: &RouteMetrics, started: Instant) {
     metrics.record(started.elapsed(), "ok");
@@ -128,7 +158,7 @@ impl PoseCompletion for Service {
         edge::Reached::mark(request.extensions());
         let id = id_of(&request);
         let deadline = deadline_of(&request);
-        let span = tracing::info_span!("grpc", request_id = %id, method = "Complete");
+        let span = call_span(&request, &id, "Complete");
         let result = async {
             let req = convert::from_pb(request.into_inner())?;
             self.core.complete_with_deadline(&req, deadline).await
@@ -138,10 +168,24 @@ impl PoseCompletion for Service {
         match result {
             Ok(resp) => {
                 answered(&self.unary, started);
-                Ok(Response::new(convert::to_pb(resp)))
+                let answer = span.in_scope(|| {
+                    crate::stage_span!("encode").in_scope(|| convert::to_pb(resp))
+                });
+                if telemetry::enabled() {
+                    span.record("outcome", "ok");
+                    span.record("rpc.grpc.status_code", 0);
+                }
+                Ok(Response::new(answer))
             }
             Err(e) => {
                 span.in_scope(|| failed(&self.unary, started, &e));
+                if telemetry::enabled() {
+                    span.record("outcome", e.outcome());
+                    span.record("rpc.grpc.status_code", e.grpc_code() as i32);
+                    if e.is_server_fault() {
+                        span.record("otel.status_code", "error");
+                    }
+                }
                 Err(e.into())
             }
         }
@@ -154,7 +198,7 @@ impl PoseCompletion for Service {
         request: Request<Streaming<pb::CompleteStreamRequest>>,
     ) -> Result<Response<Self::CompleteStreamStream>, Status> {
         let id = id_of(&request);
-        let span = tracing::info_span!("grpc", request_id = %id, method = "CompleteStream");
+        let span = call_span(&request, &id, "CompleteStream");
         let answers = stream::start(
             self.core.clone(),
             self.stream.clone(),

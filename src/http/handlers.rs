@@ -69,7 +69,7 @@ pub(super) async fn complete(
     }
     .await;
     match result {
-        Ok(response) => json(&response),
+        Ok(response) => crate::stage_span!("encode").in_scope(|| json(&response)),
         Err(e) => fail(e),
     }
 }

@@ -20,7 +20,7 @@ use axum::{
     routing::{get, post},
 };
 use serde::Serialize;
-use tracing::Instrument;
+use tracing::{Instrument, field::Empty};
 
 use crate::{
     auth::{Auth, RouteKind},
@@ -28,7 +28,7 @@ use crate::{
     error::Error,
     metrics::RouteMetrics,
     reload::Reloader,
-    request_id,
+    request_id, telemetry,
 };
 
 /// Every route of the API (each one is in `docs/openapi.json`); their latency and outcomes
@@ -116,15 +116,44 @@ pub fn metrics_router(core: Core, auth: Auth) -> Router {
 }
 
 /// Takes `x-request-id` from the request (if sane) or makes one, runs the request in a span
-/// carrying it, and echoes it in the response.
+/// carrying it, and echoes it in the response. With traces on, the span is the request's
+/// server span (a child of the caller's `traceparent`, if any) and gets its outcome; the
+/// empty fields cost nothing otherwise.
 async fn with_request_id(req: Request, next: Next) -> Response {
     let sent = req
         .headers()
         .get(request_id::HEADER)
         .and_then(|v| v.to_str().ok());
     let id = request_id::from_caller(sent);
-    let span = tracing::info_span!("http", request_id = %id, method = %req.method(), path = %req.uri().path());
-    let mut response = next.run(req).instrument(span).await;
+    let span = tracing::info_span!(
+        "http",
+        request_id = %id,
+        method = %req.method(),
+        path = %req.uri().path(),
+        otel.name = Empty,
+        otel.kind = Empty,
+        otel.status_code = Empty,
+        http.route = Empty,
+        http.response.status_code = Empty,
+        outcome = Empty,
+        model = Empty,
+        poses = Empty,
+    );
+    let traced = telemetry::enabled();
+    if traced {
+        telemetry::adopt_caller(&span, req.headers());
+        span.record("otel.kind", "server");
+        span.record("otel.name", req.method().as_str());
+    }
+    let mut response = next.run(req).instrument(span.clone()).await;
+    if traced {
+        let status = response.status();
+        span.record("http.response.status_code", status.as_u16());
+        span.record("outcome", Outcome::in_response(&response));
+        if status.is_server_error() {
+            span.record("otel.status_code", "error");
+        }
+    }
     if let Ok(v) = HeaderValue::from_str(&id) {
         response.headers_mut().insert(request_id::HEADER, v);
     }
@@ -155,6 +184,14 @@ async fn track(State(state): State<AppState>, req: Request, next: Next) -> Respo
         .extensions()
         .get::<MatchedPath>()
         .map(|m| m.as_str().to_owned());
+    if telemetry::enabled()
+        && let Some(r) = &route
+    {
+        // the request span (with_request_id's) names the route once it is known
+        let span = tracing::Span::current();
+        span.record("http.route", r.as_str());
+        telemetry::rename(&span, format!("{} {r}", req.method()));
+    }
     let response = next.run(req).await;
     if let Some(m) = route.as_deref().and_then(|r| state.routes.get(r)) {
         m.record(started.elapsed(), Outcome::in_response(&response));

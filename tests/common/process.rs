@@ -47,7 +47,13 @@ impl Spawned {
     /// on top, and waits until it is serving. ONNX Runtime is found as the server finds it
     /// (./.venv of the crate, or `ORT_DYLIB_PATH`); no other `SDR_GAIN_*` variable leaks in.
     pub fn start(args: &[&str]) -> Spawned {
+        Spawned::start_with_env(args, &[])
+    }
+
+    /// [`Spawned::start`] with these environment variables set as well.
+    pub fn start_with_env(args: &[&str], env: &[(&str, &str)]) -> Spawned {
         let mut cmd = sdr_gain();
+        cmd.envs(env.iter().copied());
         cmd.args([
             "serve",
             "--http-addr",
