@@ -345,11 +345,7 @@ fn main() {
     if let Some(d) = find("inference (1 thread, every part)", 512) {
         // The serving budgets: the default model (whole pose, 256 × 4) ≥ 250 k poses/s; the
         // paper model's small generators ≥ 1 M.
-        let want = if paper {
-            1e6
-        } else {
-            2.5e5
-        };
+        let want = if paper { 1e6 } else { 2.5e5 };
         let rate = 512.0 / d.as_secs_f64();
         println!(
             "target: one inference thread at 512 poses a batch ≥ {want:.0} poses/s: {rate:.0} ({})",

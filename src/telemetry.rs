@@ -88,7 +88,8 @@ impl Telemetry {
         let Some(endpoint) = options.endpoint.as_deref() else {
             return Ok(None);
         };
-        let bad = |why: String| StartupError::Config(format!("--otlp-endpoint {endpoint:?}: {why}"));
+        let bad =
+            |why: String| StartupError::Config(format!("--otlp-endpoint {endpoint:?}: {why}"));
         let uri: http::Uri = endpoint.parse().map_err(|e| bad(format!("{e}")))?;
         if !matches!(uri.scheme_str(), Some("http" | "https")) || uri.host().is_none() {
             return Err(bad("expected http://host:port or https://host:port".into()));

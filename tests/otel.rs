@@ -264,7 +264,13 @@ async fn request_spans_continue_the_callers_trace() {
         200
     );
 
-    let stages = ["preprocess", "queue_wait", "inference", "postprocess", "encode"];
+    let stages = [
+        "preprocess",
+        "queue_wait",
+        "inference",
+        "postprocess",
+        "encode",
+    ];
 
     // HTTP: the caller's trace, the caller's span as parent, the route and outcome
     let (service, server_span, children) = receiver.request("otel-http", &stages).await;
@@ -284,7 +290,9 @@ async fn request_spans_continue_the_callers_trace() {
     }
     let model = attr(&server_span, "model");
     assert!(
-        model.as_deref().is_some_and(|m| m.starts_with("sdr-gain-coco@")),
+        model
+            .as_deref()
+            .is_some_and(|m| m.starts_with("sdr-gain-coco@")),
         "{model:?}"
     );
     assert_stages(&children, &stages);
@@ -359,7 +367,10 @@ async fn the_last_spans_are_exported_on_shutdown() {
         .expect("the request's span exported at exit");
     assert_eq!(service, "sdr-gain");
     // an idle server runs a small request inline: no queue wait
-    assert_stages(&children, &["preprocess", "inference", "postprocess", "encode"]);
+    assert_stages(
+        &children,
+        &["preprocess", "inference", "postprocess", "encode"],
+    );
     assert!(children.iter().all(|c| c.name != "queue_wait"));
     let inference = child(&children, "inference");
     assert_eq!(attr(inference, "inline").as_deref(), Some("true"));

@@ -168,9 +168,8 @@ impl PoseCompletion for Service {
         match result {
             Ok(resp) => {
                 answered(&self.unary, started);
-                let answer = span.in_scope(|| {
-                    crate::stage_span!("encode").in_scope(|| convert::to_pb(resp))
-                });
+                let answer = span
+                    .in_scope(|| crate::stage_span!("encode").in_scope(|| convert::to_pb(resp)));
                 if telemetry::enabled() {
                     span.record("outcome", "ok");
                     span.record("rpc.grpc.status_code", 0);
