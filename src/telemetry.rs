@@ -57,6 +57,9 @@ macro_rules! stage_span {
     };
 }
 
+/// The target of spans that are logged but never exported (health probes, scrapes).
+pub const UNTRACED: &str = "sdr_gain::untraced";
+
 /// The tracer name (the instrumentation scope of every span).
 const SCOPE: &str = "sdr-gain";
 
@@ -123,7 +126,9 @@ impl Telemetry {
     where
         S: tracing::Subscriber + for<'a> LookupSpan<'a> + Send + Sync,
     {
-        let targets = Targets::new().with_target("sdr_gain", LevelFilter::INFO);
+        let targets = Targets::new()
+            .with_target("sdr_gain", LevelFilter::INFO)
+            .with_target(UNTRACED, LevelFilter::OFF);
         tracing_opentelemetry::layer()
             .with_tracer(self.provider.tracer(SCOPE))
             .with_tracked_inactivity(false)
@@ -168,3 +173,22 @@ pub fn adopt_caller(span: &Span, headers: &http::HeaderMap) {
 pub fn rename(span: &Span, name: String) {
     span.context().span().update_name(name);
 }
+
+/// The W3C `traceparent` of `span` (the server span, for the answer), if it has a valid trace
+/// context: `00-<trace id>-<span id>-<flags>`. Call only when [`enabled`].
+pub fn traceparent(span: &Span) -> Option<String> {
+    let cx = span.context();
+    let otel = cx.span();
+    let sc = otel.span_context();
+    sc.is_valid().then(|| {
+        format!(
+            "00-{}-{}-{:02x}",
+            sc.trace_id(),
+            sc.span_id(),
+            sc.trace_flags().to_u8()
+        )
+    })
+}
+
+/// The header (HTTP) and metadata key (gRPC) of the W3C trace context.
+pub const TRACEPARENT: &str = "traceparent";

@@ -22,6 +22,7 @@ use opentelemetry_proto::tonic::{
     common::v1::any_value::Value,
     trace::v1::Span,
 };
+use sdr_gain::grpc::pb;
 use tokio::net::TcpListener;
 use tokio_stream::wrappers::TcpListenerStream;
 
@@ -30,6 +31,7 @@ const TRACE_ID: &str = "4bf92f3577b34da6a3ce929d0e0e4736";
 const CALLER_SPAN: &str = "00f067aa0ba902b7";
 const GRPC_TRACE_ID: &str = "0af7651916cd43dd8448eb211c80319c";
 const GRPC_CALLER_SPAN: &str = "b7ad6b7169203331";
+const STREAM_TRACE_ID: &str = "5b8efff798038103d269b633813fc60c";
 
 /// SpanKind SERVER in the OTLP protobuf.
 const SERVER: i32 = 2;
@@ -186,23 +188,43 @@ fn child<'a>(children: &'a [Span], name: &str) -> &'a Span {
 
 /// POST /v1/complete of one pose missing a wrist, with these extra headers; the status.
 async fn complete_http(server: &Spawned, headers: &[(&str, &str)]) -> u16 {
+    complete_http_traced(server, headers).await.0
+}
+
+/// [`complete_http`], also giving the answer's `traceparent`.
+async fn complete_http_traced(server: &Spawned, headers: &[(&str, &str)]) -> (u16, Option<String>) {
     let mut req = http_client()
         .post(format!("http://{}/v1/complete", server.http))
         .json(&serde_json::json!({ "poses": [pose_json(&[4])] }));
     for (k, v) in headers {
         req = req.header(*k, *v);
     }
-    req.send().await.expect("HTTP request").status().as_u16()
+    let response = req.send().await.expect("HTTP request");
+    let traceparent = response
+        .headers()
+        .get("traceparent")
+        .map(|v| v.to_str().unwrap().to_owned());
+    (response.status().as_u16(), traceparent)
 }
 
-/// gRPC Complete of one pose missing a wrist, with this metadata.
-async fn complete_grpc(server: &Spawned, metadata: &[(&'static str, &str)]) {
+/// gRPC Complete of one pose missing a wrist, with this metadata; the answer's
+/// `traceparent`.
+async fn complete_grpc(server: &Spawned, metadata: &[(&'static str, &str)]) -> Option<String> {
     let mut client = grpc_client(server.grpc).await;
     let mut req = tonic::Request::new(pb_copies(1, &[4]));
     for (k, v) in metadata {
         req.metadata_mut().insert(*k, v.parse().unwrap());
     }
-    client.complete(req).await.expect("gRPC Complete");
+    let response = client.complete(req).await.expect("gRPC Complete");
+    response
+        .metadata()
+        .get("traceparent")
+        .map(|v| v.to_str().unwrap().to_owned())
+}
+
+/// The `traceparent` of a server span.
+fn traceparent_of(span: &Span) -> String {
+    format!("00-{}-{}-01", hex(&span.trace_id), hex(&span.span_id))
 }
 
 /// Stops the server (SIGTERM) and waits for it to exit cleanly.
@@ -228,7 +250,7 @@ async fn request_spans_continue_the_callers_trace() {
         &[("OTEL_BSP_SCHEDULE_DELAY", "100")],
     );
     let traceparent = format!("00-{TRACE_ID}-{CALLER_SPAN}-01");
-    let status = complete_http(
+    let (status, http_echo) = complete_http_traced(
         &server,
         &[
             ("traceparent", &traceparent),
@@ -239,7 +261,7 @@ async fn request_spans_continue_the_callers_trace() {
     .await;
     assert_eq!(status, 200);
     let grpc_traceparent = format!("00-{GRPC_TRACE_ID}-{GRPC_CALLER_SPAN}-01");
-    complete_grpc(
+    let grpc_echo = complete_grpc(
         &server,
         &[
             ("traceparent", &grpc_traceparent),
@@ -247,6 +269,34 @@ async fn request_spans_continue_the_callers_trace() {
         ],
     )
     .await;
+    // a stream of two frames
+    let stream_traceparent = format!("00-{STREAM_TRACE_ID}-{GRPC_CALLER_SPAN}-01");
+    let frames: Vec<pb::CompleteStreamRequest> = (7..9)
+        .map(|frame_id| pb::CompleteStreamRequest {
+            frame_id,
+            request: Some(pb_copies(1, &[4])),
+        })
+        .collect();
+    let mut req = tonic::Request::new(tokio_stream::iter(frames));
+    req.metadata_mut()
+        .insert("traceparent", stream_traceparent.parse().unwrap());
+    req.metadata_mut()
+        .insert("x-request-id", "otel-stream".parse().unwrap());
+    let mut answers = grpc_client(server.grpc)
+        .await
+        .complete_stream(req)
+        .await
+        .expect("CompleteStream")
+        .into_inner();
+    let mut answered = 0;
+    while let Some(answer) = answers.message().await.expect("stream answer") {
+        assert!(matches!(
+            answer.result,
+            Some(pb::complete_stream_response::Result::Response(_))
+        ));
+        answered += 1;
+    }
+    assert_eq!(answered, 2);
     assert_eq!(
         complete_http(&server, &[("x-request-id", "otel-root")]).await,
         200
@@ -264,6 +314,16 @@ async fn request_spans_continue_the_callers_trace() {
         200
     );
 
+    // probes are not traced
+    let probe = http_client()
+        .get(format!("http://{}/readyz", server.http))
+        .header("traceparent", &traceparent)
+        .send()
+        .await
+        .expect("GET /readyz");
+    assert_eq!(probe.status().as_u16(), 200);
+    assert!(probe.headers().get("traceparent").is_none());
+
     let stages = [
         "preprocess",
         "queue_wait",
@@ -280,6 +340,8 @@ async fn request_spans_continue_the_callers_trace() {
     assert_eq!(server_span.trace_state, "vendor=1");
     assert_eq!(server_span.kind, SERVER);
     assert_eq!(server_span.name, "POST /v1/complete");
+    // the answer names the server span
+    assert_eq!(http_echo, Some(traceparent_of(&server_span)));
     for (key, want) in [
         ("http.route", "/v1/complete"),
         ("http.response.status_code", "200"),
@@ -314,6 +376,7 @@ async fn request_spans_continue_the_callers_trace() {
     assert_eq!(hex(&grpc_span.parent_span_id), GRPC_CALLER_SPAN);
     assert_eq!(grpc_span.kind, SERVER);
     assert_eq!(grpc_span.name, "sdrgain.v1.PoseCompletion/Complete");
+    assert_eq!(grpc_echo, Some(traceparent_of(&grpc_span)));
     for (key, want) in [
         ("rpc.system", "grpc"),
         ("rpc.method", "Complete"),
@@ -324,6 +387,29 @@ async fn request_spans_continue_the_callers_trace() {
         assert_eq!(attr(&grpc_span, key).as_deref(), Some(want), "{key}");
     }
     assert_stages(&children, &stages);
+
+    // a stream: one span, a frame span per frame, each frame's stages under it
+    let (_, stream_span, frame_spans) = receiver.request("otel-stream", &["frame"]).await;
+    assert_eq!(hex(&stream_span.trace_id), STREAM_TRACE_ID);
+    assert_eq!(hex(&stream_span.parent_span_id), GRPC_CALLER_SPAN);
+    assert_eq!(stream_span.name, "sdrgain.v1.PoseCompletion/CompleteStream");
+    let mut ids: Vec<String> = frame_spans
+        .iter()
+        .filter_map(|f| attr(f, "frame_id"))
+        .collect();
+    ids.sort();
+    assert_eq!(ids, ["7", "8"]);
+    for frame in &frame_spans {
+        let stages: Vec<String> = receiver
+            .spans()
+            .into_iter()
+            .filter(|(_, s)| s.parent_span_id == frame.span_id)
+            .map(|(_, s)| s.name)
+            .collect();
+        for stage in ["preprocess", "queue_wait", "inference", "postprocess"] {
+            assert!(stages.iter().any(|s| s == stage), "{stage} in {stages:?}");
+        }
+    }
 
     // without a (valid) traceparent: the root of a trace of its own
     for id in ["otel-root", "otel-invalid"] {
@@ -349,6 +435,13 @@ async fn request_spans_continue_the_callers_trace() {
     stop(server).await;
     assert!(receiver.find("otel-last").is_some(), "exported by exit");
     assert!(receiver.find("otel-unsampled").is_none());
+    let spans = receiver.spans();
+    assert!(
+        spans
+            .iter()
+            .all(|(_, s)| attr(s, "path").as_deref() != Some("/readyz")),
+        "a probe was traced"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -390,9 +483,12 @@ async fn without_an_endpoint_nothing_is_sent() {
         ],
     );
     let traceparent = format!("00-{TRACE_ID}-{CALLER_SPAN}-01");
-    let status = complete_http(&server, &[("traceparent", &traceparent)]).await;
-    assert_eq!(status, 200);
-    complete_grpc(&server, &[("traceparent", &traceparent)]).await;
+    let (status, echo) = complete_http_traced(&server, &[("traceparent", &traceparent)]).await;
+    assert_eq!((status, echo), (200, None));
+    assert_eq!(
+        complete_grpc(&server, &[("traceparent", &traceparent)]).await,
+        None
+    );
     stop(server).await;
     assert_eq!(receiver.calls(), 0);
 }

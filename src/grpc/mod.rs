@@ -132,6 +132,14 @@ fn call_span<T>(req: &Request<T>, id: &str, method: &'static str) -> tracing::Sp
     span
 }
 
+/// Puts the `traceparent` of the call's server span in the answer's metadata, so that the
+/// caller can find it without tracing of its own.
+fn echo_traceparent(span: &tracing::Span, metadata: &mut tonic::metadata::MetadataMap) {
+    if let Some(v) = telemetry::traceparent(span).and_then(|t| t.parse().ok()) {
+        metadata.insert(telemetry::TRACEPARENT, v);
+    }
+}
+
 /// Records an answered call or stream frame.
 fn answered(metrics: &RouteMetrics, started: Instant) {
     metrics.record(started.elapsed(), "ok");
@@ -170,22 +178,29 @@ impl PoseCompletion for Service {
                 answered(&self.unary, started);
                 let answer = span
                     .in_scope(|| crate::stage_span!("encode").in_scope(|| convert::to_pb(resp)));
+                let mut response = Response::new(answer);
                 if telemetry::enabled() {
                     span.record("outcome", "ok");
                     span.record("rpc.grpc.status_code", 0);
+                    echo_traceparent(&span, response.metadata_mut());
                 }
-                Ok(Response::new(answer))
+                Ok(response)
             }
             Err(e) => {
                 span.in_scope(|| failed(&self.unary, started, &e));
-                if telemetry::enabled() {
+                let traced = telemetry::enabled();
+                if traced {
                     span.record("outcome", e.outcome());
                     span.record("rpc.grpc.status_code", e.grpc_code() as i32);
                     if e.is_server_fault() {
                         span.record("otel.status_code", "error");
                     }
                 }
-                Err(e.into())
+                let mut status = Status::from(e);
+                if traced {
+                    echo_traceparent(&span, status.metadata_mut());
+                }
+                Err(status)
             }
         }
     }

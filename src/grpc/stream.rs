@@ -124,12 +124,17 @@ fn start_frame(core: &Core, frame: pb::CompleteStreamRequest) -> Ordered {
     let core = core.clone();
     let started = Instant::now();
     let frame_id = frame.frame_id;
+    // with traces on, each frame's stages are under a span of their own in the stream's
+    let span = match crate::telemetry::enabled() {
+        true => tracing::info_span!("frame", frame_id),
+        false => Span::current(),
+    };
     let task = FrameTask(tokio::spawn(
         async move {
             let req = from_pb_frame(frame)?;
             core.complete(&req).await
         }
-        .in_current_span(),
+        .instrument(span),
     ));
     Ordered::Frame {
         frame_id,

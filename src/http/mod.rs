@@ -125,21 +125,32 @@ async fn with_request_id(req: Request, next: Next) -> Response {
         .get(request_id::HEADER)
         .and_then(|v| v.to_str().ok());
     let id = request_id::from_caller(sent);
-    let span = tracing::info_span!(
-        "http",
-        request_id = %id,
-        method = %req.method(),
-        path = %req.uri().path(),
-        otel.name = Empty,
-        otel.kind = Empty,
-        otel.status_code = Empty,
-        http.route = Empty,
-        http.response.status_code = Empty,
-        outcome = Empty,
-        model = Empty,
-        poses = Empty,
-    );
-    let traced = telemetry::enabled();
+    macro_rules! request_span {
+        ($target:expr) => {
+            tracing::info_span!(
+                target: $target,
+                "http",
+                request_id = %id,
+                method = %req.method(),
+                path = %req.uri().path(),
+                otel.name = Empty,
+                otel.kind = Empty,
+                otel.status_code = Empty,
+                http.route = Empty,
+                http.response.status_code = Empty,
+                outcome = Empty,
+                model = Empty,
+                poses = Empty,
+            )
+        };
+    }
+    // probes and scrapes (every few seconds, per replica) are logged as before but not traced
+    let probe = matches!(req.uri().path(), "/healthz" | "/readyz" | "/metrics");
+    let span = match probe {
+        false => request_span!("sdr_gain::http"),
+        true => request_span!(telemetry::UNTRACED),
+    };
+    let traced = telemetry::enabled() && !probe;
     if traced {
         telemetry::adopt_caller(&span, req.headers());
         span.record("otel.kind", "server");
@@ -152,6 +163,11 @@ async fn with_request_id(req: Request, next: Next) -> Response {
         span.record("outcome", Outcome::in_response(&response));
         if status.is_server_error() {
             span.record("otel.status_code", "error");
+        }
+        // the caller can find the server's span (and trace) without tracing of its own
+        if let Some(v) = telemetry::traceparent(&span).and_then(|t| HeaderValue::from_str(&t).ok())
+        {
+            response.headers_mut().insert(telemetry::TRACEPARENT, v);
         }
     }
     if let Ok(v) = HeaderValue::from_str(&id) {
