@@ -492,3 +492,32 @@ async fn without_an_endpoint_nothing_is_sent() {
     stop(server).await;
     assert_eq!(receiver.calls(), 0);
 }
+
+#[test]
+fn a_bad_endpoint_stops_the_start() {
+    for (endpoint, why) in [
+        ("localhost:4317", "expected http://host:port"),
+        ("http://", "--otlp-endpoint"),
+    ] {
+        let out = common::process::sdr_gain()
+            .args([
+                "serve",
+                "--http-addr",
+                "127.0.0.1:0",
+                "--grpc-addr",
+                "127.0.0.1:0",
+            ])
+            .args(["--otlp-endpoint", endpoint])
+            .output()
+            .expect("run sdr-gain");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{endpoint}: {stderr}");
+        assert!(stderr.contains(why), "{endpoint}: {stderr}");
+    }
+    let out = common::process::sdr_gain()
+        .args(["serve", "--otlp-sample-ratio", "2"])
+        .output()
+        .expect("run sdr-gain");
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("from 0 to 1"));
+}
