@@ -10,7 +10,8 @@
 //! (the JSON request parser of the HTTP API, the `complete` command, the load generator and
 //! the fuzz targets),
 //! [`request_id`], [`metrics`], [`error`] (one mapping of errors to protocol codes and
-//! metrics outcomes), [`config`] (flags and environment), [`server`] (run and drain).
+//! metrics outcomes), [`config`] (flags and environment), [`server`] (run and drain),
+//! [`telemetry`] (optional OpenTelemetry traces).
 
 #![warn(missing_docs)]
 
@@ -31,6 +32,7 @@ pub mod oip;
 pub mod reload;
 pub mod request_id;
 pub mod server;
+pub mod telemetry;
 pub mod tls;
 pub mod transforms;
 
