@@ -1,8 +1,10 @@
 //! In-process stage benchmark: validation, preprocessing, inference, postprocessing and a
 //! whole completion, at 1, 8, 64, 512 and 4096 poses a call, on real held-out poses; and the
-//! same stages at 1 pose with an idle gap before every call (`IDLE_GAP`), as a server sees
-//! them under a moderate open-loop load: a hot loop keeps caches, branch predictors and the
-//! CPU's clock warm, which one call per millisecond does not.
+//! same stages at 1 pose with a gap before every call (`IDLE_GAP`), as a server sees them
+//! under a moderate open-loop load: a hot loop keeps caches, branch predictors and the CPU's
+//! clock warm, which one call per millisecond does not. The gap is slept (the thread leaves
+//! the CPU, which may halt: what a server does between requests) and, to tell the two causes
+//! apart, spun (the CPU stays busy with this thread: only the time passes).
 //!
 //! Run: `cargo bench --bench pipeline` (add `-- --quick` for a short pass, `-- --model
 //! models/sdr-gain-paper` for the paper model instead of the default one, `-- --json PATH`
@@ -86,12 +88,33 @@ fn request(poses: &[Pose], n: usize) -> CompleteRequest {
     }
 }
 
+/// What comes before each call of a cell.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Gap {
+    /// Nothing: back to back (the hot loop).
+    None,
+    /// [`IDLE_GAP`] asleep.
+    Sleep,
+    /// [`IDLE_GAP`] spinning on the clock.
+    Spin,
+}
+
+impl Gap {
+    fn label(self) -> String {
+        let ms = IDLE_GAP.as_millis();
+        match self {
+            Gap::None => "—".into(),
+            Gap::Sleep => format!("{ms} ms sleep"),
+            Gap::Spin => format!("{ms} ms spin"),
+        }
+    }
+}
+
 /// Per-call times of one (stage, batch) cell.
 struct Cell {
     stage: &'static str,
     batch: usize,
-    /// Calls with [`IDLE_GAP`] before each (else back to back).
-    idle: bool,
+    gap: Gap,
     times: Vec<Duration>,
 }
 
@@ -119,15 +142,22 @@ fn measure(budget: Duration, min_iters: usize, mut f: impl FnMut()) -> Vec<Durat
     times
 }
 
-/// Calls `f` `iters` times, each after sleeping `gap` (the thread leaves the CPU), timing
-/// only the calls.
-fn measure_idle(gap: Duration, iters: usize, mut f: impl FnMut()) -> Vec<Duration> {
+/// Calls `f` `iters` times, each after [`IDLE_GAP`] asleep or spinning, timing only the
+/// calls.
+fn measure_gaps(gap: Gap, iters: usize, mut f: impl FnMut()) -> Vec<Duration> {
     for _ in 0..3 {
         f();
     }
     (0..iters)
         .map(|_| {
-            std::thread::sleep(gap);
+            if gap == Gap::Spin {
+                let until = Instant::now() + IDLE_GAP;
+                while Instant::now() < until {
+                    std::hint::spin_loop();
+                }
+            } else {
+                std::thread::sleep(IDLE_GAP);
+            }
             let t = Instant::now();
             f();
             t.elapsed()
@@ -198,23 +228,22 @@ fn main() {
 
     let idle_iters = if quick { 200 } else { 1000 };
     let mut cells = Vec::new();
-    // (batch, idle gaps): every batch back to back, and 1 pose after idle gaps
+    // every batch back to back, then 1 pose after sleeping and after spinning gaps
     let plan = BATCHES
         .iter()
-        .map(|&n| (n, false))
-        .chain(std::iter::once((1, true)));
-    for (n, idle) in plan {
+        .map(|&n| (n, Gap::None))
+        .chain([(1, Gap::Sleep), (1, Gap::Spin)]);
+    for (n, gap) in plan {
         let req = request(&poses, n);
         let mut cell = |stage: &'static str, f: &mut dyn FnMut()| {
-            let times = if idle {
-                measure_idle(IDLE_GAP, idle_iters, f)
-            } else {
-                measure(budget, 20, f)
+            let times = match gap {
+                Gap::None => measure(budget, 20, f),
+                _ => measure_gaps(gap, idle_iters, f),
             };
             cells.push(Cell {
                 stage,
                 batch: n,
-                idle,
+                gap,
                 times,
             });
         };
@@ -260,10 +289,10 @@ fn main() {
 
     println!();
     println!(
-        "| {:<33} | {:>5} | {:>8} | {:>12} | {:>12} | {:>11} | {:>11} | {:>12} |",
+        "| {:<33} | {:>5} | {:>11} | {:>12} | {:>12} | {:>11} | {:>11} | {:>12} |",
         "stage",
         "batch",
-        "idle gap",
+        "before each",
         "call p50 µs",
         "call p99 µs",
         "pose p50 µs",
@@ -271,7 +300,7 @@ fn main() {
         "poses/s p50"
     );
     println!(
-        "|{:-<35}|{:->7}|{:->10}|{:->14}|{:->14}|{:->13}|{:->13}|{:->14}|",
+        "|{:-<35}|{:->7}|{:->13}|{:->14}|{:->14}|{:->13}|{:->13}|{:->14}|",
         "", "", "", "", "", "", "", ""
     );
     let mut rows = Vec::new();
@@ -280,14 +309,10 @@ fn main() {
         let us = |d: Duration| d.as_secs_f64() * 1e6;
         let rate = c.batch as f64 / p50.as_secs_f64();
         println!(
-            "| {:<33} | {:>5} | {:>8} | {:>12.2} | {:>12.2} | {:>11.3} | {:>11.3} | {:>12.0} |",
+            "| {:<33} | {:>5} | {:>11} | {:>12.2} | {:>12.2} | {:>11.3} | {:>11.3} | {:>12.0} |",
             c.stage,
             c.batch,
-            if c.idle {
-                format!("{} ms", IDLE_GAP.as_millis())
-            } else {
-                "—".into()
-            },
+            c.gap.label(),
             us(p50),
             us(p99),
             us(p50) / c.batch as f64,
@@ -296,18 +321,18 @@ fn main() {
         );
         rows.push(json!({
             "stage": c.stage, "batch": c.batch, "iterations": c.times.len(),
-            "idle_gap_ms": if c.idle { IDLE_GAP.as_secs_f64() * 1e3 } else { 0.0 },
+            "gap": match c.gap { Gap::None => "none", Gap::Sleep => "sleep", Gap::Spin => "spin" },
             "call_p50_us": us(p50), "call_p99_us": us(p99),
             "pose_p50_us": us(p50) / c.batch as f64, "pose_p99_us": us(p99) / c.batch as f64,
             "poses_per_s_p50": rate,
         }));
     }
-    let cell = |stage: &str, batch: usize, idle: bool| {
+    let cell = |stage: &str, batch: usize, gap: Gap| {
         cells
             .iter()
-            .find(|c| c.stage == stage && c.batch == batch && c.idle == idle)
+            .find(|c| c.stage == stage && c.batch == batch && c.gap == gap)
     };
-    let find = |stage: &str, batch: usize| cell(stage, batch, false).map(|c| c.quantile(0.5));
+    let find = |stage: &str, batch: usize| cell(stage, batch, Gap::None).map(|c| c.quantile(0.5));
     let paper = model_dir.ends_with("sdr-gain-paper");
     println!();
     if let Some(d) = find("complete (server default)", 1) {
@@ -321,7 +346,11 @@ fn main() {
         );
     }
     let stage = "complete (server default)";
-    if let (Some(hot), Some(idle)) = (cell(stage, 1, false), cell(stage, 1, true)) {
+    if let (Some(hot), Some(idle), Some(spun)) = (
+        cell(stage, 1, Gap::None),
+        cell(stage, 1, Gap::Sleep),
+        cell(stage, 1, Gap::Spin),
+    ) {
         let hot50 = hot.quantile(0.5).as_secs_f64() * 1e6;
         let (idle50, idle99) = (
             idle.quantile(0.5).as_secs_f64() * 1e6,
@@ -340,6 +369,12 @@ fn main() {
             IDLE_GAP.as_millis(),
             idle99 / hot50,
             verdict(idle99 <= 2.0 * hot50)
+        );
+        let spun50 = spun.quantile(0.5).as_secs_f64() * 1e6;
+        println!(
+            "  (after {} ms spinning instead: p50 {spun50:.1} µs = {:.2} × the hot loop's)",
+            IDLE_GAP.as_millis(),
+            spun50 / hot50
         );
     }
     if let Some(d) = find("inference (1 thread, every part)", 512) {
