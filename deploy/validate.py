@@ -14,8 +14,8 @@ Run by scripts/test-deploy (which installs deploy/requirements.lock into .venv-d
    (src/config.rs) and their listen ports the declared ports, the Prometheus annotations name
    the metrics port, the pods run as the Dockerfile's user, non-root, read-only root
    filesystem with a writable /tmp (the image's HOME), no capabilities, and the grace period
-   outlasts the drain timeout; the InferenceService names the ServingRuntime and a model
-   format it supports.
+   outlasts the drain timeout; the InferenceService names the ServingRuntime, a protocol it
+   declares (v2, grpc-v2: what the server speaks) and a model format it supports.
 
 Exits 1 with every problem listed; prints one line per object validated.
     python deploy/validate.py [FOLDER]      # FOLDER: laid out as deploy/kubernetes/ (the default)
@@ -56,6 +56,10 @@ CRDS = {
 KSERVE_GROUP = "serving.kserve.io"
 
 problems: list[str] = []
+
+
+# The KServe protocols the server speaks: the Open Inference Protocol over REST and gRPC.
+SPOKEN = {"v2", "grpc-v2"}
 
 
 def problem(where: str, what: str) -> None:
@@ -278,6 +282,9 @@ def check_project(objects: list[tuple[str, dict[str, Any]]]) -> None:
             problem(where, "prometheus.kserve.io/port and /path must name /metrics on the HTTP port")
         if c["ports"][0]["containerPort"] != ports["http"]:
             problem(where, "KServe routes to the first container port: it must be HTTP")
+        spoken = set(d["spec"].get("protocolVersions", []))
+        if spoken != SPOKEN:
+            problem(where, f"protocolVersions {sorted(spoken)}: the server speaks {sorted(SPOKEN)} (and no KServe v1)")
         runtimes[d["metadata"]["name"]] = d["spec"]
     for where, d in by_kind.get("InferenceService", []):
         model = d["spec"]["predictor"].get("model", {})
@@ -285,6 +292,8 @@ def check_project(objects: list[tuple[str, dict[str, Any]]]) -> None:
         if runtime is None:
             problem(where, f"runtime {model.get('runtime')!r} is none of the ServingRuntimes {sorted(runtimes)}")
             continue
+        if model.get("protocolVersion", "v1") not in runtime.get("protocolVersions", []):
+            problem(where, f"protocolVersion {model.get('protocolVersion', 'v1')!r} is not one the runtime declares")
         fmt = model.get("modelFormat", {})
         if not any(
             f["name"] == fmt.get("name") and f.get("version") == fmt.get("version")

@@ -25,6 +25,7 @@ spec:
         type: RuntimeDefault
     model:
       runtime: sdr-gain
+      protocolVersion: v2                        # the Open Inference Protocol (REST /v2)
       modelFormat:
         name: sdr-gain
         version: "2"

@@ -16,6 +16,11 @@ spec:
     # KServe sets the prometheus.io/* scrape annotations of the pods from these.
     prometheus.kserve.io/port: "8080"
     prometheus.kserve.io/path: /metrics
+  # KServe's Open Inference Protocol (REST /v2 and gRPC inference.GRPCInferenceService), which
+  # the server speaks beside its own API; not KServe's v1 (TensorFlow-Serving style) protocol.
+  protocolVersions:
+    - v2
+    - grpc-v2
   supportedModelFormats:
     - name: sdr-gain
       version: "2"
