@@ -105,7 +105,8 @@ pub struct Args {
     pub label: Option<String>,
 
     /// http only: send every request with a layout the server does not know, so that it is
-    /// refused in validation (422) before preprocessing and inference; a 422 is then the
+    /// refused (422) as soon as its first field, the layout, is parsed: the HTTP exchange and
+    /// nothing of the work (no poses parsed, no preprocessing, no inference). A 422 is then the
     /// expected answer and counts as a success. The same bodies otherwise: this run is the
     /// floor of the HTTP path that a completion is compared with.
     #[arg(long)]
@@ -188,7 +189,7 @@ pub struct Settings {
     pub json: Option<PathBuf>,
     /// Run name.
     pub label: Option<String>,
-    /// Requests are meant to be refused in validation (`--refused`).
+    /// Requests are meant to be refused at their layout (`--refused`).
     pub refused: bool,
 }
 

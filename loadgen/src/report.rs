@@ -79,7 +79,7 @@ pub struct SettingsReport {
     pub request_bytes_mean: f64,
     /// Soak window length (s).
     pub report_interval_s: Option<f64>,
-    /// Requests sent to be refused in validation (`--refused`; a 422 is a success).
+    /// Requests sent to be refused at their layout (`--refused`; a 422 is a success).
     pub refused: bool,
 }
 
@@ -219,7 +219,7 @@ pub fn table(r: &Report) -> String {
             .unwrap_or_default(),
         s.protocol.name(),
         if s.refused {
-            " (refused in validation: 422 expected)"
+            " (refused at the layout: 422 expected)"
         } else {
             ""
         },

@@ -24,7 +24,7 @@ pub fn content_security_policy() -> &'static str {
         let style = inline_hashes(PAGE, "style");
         format!(
             "default-src 'self'; script-src {script}; style-src {style}; img-src 'self' data:; \
-             connect-src 'self'; base-uri 'none'; form-action 'none'; frame-ancestors 'none'"
+             connect-src 'self'; object-src 'none'; base-uri 'none'; form-action 'none'; frame-ancestors 'none'"
         )
     })
 }

@@ -165,7 +165,7 @@ fn fp32_data(data: &Value, at: &str) -> Result<Vec<f32>, Error> {
             },
             other => Err(Error::invalid(
                 format!("{at}[{}]", out.len()),
-                format!("must be a number, got {other}"),
+                format!("must be a number, got {}", oip::shown(&other)),
             )),
         }
     }
@@ -201,8 +201,9 @@ fn parse_request(
                     return Err(Error::invalid(
                         format!("{at}.parameters.binary_data_size"),
                         format!(
-                            "must be a byte count within the {} binary bytes left, got {size}",
-                            binary.len()
+                            "must be a byte count within the {} binary bytes left, got {}",
+                            binary.len(),
+                            oip::shown(&size)
                         ),
                     ));
                 };

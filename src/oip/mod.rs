@@ -135,18 +135,41 @@ pub fn server_metadata() -> ServerMetadata {
     }
 }
 
+/// A client's value as an error message shows it: its `Debug` form, at most
+/// [`SHOWN_CHARS`] characters (a message may travel as a gRPC status header, which clients
+/// refuse beyond a few KiB).
+pub fn shown(value: &impl std::fmt::Debug) -> String {
+    shown_str(&format!("{value:?}"))
+}
+
+/// A client's string as an error message shows it: as it is, cut at [`SHOWN_CHARS`]
+/// characters (see [`shown`]).
+pub fn shown_str(text: &str) -> String {
+    match text.char_indices().nth(SHOWN_CHARS) {
+        Some((cut, _)) => format!("{}…", &text[..cut]),
+        None => text.to_owned(),
+    }
+}
+
+/// Characters of a client's value that an error message repeats.
+pub const SHOWN_CHARS: usize = 64;
+
 /// Checks that `name` (and `version`, when given and not empty) is the model served; the
 /// error (404, NOT_FOUND) says which one is.
 pub fn check_model(info: &ModelInfo, name: &str, version: Option<&str>) -> Result<(), Error> {
     if name != info.name {
         return Err(Error::ModelNotFound(format!(
-            "unknown model {name:?}; this server serves {:?} (version {:?})",
-            info.name, info.version
+            "unknown model {}; this server serves {:?} (version {:?})",
+            shown(&name),
+            info.name,
+            info.version
         )));
     }
     match version {
         Some(v) if !v.is_empty() && v != info.version => Err(Error::ModelNotFound(format!(
-            "model {name:?} has no version {v:?}; it has {:?}",
+            "model {} has no version {}; it has {:?}",
+            shown(&name),
+            shown(&v),
             info.version
         ))),
         _ => Ok(()),
@@ -277,8 +300,8 @@ fn to_complete(req: &InferRequest) -> Result<CompleteRequest, Error> {
             return Err(Error::invalid(
                 format!("inputs[{i}].name"),
                 format!(
-                    "unknown input {:?}; the model's one input is {KEYPOINTS}",
-                    t.name
+                    "unknown input {}; the model's one input is {KEYPOINTS}",
+                    shown(&t.name)
                 ),
             ));
         }
@@ -297,7 +320,9 @@ fn to_complete(req: &InferRequest) -> Result<CompleteRequest, Error> {
     };
     Ok(CompleteRequest {
         layout,
-        min_confidence,
+        // The confidences arrive as FP32: the threshold is compared in FP32 too, so that c =
+        // 0.1 with min_confidence 0.1 is missing here as it is on /v1 (f32(0.1) > 0.1 in f64).
+        min_confidence: f64::from(min_confidence as f32),
         poses: tensor::poses_of(input, 0, layout)?,
     })
 }
@@ -362,6 +387,57 @@ pub async fn infer(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::layout::is_observed;
+    use tensor::InputData;
+
+    #[test]
+    fn the_threshold_is_compared_in_fp32_as_the_confidences_arrive() {
+        // c = 0.1 with min_confidence 0.1 is missing on /v1 (c ≤ min_confidence in f64); its
+        // FP32 form is 0.1000000015 and must be missing here as well, 0.11 observed.
+        let k = Layout::Coco17.len();
+        let mut data = vec![10.0f32; k * 3];
+        data[2] = 0.1;
+        data[5] = 0.11;
+        let req = InferRequest {
+            id: String::new(),
+            parameters: [
+                ("layout".to_string(), Param::Str("coco17".into())),
+                ("min_confidence".to_string(), Param::Double(0.1)),
+            ]
+            .into(),
+            inputs: vec![InputTensor {
+                name: KEYPOINTS.into(),
+                datatype: "FP32".into(),
+                shape: vec![1, k as i64, 3],
+                data: InputData::Fp32(data),
+            }],
+            outputs: Vec::new(),
+        };
+        let c = to_complete(&req).unwrap();
+        let kps = &c.poses[0].keypoints;
+        assert!(
+            !is_observed(&kps[0], c.min_confidence),
+            "c = 0.1 is missing"
+        );
+        assert!(
+            is_observed(&kps[1], c.min_confidence),
+            "c = 0.11 is observed"
+        );
+    }
+
+    #[test]
+    fn client_values_in_messages_are_cut_short() {
+        let long = "x".repeat(10_000);
+        let m = shown(&long);
+        assert!(
+            m.chars().count() <= SHOWN_CHARS + 1 && m.ends_with('…'),
+            "{m}"
+        );
+        assert_eq!(shown(&"FP16"), "\"FP16\"");
+        assert_eq!(shown_str("FP16"), "FP16");
+        let shape = vec![1i64; 100_000];
+        assert!(shown(&shape).len() < 200);
+    }
 
     #[test]
     fn parameters() {

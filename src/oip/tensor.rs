@@ -111,14 +111,17 @@ pub fn poses_of(input: &InputTensor, index: usize, layout: Layout) -> Result<Vec
     if input.datatype != "FP32" {
         return Err(Error::invalid(
             format!("{at}.datatype"),
-            format!("{KEYPOINTS} must be FP32, got {}", input.datatype),
+            format!(
+                "{KEYPOINTS} must be FP32, got {}",
+                super::shown_str(&input.datatype)
+            ),
         ));
     }
     let k = layout.len();
     let shape_rule = || {
         format!(
-            "{KEYPOINTS} must be [N, {k}, 3] (x, y, c per keypoint) for layout {layout}, got {:?}",
-            input.shape
+            "{KEYPOINTS} must be [N, {k}, 3] (x, y, c per keypoint) for layout {layout}, got {}",
+            super::shown(&input.shape)
         )
     };
     let [n, kk, three] = input.shape[..] else {
@@ -138,7 +141,7 @@ pub fn poses_of(input: &InputTensor, index: usize, layout: Layout) -> Result<Vec
                     format!("{at}.data"),
                     format!(
                         "{KEYPOINTS} of shape {:?} needs {want} values, got {}",
-                        input.shape,
+                        input.shape, // [N, K, 3] by now
                         v.len()
                     ),
                 ));

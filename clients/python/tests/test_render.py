@@ -146,6 +146,10 @@ def test_the_command_draws_an_answer_offline(server: Server, tmp_path: Path) -> 
         ({"layout": "coco17", "poses": [{"keypoints": [[1, 2, 0.5]] * 16}]}, "poses[0].keypoints"),
         ({"poses": "no"}, "poses: must be a list"),
         ({"frames": []}, "expected a POST /v1/complete request"),
+        (
+            {"poses": [{"keypoints": []}], "min_confidence": "abc"},
+            "min_confidence: must be a number",
+        ),
     ],
 )
 def test_the_command_names_what_is_wrong(
@@ -159,3 +163,11 @@ def test_the_command_names_what_is_wrong(
     assert not (tmp_path / "x.png").exists()
     r = _run("render", path, "--url", server.http)  # no -o
     assert r.returncode == 2 and "--output" in r.stderr
+
+
+def test_a_file_that_is_not_text_is_named(server: Server, tmp_path: Path) -> None:
+    path = tmp_path / "bad.json"
+    path.write_bytes(b"\xff\xfe{")
+    r = _run("render", path, "-o", tmp_path / "x.png", "--url", server.http)
+    assert r.returncode == 1
+    assert "not UTF-8 text" in r.stderr, r.stderr

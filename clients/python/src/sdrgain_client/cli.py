@@ -88,7 +88,10 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _read(path: str) -> Any:
-    text = sys.stdin.read() if path == "-" else Path(path).read_text(encoding="utf-8")
+    try:
+        text = sys.stdin.read() if path == "-" else Path(path).read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise InputError(f"{path}: not UTF-8 text: {e}") from None
     try:
         return json.loads(text)
     except json.JSONDecodeError as e:
@@ -137,7 +140,10 @@ def completion(doc: Any, args: argparse.Namespace) -> Completion:
             )
         min_confidence = args.min_confidence
         if min_confidence is None:
-            min_confidence = float(doc.get("min_confidence", 0.0))
+            given = doc.get("min_confidence", 0.0)
+            if isinstance(given, bool) or not isinstance(given, int | float):
+                raise InputError(f"min_confidence: must be a number in [0, 1], got {given!r}")
+            min_confidence = float(given)
         return client.complete(
             _keypoints(doc["poses"]), layout=doc.get("layout"), min_confidence=min_confidence
         )
