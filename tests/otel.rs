@@ -22,7 +22,9 @@ use opentelemetry_proto::tonic::{
     common::v1::any_value::Value,
     trace::v1::Span,
 };
-use sdr_gain::grpc::pb;
+use sdr_gain::grpc::{
+    oip::pb as oip_pb, oip::pb::grpc_inference_service_client::GrpcInferenceServiceClient, pb,
+};
 use tokio::net::TcpListener;
 use tokio_stream::wrappers::TcpListenerStream;
 
@@ -32,6 +34,7 @@ const CALLER_SPAN: &str = "00f067aa0ba902b7";
 const GRPC_TRACE_ID: &str = "0af7651916cd43dd8448eb211c80319c";
 const GRPC_CALLER_SPAN: &str = "b7ad6b7169203331";
 const STREAM_TRACE_ID: &str = "5b8efff798038103d269b633813fc60c";
+const OIP_TRACE_ID: &str = "6e0c63257de34c926f9efcd03899e9f1";
 
 /// SpanKind SERVER in the OTLP protobuf.
 const SERVER: i32 = 2;
@@ -269,6 +272,25 @@ async fn request_spans_continue_the_callers_trace() {
         ],
     )
     .await;
+    // an Open Inference Protocol call: the same server span, from the call's metadata
+    let oip_traceparent = format!("00-{OIP_TRACE_ID}-{GRPC_CALLER_SPAN}-01");
+    let mut req = tonic::Request::new(oip_pb::ModelReadyRequest {
+        name: "no-such-model".into(),
+        version: String::new(),
+    });
+    req.metadata_mut()
+        .insert("traceparent", oip_traceparent.parse().unwrap());
+    req.metadata_mut()
+        .insert("x-request-id", "otel-oip".parse().unwrap());
+    let refused = GrpcInferenceServiceClient::new(common::channel(server.grpc).await)
+        .model_ready(req)
+        .await
+        .expect_err("unknown model");
+    assert_eq!(refused.code(), tonic::Code::NotFound);
+    let oip_echo = refused
+        .metadata()
+        .get("traceparent")
+        .map(|v| v.to_str().unwrap().to_owned());
     // a stream of two frames
     let stream_traceparent = format!("00-{STREAM_TRACE_ID}-{GRPC_CALLER_SPAN}-01");
     let frames: Vec<pb::CompleteStreamRequest> = (7..9)
@@ -387,6 +409,20 @@ async fn request_spans_continue_the_callers_trace() {
         assert_eq!(attr(&grpc_span, key).as_deref(), Some(want), "{key}");
     }
     assert_stages(&children, &stages);
+
+    let (_, oip_span, _) = receiver.request("otel-oip", &[]).await;
+    assert_eq!(hex(&oip_span.trace_id), OIP_TRACE_ID);
+    assert_eq!(hex(&oip_span.parent_span_id), GRPC_CALLER_SPAN);
+    assert_eq!(oip_span.kind, SERVER);
+    assert_eq!(oip_span.name, "inference.GRPCInferenceService/ModelReady");
+    assert_eq!(oip_echo, Some(traceparent_of(&oip_span)));
+    for (key, want) in [
+        ("rpc.method", "ModelReady"),
+        ("rpc.grpc.status_code", "5"),
+        ("outcome", "invalid"),
+    ] {
+        assert_eq!(attr(&oip_span, key).as_deref(), Some(want), "{key}");
+    }
 
     // a stream: one span, a frame span per frame, each frame's stages under it
     let (_, stream_span, frame_spans) = receiver.request("otel-stream", &["frame"]).await;

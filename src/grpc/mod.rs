@@ -107,7 +107,12 @@ fn id_of<T>(req: &Request<T>) -> Arc<str> {
 /// The span of a call, carrying its request id. With traces on, it is the call's server span
 /// (a child of the caller's `traceparent` metadata, if any); the empty fields cost nothing
 /// otherwise.
-fn call_span<T>(req: &Request<T>, id: &str, method: &'static str) -> tracing::Span {
+fn call_span<T>(
+    req: &Request<T>,
+    id: &str,
+    service: &'static str,
+    method: &'static str,
+) -> tracing::Span {
     let span = tracing::info_span!(
         "grpc",
         request_id = %id,
@@ -126,9 +131,9 @@ fn call_span<T>(req: &Request<T>, id: &str, method: &'static str) -> tracing::Sp
     if telemetry::enabled() {
         telemetry::adopt_caller(&span, req.metadata().as_ref());
         span.record("otel.kind", "server");
-        span.record("otel.name", format!("{SERVICE_NAME}/{method}"));
+        span.record("otel.name", format!("{service}/{method}"));
         span.record("rpc.system", "grpc");
-        span.record("rpc.service", SERVICE_NAME);
+        span.record("rpc.service", service);
         span.record("rpc.method", method);
     }
     span
@@ -140,6 +145,34 @@ fn echo_traceparent(span: &tracing::Span, metadata: &mut tonic::metadata::Metada
     if let Some(v) = telemetry::traceparent(span).and_then(|t| t.parse().ok()) {
         metadata.insert(telemetry::TRACEPARENT, v);
     }
+}
+
+/// Records an answered unary call on its server span (when traced) and echoes the span's
+/// `traceparent` in the answer.
+fn traced_ok<R>(span: &tracing::Span, response: &mut Response<R>) {
+    if telemetry::enabled() {
+        span.record("outcome", "ok");
+        span.record("rpc.grpc.status_code", 0);
+        echo_traceparent(span, response.metadata_mut());
+    }
+}
+
+/// Records a failed unary call on its server span (when traced); its status, with the span's
+/// `traceparent` in its metadata.
+fn traced_err(span: &tracing::Span, e: Error) -> Status {
+    let traced = telemetry::enabled();
+    if traced {
+        span.record("outcome", e.outcome());
+        span.record("rpc.grpc.status_code", e.grpc_code() as i32);
+        if e.is_server_fault() {
+            span.record("otel.status_code", "error");
+        }
+    }
+    let mut status = Status::from(e);
+    if traced {
+        echo_traceparent(span, status.metadata_mut());
+    }
+    status
 }
 
 /// Records an answered call or stream frame.
@@ -168,7 +201,7 @@ impl PoseCompletion for Service {
         edge::Reached::mark(request.extensions());
         let id = id_of(&request);
         let deadline = deadline_of(&request);
-        let span = call_span(&request, &id, "Complete");
+        let span = call_span(&request, &id, SERVICE_NAME, "Complete");
         let result = async {
             let req = convert::from_pb(request.into_inner())?;
             self.core.complete_with_deadline(&req, deadline).await
@@ -181,28 +214,12 @@ impl PoseCompletion for Service {
                 let answer = span
                     .in_scope(|| crate::stage_span!("encode").in_scope(|| convert::to_pb(resp)));
                 let mut response = Response::new(answer);
-                if telemetry::enabled() {
-                    span.record("outcome", "ok");
-                    span.record("rpc.grpc.status_code", 0);
-                    echo_traceparent(&span, response.metadata_mut());
-                }
+                traced_ok(&span, &mut response);
                 Ok(response)
             }
             Err(e) => {
                 span.in_scope(|| failed(&self.unary, started, &e));
-                let traced = telemetry::enabled();
-                if traced {
-                    span.record("outcome", e.outcome());
-                    span.record("rpc.grpc.status_code", e.grpc_code() as i32);
-                    if e.is_server_fault() {
-                        span.record("otel.status_code", "error");
-                    }
-                }
-                let mut status = Status::from(e);
-                if traced {
-                    echo_traceparent(&span, status.metadata_mut());
-                }
-                Err(status)
+                Err(traced_err(&span, e))
             }
         }
     }
@@ -214,7 +231,7 @@ impl PoseCompletion for Service {
         request: Request<Streaming<pb::CompleteStreamRequest>>,
     ) -> Result<Response<Self::CompleteStreamStream>, Status> {
         let id = id_of(&request);
-        let span = call_span(&request, &id, "CompleteStream");
+        let span = call_span(&request, &id, SERVICE_NAME, "CompleteStream");
         let answers = stream::start(
             self.core.clone(),
             self.stream.clone(),

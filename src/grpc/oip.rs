@@ -9,7 +9,7 @@ use std::{collections::BTreeMap, time::Instant};
 use tonic::{Request, Response, Status};
 use tracing::Instrument;
 
-use super::{answered, deadline_of, edge, failed, id_of};
+use super::{answered, call_span, deadline_of, edge, failed, id_of, traced_err, traced_ok};
 use crate::{
     core::Core,
     error::Error,
@@ -93,17 +93,21 @@ impl OipService {
     {
         let started = Instant::now();
         let id = id_of(&request);
-        let span = tracing::info_span!("grpc", request_id = %id, method = METHODS[m]);
+        // the same server span as the service's own methods (caller's traceparent, outcome)
+        let method = METHODS[m].rsplit('/').next().unwrap_or(METHODS[m]);
+        let span = call_span(&request, &id, SERVICE_NAME, method);
         let result = f(request).instrument(span.clone()).await;
         let metrics = &self.routes[m];
         match result {
             Ok(r) => {
                 answered(metrics, started);
-                Ok(Response::new(r))
+                let mut response = Response::new(r);
+                traced_ok(&span, &mut response);
+                Ok(response)
             }
             Err(e) => {
                 span.in_scope(|| failed(metrics, started, &e));
-                Err(e.into())
+                Err(traced_err(&span, e))
             }
         }
     }
