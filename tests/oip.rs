@@ -412,6 +412,14 @@ async fn rest_errors_name_the_field() {
             "outputs[0].name: unknown output \"NOPE\"",
         ),
         (
+            with(
+                &["outputs"],
+                json!([{"name": "IMPUTED"}, {"name": "KEYPOINTS"}, {"name": "IMPUTED"}]),
+            ),
+            StatusCode::BAD_REQUEST,
+            "outputs[2].name: \"IMPUTED\" requested more than once",
+        ),
+        (
             with(&["parameters", "layout"], json!("coco18")),
             StatusCode::BAD_REQUEST,
             "parameters.layout: unknown layout",

@@ -349,11 +349,18 @@ pub async fn infer(
     };
     // unknown outputs are refused before the model runs
     for (i, o) in req.outputs.iter().enumerate() {
+        if req.outputs[..i].contains(o) {
+            return Err(Error::invalid(
+                format!("outputs[{i}].name"),
+                format!("{} requested more than once", shown(o)),
+            ));
+        }
         if !names.contains(o) {
             return Err(Error::invalid(
                 format!("outputs[{i}].name"),
                 format!(
-                    "unknown output {o:?}; the model's outputs are {}",
+                    "unknown output {}; the model's outputs are {}",
+                    shown(o),
                     names.join(", ")
                 ),
             ));
@@ -364,17 +371,28 @@ pub async fn infer(
         .complete_with_deadline(&complete, deadline)
         .await
         .map_err(in_oip_terms)?;
+    // The answer describes the model that ran, which a hot reload may have swapped in since
+    // the checks above: its parts, radii and name come from the response.
+    let parts = resp.poses.first().map_or(parts, |p| p.parts.0.len());
+    let (model_name, model_version) = match resp.model.rsplit_once('@') {
+        Some((n, v)) => (n.to_owned(), v.to_owned()),
+        None => (model_name, model_version),
+    };
     let mut all = tensor::outputs_of(&resp, complete.layout.len(), parts);
     let outputs = if req.outputs.is_empty() {
         all
     } else {
-        req.outputs
-            .iter()
-            .filter_map(|o| {
-                let at = all.iter().position(|t| &t.name == o)?;
-                Some(all.swap_remove(at))
-            })
-            .collect()
+        let mut outputs = Vec::with_capacity(req.outputs.len());
+        for (i, o) in req.outputs.iter().enumerate() {
+            let Some(at) = all.iter().position(|t| &t.name == o) else {
+                return Err(Error::invalid(
+                    format!("outputs[{i}].name"),
+                    format!("{o:?} is not an output of model {} (reloaded)", resp.model),
+                ));
+            };
+            outputs.push(all.swap_remove(at));
+        }
+        outputs
     };
     Ok(InferAnswer {
         model_name,
