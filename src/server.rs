@@ -264,12 +264,14 @@ pub async fn run(
     let grpc_service = grpc::Service::new(core.clone())
         .into_server(options.max_body_bytes, limits.max_response_bytes);
     let oip_service = grpc::oip::OipService::new(core.clone());
-    let edge = grpc::edge::EdgeLayer::new(
-        core.metrics().route("grpc", "Complete"),
-        core.metrics().route("grpc", "CompleteStream"),
-        options.auth.clone(),
-    )
-    .with_unary(grpc::oip::INFER_PATH, oip_service.infer_metrics());
+    let edge = oip_service.edge_routes().fold(
+        grpc::edge::EdgeLayer::new(
+            core.metrics().route("grpc", "Complete"),
+            core.metrics().route("grpc", "CompleteStream"),
+            options.auth.clone(),
+        ),
+        |edge, (path, metrics)| edge.with_unary(path, metrics),
+    );
     let oip_service = oip_service.into_server(options.max_body_bytes, limits.max_response_bytes);
     let grpc_task = tokio::spawn(
         tonic::transport::Server::builder()

@@ -799,7 +799,7 @@ async fn authentication_and_request_ids() {
 
 /// A `ModelInfer` message tonic refuses before the handler (not protobuf, over the size
 /// limit) is INVALID_ARGUMENT / OUT_OF_RANGE, never INTERNAL, and counted as invalid on
-/// its route, as for `Complete`.
+/// its route, as for `Complete`; so is one of another method.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn refused_messages_are_the_callers_fault() {
     let server = start(TestConfig::default()).await;
@@ -824,6 +824,28 @@ async fn refused_messages_are_the_callers_fault() {
             )
         ),
         Some(2.0),
+        "{text}"
+    );
+    // the same for the other methods (here ModelMetadata: field 1 with a wire type that
+    // cannot carry a string)
+    let method = "inference.GRPCInferenceService/ModelMetadata";
+    let a = common::raw_grpc::call(
+        server.grpc,
+        method,
+        &[],
+        common::raw_grpc::frame(&[0x0d, 1]),
+    )
+    .await;
+    assert_eq!(a.status, 3, "{a:?}");
+    let text = scrape(server.http).await;
+    assert_eq!(
+        metric(
+            &text,
+            &format!(
+                "sdr_gain_requests_total{{outcome=\"invalid\",route=\"{method}\",transport=\"grpc\"}}"
+            )
+        ),
+        Some(1.0),
         "{text}"
     );
     server.stop().await.unwrap();

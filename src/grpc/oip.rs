@@ -45,8 +45,16 @@ pub const METHODS: [&str; 6] = [
     "inference.GRPCInferenceService/ModelInfer",
 ];
 
-/// The `ModelInfer` path, accounted for by the edge when refused before the handler.
-pub const INFER_PATH: &str = "/inference.GRPCInferenceService/ModelInfer";
+/// The methods' request paths, [`METHODS`] order: the edge accounts for a call refused before
+/// its handler (no accepted token, a message that cannot be decoded) by them.
+pub const PATHS: [&str; 6] = [
+    "/inference.GRPCInferenceService/ServerLive",
+    "/inference.GRPCInferenceService/ServerReady",
+    "/inference.GRPCInferenceService/ModelReady",
+    "/inference.GRPCInferenceService/ServerMetadata",
+    "/inference.GRPCInferenceService/ModelMetadata",
+    "/inference.GRPCInferenceService/ModelInfer",
+];
 
 /// The `GRPCInferenceService` service.
 #[derive(Clone)]
@@ -64,9 +72,9 @@ impl OipService {
         OipService { core, routes }
     }
 
-    /// The metrics of `ModelInfer` (for the edge).
-    pub fn infer_metrics(&self) -> RouteMetrics {
-        self.routes[5].clone()
+    /// Every method's path and metrics, for the edge's accounting of refused calls.
+    pub fn edge_routes(&self) -> impl Iterator<Item = (&'static str, RouteMetrics)> + '_ {
+        PATHS.into_iter().zip(self.routes.iter().cloned())
     }
 
     /// The tonic server, with the message size limits of the service's own API.
@@ -92,6 +100,7 @@ impl OipService {
         F: AsyncFnOnce(Request<T>) -> Result<R, Error>,
     {
         let started = Instant::now();
+        edge::Reached::mark(request.extensions());
         let id = id_of(&request);
         // the same server span as the service's own methods (caller's traceparent, outcome)
         let method = METHODS[m].rsplit('/').next().unwrap_or(METHODS[m]);
@@ -278,7 +287,6 @@ impl GrpcInferenceService for OipService {
         &self,
         request: Request<pb::ModelInferRequest>,
     ) -> Result<Response<pb::ModelInferResponse>, Status> {
-        edge::Reached::mark(request.extensions());
         let deadline = deadline_of(&request);
         self.call(5, request, async |r| {
             let req = r.into_inner();
@@ -295,6 +303,13 @@ impl GrpcInferenceService for OipService {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn paths_are_the_methods() {
+        for (path, method) in PATHS.iter().zip(METHODS) {
+            assert_eq!(path.strip_prefix('/'), Some(method));
+        }
+    }
 
     #[test]
     fn raw_contents_one_per_input() {
