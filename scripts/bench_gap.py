@@ -111,7 +111,7 @@ def table(out: Path, repeat: int, rates: list[str], connections: str) -> None:
         found, bad = pairs(out, repeat, f"{tool}-closed")
         base = [a["per_s"] for a, _ in found]
         done = [b["per_s"] for _, b in found]
-        ratios = [d / b for b, d in zip(base, done, strict=True)]
+        ratios = [d / b for b, d in zip(base, done, strict=True) if b > 0]
         ratio = statistics.median(ratios) if ratios else None
         shown = "?" if ratio is None else f"{ratio:.2f} x [{min(ratios):.2f}-{max(ratios):.2f}]"
         ok = ratio is not None and ratio >= TARGET_CLOSED
