@@ -268,7 +268,7 @@ pub struct ServeArgs {
     pub max_response_bytes: u64,
 
     /// OpenTelemetry traces: the OTLP/gRPC collector to export them to (e.g.
-    /// `http://localhost:4317`). A span per request with a child span per stage; a W3C
+    /// `http://localhost:4317`; plain http only, no TLS). A span per request with a child span per stage; a W3C
     /// `traceparent` from the caller (HTTP header or gRPC metadata) is the parent. Unset: no
     /// traces (the OTEL_EXPORTER_OTLP_* variables alone do not turn them on).
     #[arg(long, env = "SDR_GAIN_OTLP_ENDPOINT")]

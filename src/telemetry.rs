@@ -94,8 +94,16 @@ impl Telemetry {
         let bad =
             |why: String| StartupError::Config(format!("--otlp-endpoint {endpoint:?}: {why}"));
         let uri: http::Uri = endpoint.parse().map_err(|e| bad(format!("{e}")))?;
-        if !matches!(uri.scheme_str(), Some("http" | "https")) || uri.host().is_none() {
-            return Err(bad("expected http://host:port or https://host:port".into()));
+        // plain OTLP/gRPC only: the exporter is built without TLS (a collector beside the
+        // service, or a TLS-terminating sidecar)
+        if uri.scheme_str() == Some("https") {
+            return Err(bad(
+                "https is not supported (built without TLS): use http:// to a local collector"
+                    .into(),
+            ));
+        }
+        if uri.scheme_str() != Some("http") || uri.host().is_none() {
+            return Err(bad("expected http://host:port".into()));
         }
         let exporter = SpanExporter::builder()
             .with_tonic()

@@ -534,6 +534,7 @@ fn a_bad_endpoint_stops_the_start() {
     for (endpoint, why) in [
         ("localhost:4317", "expected http://host:port"),
         ("http://", "--otlp-endpoint"),
+        ("https://collector:4317", "https is not supported"),
     ] {
         let out = common::process::sdr_gain()
             .args([
