@@ -350,10 +350,7 @@ async fn rest_infer_answers_as_v1_complete() {
 
     let text = scrape(server.http).await;
     assert_eq!(
-        metric(
-            &text,
-            "sdr_gain_requests_total{outcome=\"ok\",route=\"/v2/models/{name}/infer\",transport=\"http\"}"
-        ),
+        requests(&text, "ok", "/v2/models/{name}/infer", "http"),
         Some(4.0),
         "{text}"
     );
@@ -485,12 +482,7 @@ async fn rest_errors_name_the_field() {
     assert_eq!(r.status(), StatusCode::PAYLOAD_TOO_LARGE);
     let text = scrape(server.http).await;
     assert!(
-        metric(
-            &text,
-            "sdr_gain_requests_total{outcome=\"invalid\",route=\"/v2/models/{name}/infer\",transport=\"http\"}"
-        )
-        .unwrap_or(0.0)
-            >= 13.0,
+        requests(&text, "invalid", "/v2/models/{name}/infer", "http").unwrap_or(0.0) >= 13.0,
         "{text}"
     );
     server.stop().await.unwrap();
@@ -710,13 +702,13 @@ async fn grpc_inference_service() {
     }
 
     let text = scrape(server.http).await;
-    let series = |outcome: &str| {
-        format!(
-            "sdr_gain_requests_total{{outcome=\"{outcome}\",route=\"inference.GRPCInferenceService/ModelInfer\",transport=\"grpc\"}}"
-        )
-    };
-    assert_eq!(metric(&text, &series("ok")), Some(3.0), "{text}");
-    assert_eq!(metric(&text, &series("invalid")), Some(6.0), "{text}");
+    let infer = "inference.GRPCInferenceService/ModelInfer";
+    assert_eq!(requests(&text, "ok", infer, "grpc"), Some(3.0), "{text}");
+    assert_eq!(
+        requests(&text, "invalid", infer, "grpc"),
+        Some(6.0),
+        "{text}"
+    );
     server.stop().await.unwrap();
 }
 
@@ -787,9 +779,11 @@ async fn authentication_and_request_ids() {
     assert_eq!(r.metadata().get("x-request-id").unwrap(), "oip-43");
     let text = scrape(server.http).await;
     assert_eq!(
-        metric(
+        requests(
             &text,
-            "sdr_gain_requests_total{outcome=\"unauthenticated\",route=\"inference.GRPCInferenceService/ModelInfer\",transport=\"grpc\"}"
+            "unauthenticated",
+            "inference.GRPCInferenceService/ModelInfer",
+            "grpc"
         ),
         Some(1.0),
         "{text}"
@@ -817,12 +811,7 @@ async fn refused_messages_are_the_callers_fault() {
     }
     let text = scrape(server.http).await;
     assert_eq!(
-        metric(
-            &text,
-            &format!(
-                "sdr_gain_requests_total{{outcome=\"invalid\",route=\"{method}\",transport=\"grpc\"}}"
-            )
-        ),
+        requests(&text, "invalid", method, "grpc"),
         Some(2.0),
         "{text}"
     );
@@ -839,14 +828,19 @@ async fn refused_messages_are_the_callers_fault() {
     assert_eq!(a.status, 3, "{a:?}");
     let text = scrape(server.http).await;
     assert_eq!(
-        metric(
-            &text,
-            &format!(
-                "sdr_gain_requests_total{{outcome=\"invalid\",route=\"{method}\",transport=\"grpc\"}}"
-            )
-        ),
+        requests(&text, "invalid", method, "grpc"),
         Some(1.0),
         "{text}"
     );
     server.stop().await.unwrap();
+}
+
+/// `sdr_gain_requests_total` of one outcome, route and transport in the metrics `text`.
+fn requests(text: &str, outcome: &str, route: &str, transport: &str) -> Option<f64> {
+    metric(
+        text,
+        &format!(
+            "sdr_gain_requests_total{{outcome=\"{outcome}\",route=\"{route}\",transport=\"{transport}\"}}"
+        ),
+    )
 }
