@@ -9,7 +9,7 @@ differ (the proto changed, or the generator version did, without regenerating).
     python generate_stubs.py --check    # exit 1 if the committed stubs are not what it makes
 
 The gRPC module keeps only the client side (the `...Stub` classes): grpcio-tools also writes
-servicer base classes whose methods raise NotImplementedError and server registration helpers,
+servicer base classes (whose methods only refuse the call) and server registration helpers,
 which a client never uses.
 
 The proto is mapped to the virtual path sdrgain_client/_pb/sdrgain/v1/sdrgain.proto so that

@@ -1,7 +1,7 @@
 //! The gRPC edge: a tower layer in front of every gRPC service. It gives each call a request
 //! id (the caller's `x-request-id` when sane, else a fresh one) that the handler logs with and
 //! the answer echoes, as HTTP does; and it accounts for unary calls (`Complete`, the Open
-//! Inference Protocol's `ModelInfer`) refused before their handler ran (a message that cannot
+//! Inference Protocol's methods) refused before their handler ran (a message that cannot
 //! be decoded, one over the size limit, a missing one):
 //! those are the caller's fault, so they are answered INVALID_ARGUMENT where tonic would say
 //! INTERNAL (which `proto/` reserves for model failures) and counted under
@@ -39,13 +39,7 @@ const STREAM_PATH: &str = "/sdrgain.v1.PoseCompletion/CompleteStream";
 /// The prefix of the health service's methods.
 const HEALTH_PREFIX: &str = "/grpc.health.v1.Health/";
 
-/// The Open Inference Protocol's health methods (health routes, as `/v2/health/*`).
-const OIP_HEALTH: [&str; 2] = [
-    "/inference.GRPCInferenceService/ServerLive",
-    "/inference.GRPCInferenceService/ServerReady",
-];
-
-/// Set by a unary handler (`Complete`, `ModelInfer`) when it runs; an answer without it was
+/// Set by a unary handler (`Complete`, the Open Inference Protocol's) when it runs; an answer without it was
 /// made by tonic before the handler (the request message was refused).
 #[derive(Clone, Debug, Default)]
 pub struct Reached(Arc<AtomicBool>);
@@ -62,8 +56,8 @@ impl Reached {
 /// The layer ([`tonic::transport::Server::layer`]).
 #[derive(Clone)]
 pub struct EdgeLayer {
-    /// Metrics of the unary calls by path (`Complete`, `ModelInfer`), for calls refused
-    /// before the handler.
+    /// Metrics of the unary calls by path (`Complete`, the Open Inference Protocol's), for
+    /// calls refused before the handler.
     unary: Arc<[(&'static str, RouteMetrics)]>,
     /// Metrics of `CompleteStream`, for streams refused unauthenticated.
     stream: RouteMetrics,
@@ -90,9 +84,9 @@ impl EdgeLayer {
         self
     }
 
-    /// The metrics of the unary method at `path`, if it is accounted for.
-    fn unary(&self, path: &str) -> Option<&RouteMetrics> {
-        self.unary.iter().find(|(p, _)| *p == path).map(|(_, m)| m)
+    /// The path and metrics of the unary method at `path`, if it is accounted for.
+    fn unary(&self, path: &str) -> Option<&(&'static str, RouteMetrics)> {
+        self.unary.iter().find(|(p, _)| *p == path)
     }
 }
 
@@ -146,9 +140,8 @@ where
             // the handler reads the id from the metadata: give it the one we echo
             req.headers_mut().insert(request_id::HEADER, v.clone());
         }
-        let method = req.uri().path().to_string();
-        let path = method.as_str();
-        let kind = if path.starts_with(HEALTH_PREFIX) || OIP_HEALTH.contains(&path) {
+        let path = req.uri().path();
+        let kind = if path.starts_with(HEALTH_PREFIX) || super::oip::HEALTH_PATHS.contains(&path) {
             RouteKind::Health
         } else {
             RouteKind::Api
@@ -156,7 +149,7 @@ where
         if let Err(e) = self.layer.auth.check(kind, req.headers()) {
             let route = match path {
                 STREAM_PATH => Some(&self.layer.stream),
-                _ => self.layer.unary(path),
+                _ => self.layer.unary(path).map(|(_, m)| m),
             };
             tracing::warn!(request_id = %id, path, error = %e, "call refused");
             if let Some(m) = route {
@@ -181,10 +174,10 @@ where
             if let Some(v) = echo {
                 response.headers_mut().insert(request_id::HEADER, v);
             }
-            if let (Some(r), Some(unary)) = (reached, unary)
+            if let (Some(r), Some((method, metrics))) = (reached, unary)
                 && !r.0.load(Ordering::Relaxed)
             {
-                refused(&mut response, &unary, started, &id, &method);
+                refused(&mut response, &metrics, started, &id, method);
             }
             Ok(response)
         })

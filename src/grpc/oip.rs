@@ -56,6 +56,9 @@ pub const PATHS: [&str; 6] = [
     "/inference.GRPCInferenceService/ModelInfer",
 ];
 
+/// The protocol's health methods (health routes for authentication, as `/v2/health/*`).
+pub const HEALTH_PATHS: [&str; 2] = [PATHS[0], PATHS[1]];
+
 /// The `GRPCInferenceService` service.
 #[derive(Clone)]
 pub struct OipService {
