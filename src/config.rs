@@ -188,9 +188,16 @@ pub struct ServeArgs {
     pub drain_timeout_ms: u64,
 
     /// Open connections per listener (HTTP, gRPC, the metrics port each); a connection past it
-    /// is closed as soon as it is accepted (sdr_gain_connections_refused_total).
+    /// is closed as soon as it is accepted (sdr_gain_connections_refused_total{limit="listener"}).
     #[arg(long, env = "SDR_GAIN_MAX_CONNECTIONS", default_value_t = 1024, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
     pub max_connections: u32,
+
+    /// Open connections per listener from one IP address (TCP; a Unix socket's peers are only
+    /// under --max-connections); past it a connection is closed as soon as it is accepted, so
+    /// one client cannot take every place of --max-connections
+    /// (sdr_gain_connections_refused_total{limit="peer"}).
+    #[arg(long, env = "SDR_GAIN_MAX_CONNECTIONS_PER_PEER", default_value_t = 256, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
+    pub max_connections_per_peer: u32,
 
     /// Largest request head in bytes: HTTP request line and headers (431 beyond), gRPC
     /// metadata (the HTTP/2 header list).
@@ -320,6 +327,7 @@ impl ServeArgs {
             max_body_bytes: self.max_body_bytes,
             drain_timeout: ms(self.drain_timeout_ms),
             max_connections: self.max_connections as usize,
+            max_connections_per_peer: self.max_connections_per_peer as usize,
             http: HttpLimits {
                 max_header_bytes: self.max_header_bytes as usize,
                 max_headers: usize::from(self.max_headers),

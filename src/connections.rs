@@ -1,13 +1,16 @@
 //! Open connections per listener, bounded: every accepted connection holds a permit for its
 //! lifetime; past `--max-connections` a connection is closed as soon as it is accepted (a
 //! client that opens sockets without end cannot exhaust the process's file descriptors or
-//! memory). Both front ends use it in their accept loops (`http::serve`,
-//! `tls::grpc_incoming`).
+//! memory), and past `--max-connections-per-peer` from one IP address too (so one such client
+//! cannot take every place and lock the others out). Both front ends use it in their accept
+//! loops (`http::serve`, `tls::grpc_incoming`).
 
 use std::{
+    collections::HashMap,
     io,
+    net::IpAddr,
     pin::Pin,
-    sync::Arc,
+    sync::{Arc, Mutex},
     task::{Context, Poll},
 };
 
@@ -25,44 +28,107 @@ use crate::metrics::Metrics;
 pub struct ConnectionLimit {
     /// One permit per connection allowed.
     permits: Arc<Semaphore>,
+    /// Open TCP connections per peer address (an address without any is not kept).
+    peers: Arc<Mutex<HashMap<IpAddr, usize>>>,
+    /// Most open connections from one peer address.
+    per_peer: usize,
     /// Open connections of this transport.
     open: IntGauge,
-    /// Connections refused at the limit.
+    /// Connections refused at the listener's limit.
     refused: IntCounter,
+    /// Connections refused at the per-peer limit.
+    refused_peer: IntCounter,
     /// The transport, for the log line.
     transport: &'static str,
 }
 
 impl ConnectionLimit {
-    /// A limit of `max` open connections for `transport` ("http", "grpc").
-    pub fn new(max: usize, transport: &'static str, metrics: &Metrics) -> ConnectionLimit {
-        let (open, refused) = metrics.connections(transport);
+    /// A limit of `max` open connections for `transport` ("http", "grpc"), `per_peer` of them
+    /// from one IP address.
+    pub fn new(
+        max: usize,
+        per_peer: usize,
+        transport: &'static str,
+        metrics: &Metrics,
+    ) -> ConnectionLimit {
+        let (open, refused, refused_peer) = metrics.connections(transport);
         ConnectionLimit {
             permits: Arc::new(Semaphore::new(max)),
+            peers: Arc::default(),
+            per_peer,
             open,
             refused,
+            refused_peer,
             transport,
         }
     }
 
-    /// `io` with a permit, or `None` (and `io` closed) at the limit.
-    pub fn admit<T>(&self, io: T) -> Option<Admitted<T>> {
-        match self.permits.clone().try_acquire_owned() {
-            Ok(permit) => {
-                self.open.inc();
-                Some(Admitted {
-                    io,
-                    _permit: permit,
-                    open: self.open.clone(),
-                })
-            }
-            Err(_) => {
-                self.refused.inc();
-                tracing::warn!(
-                    transport = self.transport,
-                    "connection refused: --max-connections are open"
-                );
-                None
+    /// `io` with a permit, or `None` (and `io` closed) at a limit. A Unix socket's peer is on
+    /// this host and has no address: only the listener's limit applies to it.
+    pub fn admit(&self, io: Stream) -> Option<Admitted<Stream>> {
+        let peer = match &io {
+            Stream::Tcp(s) => s.peer_addr().ok().map(|a| a.ip()),
+            Stream::Unix(_) => None,
+        };
+        let slot = match peer {
+            Some(ip) => Some(self.take_peer_slot(ip)?),
+            None => None,
+        };
+        let Ok(permit) = self.permits.clone().try_acquire_owned() else {
+            self.refused.inc();
+            tracing::warn!(
+                transport = self.transport,
+                "connection refused: --max-connections are open"
+            );
+            return None;
+        };
+        self.open.inc();
+        Some(Admitted {
+            io,
+            _permit: permit,
+            _peer: slot,
+            open: self.open.clone(),
+        })
+    }
+
+    /// One of `ip`'s places, or `None` (counted and logged) when it holds them all.
+    fn take_peer_slot(&self, ip: IpAddr) -> Option<PeerSlot> {
+        let mut peers = self.peers.lock().unwrap_or_else(|e| e.into_inner());
+        let n = peers.entry(ip).or_insert(0);
+        if *n >= self.per_peer {
+            drop(peers);
+            self.refused_peer.inc();
+            tracing::warn!(
+                transport = self.transport,
+                peer = %ip,
+                "connection refused: --max-connections-per-peer are open from this address"
+            );
+            return None;
+        }
+        *n += 1;
+        Some(PeerSlot {
+            peers: self.peers.clone(),
+            ip,
+        })
+    }
+}
+
+/// One open connection of a peer address, counted until it is dropped.
+#[derive(Debug)]
+struct PeerSlot {
+    /// The listener's counts.
+    peers: Arc<Mutex<HashMap<IpAddr, usize>>>,
+    /// The peer.
+    ip: IpAddr,
+}
+
+impl Drop for PeerSlot {
+    fn drop(&mut self) {
+        let mut peers = self.peers.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(n) = peers.get_mut(&self.ip) {
+            *n -= 1;
+            if *n == 0 {
+                peers.remove(&self.ip);
             }
         }
     }
@@ -75,6 +141,8 @@ pub struct Admitted<T> {
     io: T,
     /// The permit it holds.
     _permit: OwnedSemaphorePermit,
+    /// Its place among its peer's connections (TCP).
+    _peer: Option<PeerSlot>,
     /// The open-connections gauge.
     open: IntGauge,
 }

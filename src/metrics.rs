@@ -224,9 +224,10 @@ impl Metrics {
             &registry,
             counter(
                 "connections_refused_total",
-                "Connections closed as soon as accepted because the listener had \
-                 --max-connections open, by transport.",
-                &["transport"],
+                "Connections closed as soon as accepted, by transport and the limit that was \
+                 reached: listener (--max-connections open) or peer \
+                 (--max-connections-per-peer open from the address).",
+                &["transport", "limit"],
             ),
         );
         let reloads = reg(
@@ -300,11 +301,15 @@ impl Metrics {
         }
     }
 
-    /// The open-connections gauge and the refused-connections counter of `transport`.
-    pub fn connections(&self, transport: &str) -> (IntGauge, IntCounter) {
+    /// The open-connections gauge and the refused-connections counters (the listener's
+    /// limit, the per-peer limit) of `transport`.
+    pub fn connections(&self, transport: &str) -> (IntGauge, IntCounter, IntCounter) {
         (
             self.connections.with_label_values(&[transport]),
-            self.connections_refused.with_label_values(&[transport]),
+            self.connections_refused
+                .with_label_values(&[transport, "listener"]),
+            self.connections_refused
+                .with_label_values(&[transport, "peer"]),
         )
     }
 

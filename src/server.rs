@@ -101,6 +101,8 @@ pub struct ServerOptions {
     pub drain_timeout: Duration,
     /// Open connections per listener (HTTP, gRPC); more are closed as soon as accepted.
     pub max_connections: usize,
+    /// Open connections per listener from one IP address; more are closed as soon as accepted.
+    pub max_connections_per_peer: usize,
     /// HTTP/1 head size, header count and timeouts.
     pub http: HttpLimits,
     /// HTTP/2 limits of the gRPC listener.
@@ -134,6 +136,7 @@ impl Default for ServerOptions {
             max_body_bytes: 4 * 1024 * 1024,
             drain_timeout: Duration::from_secs(10),
             max_connections: 1024,
+            max_connections_per_peer: 256,
             http: HttpLimits {
                 max_header_bytes: 16 * 1024,
                 max_headers: 64,
@@ -192,7 +195,12 @@ pub async fn run(
         .as_ref()
         .map(|files| Tls::start(files, b"http/1.1"))
         .transpose()?;
-    let http_connections = ConnectionLimit::new(options.max_connections, "http", core.metrics());
+    let http_connections = ConnectionLimit::new(
+        options.max_connections,
+        options.max_connections_per_peer,
+        "http",
+        core.metrics(),
+    );
     // the Unix socket shares the HTTP listener's connection budget
     let http_uds_task = listeners.http_uds.map(|l| {
         tokio::spawn(http::serve::serve(
@@ -221,7 +229,12 @@ pub async fn run(
             Listener::Tcp(l),
             app,
             options.http,
-            ConnectionLimit::new(options.max_connections, "metrics", core.metrics()),
+            ConnectionLimit::new(
+                options.max_connections,
+                options.max_connections_per_peer,
+                "metrics",
+                core.metrics(),
+            ),
             // plain: a scraper on the node's own network, like the health probes
             None,
             stop_rx.clone(),
@@ -256,7 +269,12 @@ pub async fn run(
         std::iter::once(Listener::Tcp(listeners.grpc))
             .chain(listeners.grpc_uds)
             .collect(),
-        ConnectionLimit::new(options.max_connections, "grpc", core.metrics()),
+        ConnectionLimit::new(
+            options.max_connections,
+            options.max_connections_per_peer,
+            "grpc",
+            core.metrics(),
+        ),
         grpc_tls,
         options.http.header_read_timeout,
     );

@@ -1,7 +1,7 @@
 //! Limits against misbehaving clients, each with the real server (in-process, port 0) and a
 //! raw socket or bare HTTP/2 client doing the misbehaving: oversized and too many HTTP
 //! headers, a slow request head (slowloris), idle keep-alive connections, too many
-//! connections, oversized gRPC metadata, gRPC answers over the size limit, the HTTP/2 stream
+//! connections (per listener and from one address), oversized gRPC metadata, gRPC answers over the size limit, the HTTP/2 stream
 //! limit. Each test also checks that a well-behaved client is still served.
 
 mod common;
@@ -79,7 +79,18 @@ fn limits(f: impl FnOnce(&mut TestConfig)) -> TestConfig {
 
 /// Opens a connection and completes one request on it (so it is admitted and served).
 async fn served_connection(addr: SocketAddr) -> TcpStream {
-    let mut tcp = TcpStream::connect(addr).await.unwrap();
+    served(TcpStream::connect(addr).await.unwrap()).await
+}
+
+/// A connection to `addr` from the loopback address `source` (any 127.x.y.z is this host).
+async fn connect_from(source: [u8; 4], addr: SocketAddr) -> TcpStream {
+    let socket = tokio::net::TcpSocket::new_v4().unwrap();
+    socket.bind(SocketAddr::from((source, 0))).unwrap();
+    socket.connect(addr).await.unwrap()
+}
+
+/// Completes one request on `tcp`, which must be served.
+async fn served(mut tcp: TcpStream) -> TcpStream {
     tcp.write_all(&request("")).await.unwrap();
     let mut buf = [0u8; 16 * 1024];
     let n = tokio::time::timeout(Duration::from_secs(10), tcp.read(&mut buf))
@@ -252,14 +263,14 @@ async fn connections_past_the_limit_are_closed_at_once() {
     assert_eq!(
         metric_of(
             &text,
-            "sdr_gain_connections_refused_total{transport=\"http\"}"
+            "sdr_gain_connections_refused_total{limit=\"listener\",transport=\"http\"}"
         ),
         1.0
     );
     assert!(
         metric_of(
             &text,
-            "sdr_gain_connections_refused_total{transport=\"grpc\"}"
+            "sdr_gain_connections_refused_total{limit=\"listener\",transport=\"grpc\"}"
         ) >= 1.0
     );
     // a connection closed gives its place back
@@ -277,6 +288,60 @@ async fn connections_past_the_limit_are_closed_at_once() {
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     still_served(server.http).await;
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn one_peer_cannot_take_every_connection() {
+    let server = start(limits(|c| {
+        c.max_connections = 8;
+        c.max_connections_per_peer = 2;
+        c.metrics_port = true;
+    }))
+    .await;
+    let flooder = [127, 0, 0, 2];
+    let held = [
+        served(connect_from(flooder, server.http).await).await,
+        served(connect_from(flooder, server.http).await).await,
+    ];
+    // its third: closed without an answer, though the listener has places left
+    let mut third = connect_from(flooder, server.http).await;
+    let _ = third.write_all(&request("")).await;
+    let got = read_until_closed(&mut third, Duration::from_secs(5)).await;
+    assert_eq!(
+        got.as_deref(),
+        Some(&[][..]),
+        "refused: {:?}",
+        got.as_deref().map(status_line)
+    );
+    // another address is served, on a new connection
+    let _other = served(connect_from([127, 0, 0, 3], server.http).await).await;
+    let text = scrape(server.metrics.expect("metrics port")).await;
+    let refused = |limit: &str| {
+        metric_of(
+            &text,
+            &format!("sdr_gain_connections_refused_total{{limit=\"{limit}\",transport=\"http\"}}"),
+        )
+    };
+    assert_eq!(refused("peer"), 1.0);
+    assert_eq!(refused("listener"), 0.0);
+    // a connection closed gives its peer's place back
+    drop(held);
+    let until = Instant::now() + Duration::from_secs(5);
+    loop {
+        let mut again = connect_from(flooder, server.http).await;
+        let _ = again.write_all(&request("")).await;
+        let got = read_until_closed(&mut again, Duration::from_millis(500)).await;
+        // served: the answer came and the connection stays open (`None`), or an answer then close
+        if got
+            .as_deref()
+            .is_none_or(|b| status_line(b).contains(" 200 "))
+        {
+            break;
+        }
+        assert!(Instant::now() < until, "the peer's places are given back");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
     server.stop().await.unwrap();
 }
 

@@ -93,6 +93,8 @@ pub struct TestConfig {
     pub model: PathBuf,
     /// Open connections per listener.
     pub max_connections: usize,
+    /// Open connections per listener from one IP address.
+    pub max_connections_per_peer: usize,
     /// HTTP/1 limits.
     pub http: HttpLimits,
     /// gRPC HTTP/2 limits.
@@ -115,6 +117,7 @@ impl Default for TestConfig {
             grpc_uds: None,
             model: model_dir(),
             max_connections: ServerOptions::default().max_connections,
+            max_connections_per_peer: ServerOptions::default().max_connections_per_peer,
             http: ServerOptions::default().http,
             grpc: ServerOptions::default().grpc,
             auth: Auth::off(),
@@ -197,6 +200,7 @@ pub async fn start(cfg: TestConfig) -> TestServer {
         max_body_bytes: cfg.max_body_bytes,
         drain_timeout: cfg.drain_timeout,
         max_connections: cfg.max_connections,
+        max_connections_per_peer: cfg.max_connections_per_peer,
         http: cfg.http,
         grpc: cfg.grpc,
         auth: cfg.auth.clone(),
