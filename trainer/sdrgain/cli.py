@@ -146,14 +146,18 @@ def train_whole(fit, teacher_cfg, student_cfg, quiet: bool = False):
 
     say = None if quiet else (lambda m: print(m, file=sys.stderr, flush=True))
     records, teacher = {}, None
+    if teacher_cfg.steps > 0 and teacher_cfg.rotate != student_cfg.rotate:
+        raise SystemExit("the teacher and the student must share one frame (--rotate, --teacher-rotate)")
     if teacher_cfg.steps > 0:
         if say:
             say(f"teacher: {teacher_cfg.hidden} x {teacher_cfg.layers}, {teacher_cfg.steps} steps")
-        teacher, records["teacher"] = W.train(W.Sampler(fit.xy, fit.obs, fit.vis, teacher_cfg), teacher_cfg,
+        teacher, records["teacher"] = W.train(W.Sampler(fit.xy, fit.obs, fit.vis, teacher_cfg, W.part_of(teacher_cfg)),
+                                              teacher_cfg,
                                               log=say, log_every=5000)
     if say:
         say(f"student: {student_cfg.hidden} x {student_cfg.layers}, {student_cfg.steps} steps")
-    student, records["student"] = W.train(W.Sampler(fit.xy, fit.obs, fit.vis, student_cfg), student_cfg,
+    student, records["student"] = W.train(W.Sampler(fit.xy, fit.obs, fit.vis, student_cfg, W.part_of(student_cfg)),
+                                          student_cfg,
                                           teacher=teacher, log=say, log_every=5000)
     return student, records
 
@@ -168,6 +172,8 @@ def cmd_train(args) -> int:
     t0 = time.time()
     poses, tr, te, fit, val = fit_split(args)
     tcfg, scfg = whole_config(args, "teacher_"), whole_config(args)
+    if not (tcfg.rotate and scfg.rotate):
+        raise SystemExit("--rotate false is an ablation (`validate`): the server's contract always rotates")
     print(f"{len(fit)} persons to fit, {len(val)} validation persons (calibration)", file=sys.stderr)
     student, records = train_whole(fit, tcfg, scfg, args.quiet)
     benches = BM.build(val, seed=args.val_seed + 1, repeat=2)

@@ -223,8 +223,8 @@ def mirror_poses(xy: np.ndarray) -> np.ndarray:
 def whole_network(rows: np.ndarray, S: Settings):
     """The default model's recipe in this space: one wholepose.PoseNet over the 36 columns,
     trained on per-coordinate masks with the squared error of the hidden entries (RMSE is
-    the metric here), one-cycle Adam, bf16 products."""
-    from .wholepose import PoseNet, one_cycle
+    the metric here), one-cycle Adam, bf16 products where the CPU has them."""
+    from .wholepose import PoseNet, native_bf16, one_cycle
 
     torch.manual_seed(S.seed)
     torch.set_num_threads(S.threads)
@@ -233,11 +233,12 @@ def whole_network(rows: np.ndarray, S: Settings):
     opt = torch.optim.Adam(net.parameters(), lr=2e-3)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: one_cycle(step, S.whole_steps, 100.0))
     data = torch.from_numpy(rows.astype(np.float32))
+    bf16 = native_bf16()
     t0 = time.time()
     for _ in range(S.whole_steps):
         x = data[torch.from_numpy(rng.integers(0, len(rows), 512))]
         m = torch.from_numpy(coordinate_mask(rng, len(x)))
-        with torch.autocast("cpu", dtype=torch.bfloat16):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             pred, _ = net(x, m)
         hid = 1 - m
         loss = (((pred.float() - x) ** 2) * hid).sum() / hid.sum().clamp_min(1)

@@ -105,11 +105,12 @@ def main_whole(args) -> int:
           ", ".join(f"{k} {len(b)}" for k, b in benches.items()), file=sys.stderr)
     tcfg, scfg = whole_config(args, "teacher_"), whole_config(args)
     student, records = train_whole(fit, tcfg, scfg, args.quiet)
-    factors, coverage = W.calibration_factors(student, benches, args.mirror_average)
+    part = W.part_of(scfg)
+    factors, coverage = W.calibration_factors(student, benches, args.mirror_average, part)
     module = W.Exported(student, factors, args.mirror_average)
     rows = {"whole-pose (this configuration)": {}}
     for kind, b in benches.items():
-        c = W.complete_with(module, b.xy, b.observed)
+        c = W.complete_with(module, b.xy, b.observed, part)
         rows["whole-pose (this configuration)"][kind] = BM.summary(BM.errors(c.xy, b), b.scored & c.imputed)["mean_err"]
     knn = knn_scores(fit, benches) if args.baselines else {}
     for name, r in knn.items():

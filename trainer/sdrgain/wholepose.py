@@ -40,6 +40,14 @@ TRAIN_KINDS = ("occluded", "keypoint", "real", "legs", "arm")
 DEFAULT_MIX = {"occluded": 0.4, "keypoint": 0.3, "real": 0.2, "legs": 0.05, "arm": 0.05}
 
 
+def native_bf16() -> bool:
+    """Whether this CPU multiplies bfloat16 natively (AMX or AVX-512 BF16). Elsewhere PyTorch
+    emulates it: on an AVX2-only AMD EPYC a 256-wide training step took 163 ms in bfloat16
+    against 13 ms in float32, so autocast is only used where it is native."""
+    cpu = torch.cpu
+    return bool(cpu._is_amx_tile_supported() or cpu._is_avx512_bf16_supported())
+
+
 @dataclass
 class WholeConfig:
     """Every setting of a whole-pose training run (the defaults are the shipped student's)."""
@@ -60,12 +68,18 @@ class WholeConfig:
     adversarial_weight: float = 0.0  # > 0: GAIN's discriminator with hints (ablation)
     p_h: float = 0.9  # hint rate of the discriminator
     distill: float = 0.0  # > 0: weight of the teacher's targets (every missing keypoint)
-    bf16: bool = True  # bfloat16 autocast of the matrix products (AMX / AVX-512 on CPU)
+    bf16: bool = field(default_factory=native_bf16)  # bfloat16 autocast of the matrix products
+    rotate: bool = True  # False: no rotation about the shoulders (an ablation; the server always rotates)
     seed: int = 0
     threads: int = 1
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+def part_of(cfg: WholeConfig) -> T.PartParams:
+    """The whole pose's transform parameters under `cfg` (WHOLE, or WHOLE without rotation)."""
+    return WHOLE if cfg.rotate else dataclasses.replace(WHOLE, rotate=False)
 
 
 def mirror(xy: np.ndarray, flags: list[np.ndarray], rows: np.ndarray):

@@ -174,3 +174,11 @@ def test_calibration_on_benchmarks_reaches_its_levels(real_poses):
     assert total > 100
     assert inside[0] / total == pytest.approx(0.5, abs=0.06) and inside[1] / total == pytest.approx(0.9, abs=0.04)
     assert set(coverage) == set(BM.KINDS)
+
+
+def test_bfloat16_only_where_the_cpu_has_it():
+    # emulated bfloat16 made a training step 12x slower than float32 on an AVX2-only CPU
+    cpu = torch.cpu
+    native = cpu._is_amx_tile_supported() or cpu._is_avx512_bf16_supported()
+    assert W.native_bf16() == native
+    assert W.WholeConfig().bf16 == native
