@@ -267,6 +267,7 @@ def main(argv=None) -> int:
         "unexpected": dict(tally.unexpected),
         "closed_after_ms_p50": round(life[len(life) // 2], 1) if life else None,
         "closed_after_ms_max": round(life[-1], 1) if life else None,
+        "closed_within_100ms": sum(1 for t in life if t < 100),
     }
     if args.json:
         with open(args.json, "w") as f:

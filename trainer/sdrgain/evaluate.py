@@ -444,6 +444,7 @@ def main(args) -> int:
                    f"({S.threads} thread(s) per process)",
         "settings": dataclasses.asdict(S), "warnings": warnings,
         "model": {**manifest["model"], "dir": str(model_dir),
+                  "steps": manifest.get("training", {}).get("student", {}).get("config", {}).get("steps"),
                   "parts": [{k: p[k] for k in ("name", "file", "sha256")} for p in manifest["parts"]]},
         "data": {"source": Path(args.data).name, "sha256": D.sha256(args.data), "persons": len(poses),
                  "split": split, "validation_persons": len(val),
@@ -604,7 +605,8 @@ def _baselines(doc: dict) -> list[str]:
             ("none (search at query time)" if n.startswith("k-NN") else _f(r["train_seconds"], "{:.0f} s"))
         rows.append([n, fit, str(info.get("optimisation_steps") or "—"), _f(r.get("latency"), "{:.2e} s")])
     return L + [table(["method", "fit / train", "optimisation steps", "latency, 1 pose (Python, batch 1)"], rows),
-                "", "The default model trained for 150,000 steps of 512 rows (MODEL_CARD.md); the PyPOTS models got "
+                "", f"The default model trained for {_f(doc['model'].get('steps'), '{:,}')} steps of 512 rows "
+                "(MODEL_CARD.md); the PyPOTS models got "
                 "about a minute of training each on one thread (Crossformer's step costs ~6× the others'), vanilla "
                 "GAIN 100,000 iterations of 512 rows.", ""]
 
