@@ -64,6 +64,11 @@ pub struct Normalization {
     pub fill: Option<f64>,
 }
 
+/// Manifests before `rotate` existed rotated every part.
+fn rotated_by_default() -> bool {
+    true
+}
+
 /// One part as written in the manifest.
 #[derive(Debug, Clone, Deserialize)]
 pub struct RawPart {
@@ -73,6 +78,9 @@ pub struct RawPart {
     pub indices: Vec<usize>,
     /// OpenPose-18 indices of the rotation anchors (centre, other).
     pub anchors: [usize; 2],
+    /// Whether the part is rotated about its anchors (absent: true; false: the image's axes).
+    #[serde(default = "rotated_by_default")]
+    pub rotate: bool,
     /// Normalization span.
     pub span: f64,
     /// Minimum observed keypoints.
@@ -263,6 +271,7 @@ fn validate_part(rp: &RawPart, dir: &Path) -> Result<Part, String> {
             name: intern(&rp.name),
             indices: rp.indices.clone(),
             anchors,
+            rotate: rp.rotate,
             span: rp.span,
             min_observed: rp.min_observed,
             min_extent_px: rp.min_extent_px,
@@ -469,6 +478,8 @@ mod tests {
         assert_eq!(m.parts[0].spec.name, "head");
         assert_eq!(m.parts[0].spec.anchors, (3, 4));
         assert_eq!(m.parts[1].spec.anchors, (1, 4));
+        // without `rotate` (the older manifests) a part is rotated
+        assert!(m.parts[0].spec.rotate && m.parts[1].spec.rotate);
         assert_eq!(m.parts[1].path, Path::new("/m/body.onnx"));
         assert!(m.parts[0].spec.radius_levels.is_empty());
         assert_eq!(m.parts[1].spec.out_width(), 26);
@@ -483,6 +494,10 @@ mod tests {
         assert_eq!(spec.radius_levels, [0.5, 0.9]);
         assert_eq!((spec.radius_width(), spec.out_width()), (36, 72));
         assert_eq!(spec, &crate::transforms::whole_pose_part());
+        // a part in the image's own axes
+        let mut v = whole_json();
+        v["parts"][0]["rotate"] = serde_json::json!(false);
+        assert!(!check(v).unwrap().parts[0].spec.rotate);
         // any disjoint parts are a model: e.g. the legs alone
         let mut v = manifest_json();
         v["parts"] = serde_json::json!([{

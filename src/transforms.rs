@@ -21,6 +21,8 @@ pub struct PartSpec {
     pub indices: Vec<usize>,
     /// Rotation anchors as positions inside `indices`: (centre, other end).
     pub anchors: (usize, usize),
+    /// Whether the part is rotated about its anchors; `false`: θ = 0, centre (0, 0) always.
+    pub rotate: bool,
     /// Normalization span: the observed extent maps to 1/span of [0, 1].
     pub span: f64,
     /// Fewer observed keypoints than this: the part is not completed.
@@ -151,11 +153,12 @@ impl Forward {
 }
 
 /// Rotation angle and centre (CONTRACT 3.1): θ = arctan(dy/dx) folded onto (−π/2, π/2], so a
-/// person seen from behind stays upright; θ = 0, centre (0, 0) without both distinct anchors.
+/// person seen from behind stays upright; θ = 0, centre (0, 0) without both distinct anchors,
+/// and for a part that is not rotated.
 pub fn rotation(pose: &CanonicalPose, spec: &PartSpec) -> (f64, [f64; 2]) {
     let r = spec.indices[spec.anchors.0];
     let l = spec.indices[spec.anchors.1];
-    if !(pose.observed[r] && pose.observed[l]) {
+    if !(spec.rotate && pose.observed[r] && pose.observed[l]) {
         return (0.0, [0.0, 0.0]);
     }
     let dx = pose.xy[l][0] - pose.xy[r][0];
@@ -352,6 +355,7 @@ pub fn whole_pose_part() -> PartSpec {
         name: "pose",
         indices: (0..OP18_LEN).collect(),
         anchors: (2, 5),
+        rotate: true,
         span: 1.0,
         min_observed: 3,
         min_extent_px: 1.0,
@@ -366,6 +370,7 @@ pub fn contract_parts() -> Vec<PartSpec> {
             name: "head",
             indices: vec![0, 14, 15, 16, 17],
             anchors: (3, 4),
+            rotate: true,
             span: 6.0,
             min_observed: 2,
             min_extent_px: 1.0,
@@ -375,6 +380,7 @@ pub fn contract_parts() -> Vec<PartSpec> {
             name: "body",
             indices: (1..=13).collect(),
             anchors: (1, 4),
+            rotate: true,
             span: 6.0,
             min_observed: 3,
             min_extent_px: 1.0,
@@ -418,6 +424,13 @@ mod tests {
         assert_eq!(rotation(&p, head), (0.0, [0.0, 0.0]));
         let p = pose_from(&[(16, 10.0, 5.0)]);
         assert_eq!(rotation(&p, head), (0.0, [0.0, 0.0]));
+        // A part that is not rotated: never, whatever its anchors.
+        let unrotated = PartSpec {
+            rotate: false,
+            ..head.clone()
+        };
+        let p = pose_from(&[(16, 10.0, 5.0), (17, 10.0, 9.0)]);
+        assert_eq!(rotation(&p, &unrotated), (0.0, [0.0, 0.0]));
     }
 
     #[test]

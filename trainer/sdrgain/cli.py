@@ -127,8 +127,9 @@ def load_split(path: Path, seed: int):
 # The shipped whole-pose model (MODEL_CARD.md): one network within the serving budget, trained
 # long. A wide teacher distilled into it (--teacher-steps N --distill 1) measured no better on the
 # validation persons than the same steps spent on the student itself, so the default has none.
-TEACHER = {"hidden": 1024, "layers": 3, "steps": 0, "lr": 1e-3, "threads": 2}
-STUDENT = {"hidden": 256, "layers": 4, "residual": True, "steps": 150000, "jitter": 0.005, "threads": 1}
+TEACHER = {"hidden": 1024, "layers": 3, "steps": 0, "lr": 1e-3, "rotate": False, "threads": 2}
+STUDENT = {"hidden": 256, "layers": 4, "residual": True, "steps": 100000, "jitter": 0.005, "rotate": False,
+           "threads": 1}
 
 
 def fit_split(args):
@@ -172,12 +173,11 @@ def cmd_train(args) -> int:
     t0 = time.time()
     poses, tr, te, fit, val = fit_split(args)
     tcfg, scfg = whole_config(args, "teacher_"), whole_config(args)
-    if not (tcfg.rotate and scfg.rotate):
-        raise SystemExit("--rotate false is an ablation (`validate`): the server's contract always rotates")
     print(f"{len(fit)} persons to fit, {len(val)} validation persons (calibration)", file=sys.stderr)
     student, records = train_whole(fit, tcfg, scfg, args.quiet)
     benches = BM.build(val, seed=args.val_seed + 1, repeat=2)
-    factors, coverage = W.calibration_factors(student, benches, args.mirror_average)
+    part = W.part_of(scfg)
+    factors, coverage = W.calibration_factors(student, benches, args.mirror_average, part)
     module = W.Exported(student, factors, args.mirror_average).eval()
     out = Path(args.out)
     path = out / "pose.onnx"
@@ -191,7 +191,7 @@ def cmd_train(args) -> int:
     calibration = {"levels": list(W.LEVELS), "factors": factors.tolist(),
                    "method": "split conformal per keypoint on validation persons, every benchmark kind pooled",
                    "validation_coverage": coverage}
-    entry = E.part_entry(W.WHOLE, path, network, {"calibration": calibration}, radius_levels=W.LEVELS)
+    entry = E.part_entry(part, path, network, {"calibration": calibration}, radius_levels=W.LEVELS)
     for rec in records.values():
         rec["final"] = rec["history"][-1] if rec["history"] else None
     (out / "train-whole.json").write_text(json.dumps(records, indent=1) + "\n")
@@ -334,7 +334,7 @@ def main(argv=None) -> int:
     split_options(t)
     t.add_argument("--out", type=Path, default=DEFAULT_MODEL, help="model directory to write")
     t.add_argument("--name", default="sdr-gain-coco")
-    t.add_argument("--version", default="2.0.0")
+    t.add_argument("--version", default="2.1.0")
     t.add_argument("--quiet", action="store_true", help="no progress lines")
     t.add_argument("--mirror-average", type=lambda v: v.lower() in ("1", "true", "yes"), default=False,
                    help="the exported graph also runs the mirrored pose and averages (twice the cost)")

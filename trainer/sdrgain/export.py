@@ -161,6 +161,7 @@ def part_entry(p: T.PartParams, file: Path, network: dict, extra: dict | None = 
         "name": p.name,
         "indices": list(p.indices),
         "anchors": [p.indices[p.anchors[0]], p.indices[p.anchors[1]]],
+        "rotate": p.rotate,
         "span": p.span,
         "min_observed": p.min_observed,
         "min_extent_px": p.min_extent_px,
@@ -216,7 +217,8 @@ def load_parts(manifest: dict) -> dict[str, T.PartParams]:
     for e in manifest["parts"]:
         idx = tuple(e["indices"])
         out[e["name"]] = T.PartParams(e["name"], idx, (idx.index(e["anchors"][0]), idx.index(e["anchors"][1])),
-                                      float(e["span"]), int(e["min_observed"]), float(e["min_extent_px"]))
+                                      float(e["span"]), int(e["min_observed"]), float(e["min_extent_px"]),
+                                      rotate=bool(e.get("rotate", True)))
     return out
 
 

@@ -35,7 +35,7 @@ class PartParams:
     span: float  # normalization: observed extent maps to 1/span of [0, 1]
     min_observed: int
     min_extent_px: float
-    rotate: bool = True  # False only for the "without rotation" ablation
+    rotate: bool = True  # False: no rotation (theta 0, centre 0), whatever the anchors
 
     @property
     def n(self) -> int:

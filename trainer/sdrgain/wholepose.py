@@ -69,7 +69,7 @@ class WholeConfig:
     p_h: float = 0.9  # hint rate of the discriminator
     distill: float = 0.0  # > 0: weight of the teacher's targets (every missing keypoint)
     bf16: bool = field(default_factory=native_bf16)  # bfloat16 autocast of the matrix products
-    rotate: bool = True  # False: no rotation about the shoulders (an ablation; the server always rotates)
+    rotate: bool = True  # rotation about the shoulders (the paper's); False: the image's own axes
     seed: int = 0
     threads: int = 1
 

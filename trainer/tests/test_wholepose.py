@@ -152,8 +152,24 @@ def test_export_has_both_outputs_and_matches_pytorch(real_poses, tmp_path):
         assert imputed.shape == (3, 36) and radius.shape == (3, 36) and (radius > 0).all()
     entry = E.part_entry(W.WHOLE, path, {"hidden": 32}, {"calibration": {}}, radius_levels=W.LEVELS)
     assert entry["outputs"][1] == {"name": "radius", "dtype": "float32", "shape": [None, 36]}
-    assert entry["radius_levels"] == [0.5, 0.9] and entry["anchors"] == [2, 5]
+    assert entry["radius_levels"] == [0.5, 0.9] and entry["anchors"] == [2, 5] and entry["rotate"] is True
     assert json.loads(json.dumps(entry)) == entry
+    # a part in the image's axes says so, and reads back as such
+    flat = W.part_of(tiny_cfg(rotate=False))
+    entry = E.part_entry(flat, path, {"hidden": 32}, radius_levels=W.LEVELS)
+    assert entry["rotate"] is False
+    assert E.load_parts({"parts": [entry]})["pose"] == flat
+    assert E.load_parts({"parts": [{k: v for k, v in entry.items() if k != "rotate"}]})["pose"].rotate
+
+
+def test_a_part_not_rotated_keeps_the_image_axes(real_poses):
+    flat = W.part_of(tiny_cfg(rotate=False))
+    xy, obs = real_poses.xy[:200], real_poses.obs[:200]
+    _, _, frame, rotated = T.forward(xy, obs, flat)
+    assert (frame.theta == 0).all() and (frame.centre == 0).all()
+    np.testing.assert_array_equal(rotated, T.reduce(np.where(obs[..., None], xy, 0.0)))
+    _, _, turned, _ = T.forward(xy, obs, W.WHOLE)
+    assert (turned.theta != 0).any()
 
 
 def test_calibration_on_benchmarks_reaches_its_levels(real_poses):
