@@ -195,7 +195,8 @@ pub struct ServeArgs {
     /// Open connections per listener from one IP address (TCP; a Unix socket's peers are only
     /// under --max-connections); past it a connection is closed as soon as it is accepted, so
     /// one client cannot take every place of --max-connections
-    /// (sdr_gain_connections_refused_total{limit="peer"}).
+    /// (sdr_gain_connections_refused_total{limit="peer"}). Behind a proxy or a NAT every client
+    /// has its address: raise it up to --max-connections.
     #[arg(long, env = "SDR_GAIN_MAX_CONNECTIONS_PER_PEER", default_value_t = 256, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
     pub max_connections_per_peer: u32,
 
