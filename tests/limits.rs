@@ -82,6 +82,19 @@ async fn served_connection(addr: SocketAddr) -> TcpStream {
     served(TcpStream::connect(addr).await.unwrap()).await
 }
 
+/// Sends a request on `tcp`, which the server must close without an answer (refused at a
+/// connection limit).
+async fn refused(mut tcp: TcpStream) {
+    let _ = tcp.write_all(&request("")).await;
+    let got = read_until_closed(&mut tcp, Duration::from_secs(5)).await;
+    assert_eq!(
+        got.as_deref(),
+        Some(&[][..]),
+        "refused: {:?}",
+        got.as_deref().map(status_line)
+    );
+}
+
 /// A connection to `addr` from the loopback address `source` (any 127.x.y.z is this host).
 async fn connect_from(source: [u8; 4], addr: SocketAddr) -> TcpStream {
     let socket = tokio::net::TcpSocket::new_v4().unwrap();
@@ -226,15 +239,7 @@ async fn connections_past_the_limit_are_closed_at_once() {
         held.push(served_connection(server.http).await);
     }
     // one more: accepted by the kernel, closed by the server without an answer
-    let mut extra = TcpStream::connect(server.http).await.unwrap();
-    let _ = extra.write_all(&request("")).await;
-    let got = read_until_closed(&mut extra, Duration::from_secs(5)).await;
-    assert_eq!(
-        got.as_deref(),
-        Some(&[][..]),
-        "refused: {:?}",
-        got.as_deref().map(status_line)
-    );
+    refused(TcpStream::connect(server.http).await.unwrap()).await;
     // gRPC has its own budget: `max` channels are served, one more is not
     let mut channels = Vec::new();
     for _ in 0..max {
@@ -305,15 +310,7 @@ async fn one_peer_cannot_take_every_connection() {
         served(connect_from(flooder, server.http).await).await,
     ];
     // its third: closed without an answer, though the listener has places left
-    let mut third = connect_from(flooder, server.http).await;
-    let _ = third.write_all(&request("")).await;
-    let got = read_until_closed(&mut third, Duration::from_secs(5)).await;
-    assert_eq!(
-        got.as_deref(),
-        Some(&[][..]),
-        "refused: {:?}",
-        got.as_deref().map(status_line)
-    );
+    refused(connect_from(flooder, server.http).await).await;
     // another address is served, on a new connection
     let _other = served(connect_from([127, 0, 0, 3], server.http).await).await;
     let text = scrape(server.metrics.expect("metrics port")).await;
