@@ -118,7 +118,8 @@ pub struct ModelArgs {
     #[arg(long, env = "SDR_GAIN_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
     pub log_format: LogFormat,
 
-    /// Log filter (tracing EnvFilter syntax, e.g. `info` or `sdr_gain=debug`).
+    /// Log filter: a level, or `target=level` pairs separated by commas (e.g. `info`,
+    /// `warn,sdr_gain=debug`; tracing-subscriber's `Targets` syntax).
     #[arg(long, env = "SDR_GAIN_LOG", default_value = "info")]
     pub log: String,
 }

@@ -10,13 +10,15 @@
 //! (the JSON request parser of the HTTP API, the `complete` command, the load generator and
 //! the fuzz targets),
 //! [`request_id`], [`metrics`], [`error`] (one mapping of errors to protocol codes and
-//! metrics outcomes), [`config`] (flags and environment), [`server`] (run and drain),
+//! metrics outcomes), [`config`] (flags and environment), [`commands`] (the binary's
+//! commands), [`server`] (run and drain),
 //! [`telemetry`] (optional OpenTelemetry traces).
 
 #![warn(missing_docs)]
 
 pub mod auth;
 pub mod batcher;
+pub mod commands;
 pub mod config;
 pub mod connections;
 pub mod core;

@@ -460,8 +460,8 @@ mod tests {
         let mut v = manifest_json();
         v["schema_version"] = 2.into();
         v["parts"] = serde_json::json!([{
-            "name": "pose", "indices": (0..18).collect::<Vec<_>>(), "anchors": [2, 5], "span": 1.0,
-            "min_observed": 3, "min_extent_px": 1.0, "file": "pose.onnx", "sha256": "cd".repeat(32),
+            "name": "pose", "indices": (0..18).collect::<Vec<_>>(), "anchors": [2, 5], "rotate": false,
+            "span": 1.0, "min_observed": 3, "min_extent_px": 1.0, "file": "pose.onnx", "sha256": "cd".repeat(32),
             "inputs": [{"name": "values", "dtype": "float32", "shape": [null, 36]},
                        {"name": "mask", "dtype": "float32", "shape": [null, 36]}],
             "outputs": [{"name": "imputed", "dtype": "float32", "shape": [null, 36]},
@@ -494,10 +494,10 @@ mod tests {
         assert_eq!(spec.radius_levels, [0.5, 0.9]);
         assert_eq!((spec.radius_width(), spec.out_width()), (36, 72));
         assert_eq!(spec, &crate::transforms::whole_pose_part());
-        // a part in the image's own axes
+        // the same part without `rotate` (as the older manifests write it) is rotated
         let mut v = whole_json();
-        v["parts"][0]["rotate"] = serde_json::json!(false);
-        assert!(!check(v).unwrap().parts[0].spec.rotate);
+        v["parts"][0].as_object_mut().unwrap().remove("rotate");
+        assert!(check(v).unwrap().parts[0].spec.rotate);
         // any disjoint parts are a model: e.g. the legs alone
         let mut v = manifest_json();
         v["parts"] = serde_json::json!([{

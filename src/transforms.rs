@@ -348,14 +348,15 @@ pub fn inverse_all(spec: &PartSpec, frame: &Frame, values: &[f64]) -> Vec<[f64; 
         .collect()
 }
 
-/// The default model's one part (CONTRACT section 2): every keypoint, rotated about the
-/// shoulders, span 1 (linear output), at least 3 observed, radii at 50 % and 90 %.
+/// The default model's one part (CONTRACT section 2): every keypoint, in the image's axes (not
+/// rotated; the shoulders are its anchors all the same), span 1 (linear output), at least 3
+/// observed, radii at 50 % and 90 %.
 pub fn whole_pose_part() -> PartSpec {
     PartSpec {
         name: "pose",
         indices: (0..OP18_LEN).collect(),
         anchors: (2, 5),
-        rotate: true,
+        rotate: false,
         span: 1.0,
         min_observed: 3,
         min_extent_px: 1.0,

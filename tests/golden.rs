@@ -58,12 +58,11 @@ struct PartCase {
     model_radius: Option<Vec<f64>>,
 }
 
-/// The fixture files, one per shipped model, and one for the candidate in
-/// `models/candidates/` (the default recipe in the image's axes, `rotate: false`).
-const FIXTURES: [&str; 3] = [
+/// The fixture files, one per shipped model: the default one in the image's axes (`rotate:
+/// false`), the paper's rotated about its anchors.
+const FIXTURES: [&str; 2] = [
     "tests/fixtures/golden.json",
     "tests/fixtures/golden-paper.json",
-    "tests/fixtures/golden-candidate.json",
 ];
 
 /// The model directory the fixtures were written for: the manifest path is taken relative to

@@ -1,4 +1,4 @@
-"""Command line: `python -m sdrgain train|train-paper|validate|validate-paper|fixtures|evaluate ...`
+"""Command line: `python -m sdrgain train|train-paper|validate|validate-paper|fixtures|evaluate|compare ...`
 (run from trainer/).
 
 `train` makes the default model (whole-pose network, wholepose.py); `train-paper` the paper's
@@ -313,6 +313,12 @@ def cmd_evaluate(args) -> int:
     return EV.main(args)
 
 
+def cmd_compare(args) -> int:
+    from . import evaluate as EV
+
+    return EV.compare(args)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="sdrgain", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -407,6 +413,16 @@ def main(argv=None) -> int:
     e.add_argument("--out", type=Path, default=DEFAULT_MODEL, help="where evaluation.md/json go")
     e.add_argument("--quick", action="store_true", help="small sizes (for tests)")
     e.set_defaults(func=cmd_evaluate)
+
+    c = sub.add_parser("compare", help="two models on the test benchmarks, paired: ratio of errors with its interval")
+    c.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    c.add_argument("--split-seed", type=int, default=0)
+    split_options(c)
+    c.add_argument("--model", type=Path, required=True, help="the numerator (a model directory)")
+    c.add_argument("--against", type=Path, default=DEFAULT_MODEL, help="the denominator (default: the shipped model)")
+    c.add_argument("--json", type=Path, help="also write the results here")
+    c.add_argument("--quick", action="store_true", help="small sizes (for tests)")
+    c.set_defaults(func=cmd_compare)
 
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--served", action="store_true")

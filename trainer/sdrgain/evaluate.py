@@ -5,6 +5,10 @@
 writes `evaluation.md`, `evaluation.json` and two plots into --out (default: the model
 directory) and the headline into its manifest.
 
+    python -m sdrgain compare --model DIR --against DIR [--quick] [--json FILE]
+
+prints two models' errors on the same test benchmarks, paired (`compare`).
+
 Test split: the 20 % of images the models never saw (data.split, by image). Benchmarks
 (benchmarks.py): the headline is **real occlusions** (persons with COCO v = 1 keypoints, input
 their visible ones, scored on the occluded ones), then the synthetic masks on complete persons.
@@ -458,6 +462,40 @@ def main(args) -> int:
     doc = clean(doc)
     _write(doc, out, model_dir, paper_dir, paper_manifest)
     log(f"wrote {out / 'evaluation.md'} and evaluation.json in {doc['wall_seconds'] / 60:.1f} min")
+    return 0
+
+
+def compare(args) -> int:
+    """Two models on the test split's benchmarks, paired: the error of --model over that of
+    --against on the hidden keypoints both complete, with the paired bootstrap interval over test
+    images (the same benchmarks, settings and seed as `evaluate`). For the decision between two
+    finished models whose recipes were chosen on the validation persons; choosing a recipe here
+    would tune it to the test split."""
+    from .cli import fit_split
+
+    S = QUICK if args.quick else FULL
+    poses, tr, te, _, _ = fit_split(args)
+    benches = _cap(BM.build(poses.subset(te), seed=S.seed + 1), S.test_max, S.seed)
+    a, b = (model_method(str(d), Path(d)) for d in (args.model, args.against))
+    ra, rb = run_method(a, benches), run_method(b, benches)
+    rows = {}
+    for kind, bench in benches.items():
+        sel = bench.scored & ra[kind][1] & rb[kind][1]
+        rows[kind] = {"n": int(sel.sum()),
+                      "model": BM.summary(ra[kind][0], sel)["mean_err"],
+                      "against": BM.summary(rb[kind][0], sel)["mean_err"],
+                      **bootstrap_ratio(ra[kind][0], rb[kind][0], sel, bench.group, S.bootstrap, S.seed)}
+    doc = {"model": {**a.info}, "against": {**b.info}, "quick": bool(args.quick), "kinds": rows}
+    head = f"{a.info['manifest']} ({a.info['version']}) / {b.info['manifest']} ({b.info['version']})"
+    lines = [f"| benchmark | keypoints | {a.info['version']} | {b.info['version']} | ratio [95 % interval] |",
+             "|---|---:|---:|---:|---|"]
+    for kind, r in rows.items():
+        verdict = " better" if r["ci95"][1] < 1 else " worse" if r["ci95"][0] > 1 else ""
+        lines.append(f"| {BM.LABEL[kind]} | {r['n']} | {r['model']:.4f} | {r['against']:.4f} | "
+                     f"{r['ratio']:.3f} [{r['ci95'][0]:.3f}, {r['ci95'][1]:.3f}]{verdict} |")
+    print(head + (" — QUICK run, sizes reduced: not a result" if args.quick else "") + "\n\n" + "\n".join(lines))
+    if args.json:
+        Path(args.json).write_text(json.dumps(clean(doc), indent=2) + "\n")
     return 0
 
 

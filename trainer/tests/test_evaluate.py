@@ -251,6 +251,27 @@ def test_evaluate_quick_writes_the_report(subset_file, tmp_path):
     assert kept["parts"] == json.loads((MODEL / "manifest.json").read_text())["parts"]
 
 
+@pytest.mark.skipif(not (MODEL / "manifest.json").exists() or not (PAPER_MODEL / "manifest.json").exists(),
+                    reason="no shipped models")
+def test_compare_pairs_two_models_on_the_same_keypoints(subset_file, tmp_path, capsys):
+    out = tmp_path / "compare.json"
+    args = argparse.Namespace(data=subset_file, split_seed=0, val_seed=123, val_fraction=0.1, model=MODEL,
+                              against=PAPER_MODEL, json=out, quick=True)
+    assert EV.compare(args) == 0
+    doc = json.loads(out.read_text())
+    assert set(doc["kinds"]) == set(BM.KINDS)
+    for k, r in doc["kinds"].items():
+        assert r["n"] > 0, k
+        assert r["ratio"] == pytest.approx(r["model"] / r["against"]), k  # one set of keypoints for both
+        assert r["ci95"][0] <= r["ratio"] <= r["ci95"][1], k
+    printed = capsys.readouterr().out
+    assert "QUICK" in printed and f"| {BM.LABEL['occluded']} |" in printed
+    # a model against itself: ratio 1 everywhere
+    args.against = MODEL
+    assert EV.compare(args) == 0
+    assert all(r["ratio"] == pytest.approx(1.0) for r in json.loads(out.read_text())["kinds"].values())
+
+
 def test_knn_grid_choice_is_the_lowest_mean(real_poses):
     from sdrgain import validate as V
 
