@@ -37,6 +37,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import multiprocessing
+import os
 import platform
 import shlex
 import time
@@ -380,19 +381,24 @@ def _command(args, model_dir: Path, quick: bool) -> str:
 
 def _write(doc: dict, out: Path, model_dir: Path, paper_dir: Path | None, paper_manifest: dict | None) -> None:
     """evaluation.json / .md (and the headline in the manifest) for the default model; the
-    paper model's evaluation.md (and headline) from the same run."""
+    paper model's evaluation.md (and headline) from the same run: into the paper model's folder
+    only when the model scored is the shipped default one (another model, e.g. a candidate, is
+    not the paper model's comparison), else beside the report, in paper-model/."""
+    from .cli import DEFAULT_MODEL
+
     (out / "evaluation.json").write_text(json.dumps(doc, indent=1) + "\n")
     (out / "evaluation.md").write_text(render(doc))
     full = out.resolve() == model_dir.resolve()
     if full:
         E.record_evaluation(model_dir, headline(doc))
     if paper_manifest:
-        pout = paper_dir if full else out / "paper-model"
+        shipped = full and model_dir.resolve() == DEFAULT_MODEL.resolve()
+        pout = paper_dir if shipped else out / "paper-model"
         pout.mkdir(parents=True, exist_ok=True)
         title = f"{paper_manifest['model']['name']} {paper_manifest['model']['version']} (the paper's architecture)"
-        text = render(doc, PAPER_MODEL, title)
-        if full:  # its plots are the default model's, beside its own report
-            text = text.replace("](", f"](../{model_dir.name}/")
+        # its plots are the default model's, beside that model's report
+        text = render(doc, PAPER_MODEL, title).replace("](", f"]({os.path.relpath(out.resolve(), pout.resolve())}/")
+        if shipped:
             E.record_evaluation(paper_dir, headline(doc, PAPER_MODEL))
         (pout / "evaluation.md").write_text(text)
 

@@ -1,6 +1,7 @@
 import argparse
 import gzip
 import json
+import re
 import shutil
 import time
 from pathlib import Path
@@ -237,6 +238,8 @@ def test_evaluate_quick_writes_the_report(subset_file, tmp_path):
     if (PAPER_MODEL / "manifest.json").exists():  # the paper model's report, from the same run
         pmd = (tmp_path / "paper-model" / "evaluation.md").read_text()
         assert f"{EV.PAPER_MODEL} / other method" in pmd
+        links = re.findall(r"\]\(([^)]+\.png)\)", pmd)  # the plots, beside the default model's report
+        assert links and all((tmp_path / "paper-model" / link).resolve().is_file() for link in links), links
         assert res[EV.OURS]["kinds"]["occluded"]["vs"][EV.PAPER_MODEL]["ratio"] > 0
     assert "python -m sdrgain evaluate --quick" in doc["command"]
     print(f"quick evaluation: {seconds:.1f} s")
