@@ -314,6 +314,12 @@ def _cap(benches: dict, n: int, seed: int) -> dict:
     return out
 
 
+def benches_of_test_split(test_set: D.Poses, S: Settings) -> dict:
+    """The test split's benchmarks, as every reading of the test split builds them (`evaluate`,
+    `compare`): the same masks, seed and cap."""
+    return _cap(BM.build(test_set, seed=S.seed + 1), S.test_max, S.seed)
+
+
 def _paper_job(args_tuple):
     train_xy, test_xy, S, recipe = args_tuple
     torch.set_num_threads(S.threads)
@@ -417,7 +423,7 @@ def main(args) -> int:
 
     poses, tr, te, fit, val = fit_split(args)
     train_set, test_set = poses.subset(tr), poses.subset(te)
-    benches = _cap(BM.build(test_set, seed=S.seed + 1), S.test_max, S.seed)
+    benches = benches_of_test_split(test_set, S)
     val_benches = _cap(BM.build(val, seed=args.val_seed + 1), S.val_max, S.seed)
     manifest = json.loads((model_dir / "manifest.json").read_text())
     split = D.split_record(poses, tr, te, args.split_seed)
@@ -481,7 +487,7 @@ def compare(args) -> int:
 
     S = QUICK if args.quick else FULL
     poses, tr, te, _, _ = fit_split(args)
-    benches = _cap(BM.build(poses.subset(te), seed=S.seed + 1), S.test_max, S.seed)
+    benches = benches_of_test_split(poses.subset(te), S)
     a, b = (model_method(str(d), Path(d)) for d in (args.model, args.against))
     ra, rb = run_method(a, benches), run_method(b, benches)
     rows = {}
@@ -491,7 +497,7 @@ def compare(args) -> int:
                       "model": BM.summary(ra[kind][0], sel)["mean_err"],
                       "against": BM.summary(rb[kind][0], sel)["mean_err"],
                       **bootstrap_ratio(ra[kind][0], rb[kind][0], sel, bench.group, S.bootstrap, S.seed)}
-    doc = {"model": {**a.info}, "against": {**b.info}, "quick": bool(args.quick), "kinds": rows}
+    doc = {"model": a.info, "against": b.info, "quick": bool(args.quick), "kinds": rows}
     head = f"{a.info['manifest']} ({a.info['version']}) / {b.info['manifest']} ({b.info['version']})"
     lines = [f"| benchmark | keypoints | {a.info['version']} | {b.info['version']} | ratio [95 % interval] |",
              "|---|---:|---:|---:|---|"]
