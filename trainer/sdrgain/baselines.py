@@ -278,7 +278,8 @@ class FrameKNN:
     mean of the k nearest donors that have j labelled, mapped back with the query's frame. So
     donor and query are compared in one frame; donors normalized with their own, larger set of
     keypoints would sit in another. `mirrored` adds every donor mirrored left/right, as the
-    trained models see mirrored poses."""
+    trained models see mirrored poses. Donors at exactly the k-th distance (integer pixel
+    coordinates make such ties) are taken in an unspecified order."""
 
     def __init__(self, xy: np.ndarray, labelled: np.ndarray, k: int = 10, weights: str = "distance",
                  mirrored: bool = False, part=None):
@@ -294,62 +295,100 @@ class FrameKNN:
         self.part = part or WHOLE
         self.T = T
         self.k, self.weights, self.mirrored = k, weights, mirrored
-        self.name = f"k-NN (k {k}, {weights}{', mirrored donors' if mirrored else ''})"
+        self.name = self.variant_name(k, weights, mirrored)
         self.info = {"k": k, "weights": weights, "mirrored": mirrored, "donors": int(len(xy))}
         self.labelled = labelled
+        self.n_plain = len(xy) // 2 if mirrored else len(xy)  # donors before this index are unmirrored
         centre_kp, other_kp = (self.part.indices[a] for a in self.part.anchors)
         both = labelled[:, centre_kp] & labelled[:, other_kp]
         theta, centre = T.rotation(xy, np.where(both[:, None], labelled, False), (centre_kp, other_kp))
-        self.rotated = T.rotate(xy, theta, centre)  # about the anchors, for the queries that see both
-        self.plain = xy
+        # keypoint-major [18, 2, donors]: the columns of one observed set are contiguous blocks
+        self.rotated = np.ascontiguousarray(T.rotate(xy, theta, centre).transpose(1, 2, 0))  # about the anchors
+        self.plain = np.ascontiguousarray(xy.transpose(1, 2, 0))
+        self.labelled_t = np.ascontiguousarray(labelled.T)
         self.anchors = (centre_kp, other_kp)
+
+    @staticmethod
+    def variant_name(k: int, weights: str, mirrored: bool) -> str:
+        return f"k-NN (k {k}, {weights}{', mirrored donors' if mirrored else ''})"
 
     def complete(self, xy: np.ndarray, observed: np.ndarray):
         """(completed [N, 18, 2] with NaN where nothing was found, done [N, 18]: keypoints filled)."""
+        return self.complete_variants(xy, observed, [(self.k, self.weights, self.mirrored)])[0]
+
+    def complete_variants(self, xy: np.ndarray, observed: np.ndarray, variants) -> list:
+        """complete() for several (k, weights, mirrored) at once: the donors' normalization and the
+        distances, most of the cost, are computed once per observed set and shared (a variant
+        without mirrored donors uses the unmirrored ones only). One (completed, done) per variant."""
         T, part = self.T, self.part
+        for k, weights, mirrored in variants:
+            if weights not in ("distance", "uniform") or k < 1:
+                raise ValueError(f"k-NN variant needs k >= 1 and weights distance or uniform, got {k}, {weights!r}")
+            if mirrored and not self.mirrored:
+                raise ValueError("a mirrored variant needs a FrameKNN built with mirrored=True")
         xy, observed = np.asarray(xy, np.float64), np.asarray(observed, bool)
         _, _, frame, _ = T.forward(xy, observed, part, "observed")
         ok = frame.status == T.OK
         query = T.expand(T.normalize_with(xy, frame))
-        pred = np.full(xy.shape, np.nan)
+        preds = [np.full(xy.shape, np.nan) for _ in variants]
         code = (observed.astype(np.int64) << np.arange(observed.shape[1])).sum(1)
         anchor_c, anchor_o = self.anchors
+        # the donor sets the variants use: all (mirrored ones included) or the first n_plain
+        pools = {m: (len(self.labelled) if m else self.n_plain) for m in sorted({bool(v[2]) for v in variants})}
         for c in np.unique(code[ok]):
             qi = np.flatnonzero((code == c) & ok)
             seen = observed[qi[0]]
             cols = np.flatnonzero(seen)
-            donors = np.flatnonzero(self.labelled[:, cols].all(axis=1))
-            if len(donors) == 0:
-                continue
-            base = self.rotated if (seen[anchor_c] and seen[anchor_o]) else self.plain
-            sub = base[donors][:, cols]
-            lo, hi = sub.min(axis=1), sub.max(axis=1)
-            extent = (hi - lo).max(axis=1)
+            base = self.rotated if (seen[anchor_c] and seen[anchor_o]) else self.plain  # [18, 2, donors]
+            donors = np.flatnonzero(self.labelled_t[cols].all(axis=0))
+            # the donors' observed columns, [c, 2, donors]; taken block by block (several times
+            # faster than a fancy index over the whole [donors, 18, 2] array)
+            sub = np.empty((len(cols), 2, len(donors)))
+            for i, col in enumerate(cols):
+                np.take(base[col], donors, axis=1, out=sub[i])
+            lo, hi = sub.min(axis=0), sub.max(axis=0)
+            extent = (hi - lo).max(axis=0)
             good = extent >= part.min_extent_px
-            donors, lo, hi, extent = donors[good], lo[good], hi[good], extent[good]
+            if not good.all():
+                donors, sub, lo, hi, extent = donors[good], sub[:, :, good], lo[:, good], hi[:, good], extent[good]
             if len(donors) == 0:
                 continue
-            k = part.span * extent
-            origin = 0.5 * (lo + hi) - 0.5 * k[:, None]
-            dn = (base[donors] - origin[:, None]) / k[:, None, None]
+            scale = part.span * extent
+            origin = 0.5 * (lo + hi) - 0.5 * scale
+            sub -= origin
+            sub /= scale
+            b = sub.reshape(2 * len(cols), -1)  # rows in the query's order: (keypoint, axis)
             a = query[qi][:, cols].reshape(len(qi), -1)
-            b = dn[:, cols].reshape(len(donors), -1)
-            dist = np.sqrt(np.maximum((a ** 2).sum(1)[:, None] + (b ** 2).sum(1)[None] - 2 * a @ b.T, 0.0))
-            lab = self.labelled[donors]
-            out = np.full((len(qi), xy.shape[1], 2), np.nan)
+            dist = np.sqrt(np.maximum((a ** 2).sum(1)[:, None] + np.einsum("ij,ij->j", b, b)[None] - 2 * a @ b, 0.0))
+            outs = [np.full((len(qi), xy.shape[1], 2), np.nan) for _ in variants]
             for j in np.flatnonzero(~seen):
-                has = np.flatnonzero(lab[:, j])
-                if len(has) == 0:
-                    continue
-                kk = min(self.k, len(has))
-                dj = dist[:, has]
-                nb = np.argpartition(dj, kk - 1, axis=1)[:, :kk]
-                w = 1.0 / (np.take_along_axis(dj, nb, 1) + 1e-6) if self.weights == "distance" else np.ones(nb.shape)
-                w /= w.sum(axis=1, keepdims=True)
-                out[:, j] = (w[..., None] * dn[has[nb], j]).sum(axis=1)
+                lab_j = self.labelled_t[j, donors]
+                for m, end in pools.items():
+                    has = np.flatnonzero(lab_j[:np.searchsorted(donors, end)])
+                    if len(has) == 0:
+                        continue
+                    mine = [i for i, v in enumerate(variants) if bool(v[2]) == m]
+                    kmax = min(max(variants[i][0] for i in mine), len(has))
+                    dj = dist[:, has]
+                    nb = np.argpartition(dj, kmax - 1, axis=1)[:, :kmax]
+                    dnb = np.take_along_axis(dj, nb, 1)
+                    order = np.argsort(dnb, axis=1, kind="stable")  # nearest first: any k is a prefix
+                    nb, dnb = has[np.take_along_axis(nb, order, 1)], np.take_along_axis(dnb, order, 1)
+                    # the neighbours' keypoint j in the query's frame, as the distance's columns
+                    dnj = (base[j][:, donors[nb]] - origin[:, nb]).transpose(1, 2, 0) / scale[nb][..., None]
+                    for i in mine:
+                        k, weights, _ = variants[i]
+                        kk = min(k, len(has))
+                        w = 1.0 / (dnb[:, :kk] + 1e-6) if weights == "distance" else np.ones((len(qi), kk))
+                        w /= w.sum(axis=1, keepdims=True)
+                        outs[i][:, j] = (w[..., None] * dnj[:, :kk]).sum(axis=1)
             # back to pixels with the query's frame (the same inverse the pipeline uses)
             sub_frame = T.Frame(frame.theta[qi], frame.centre[qi], frame.origin[qi], frame.scale[qi], frame.status[qi])
-            back = T.inverse(T.reduce(np.nan_to_num(out)), sub_frame)
-            pred[qi] = np.where(np.isnan(out), np.nan, back)
-        done = ~observed & np.isfinite(pred[..., 0])
-        return np.where(observed[..., None], xy, pred), done
+            for pred, out in zip(preds, outs):
+                back = T.inverse(T.reduce(np.nan_to_num(out)), sub_frame)
+                pred[qi] = np.where(np.isnan(out), np.nan, back)
+        result = []
+        for pred in preds:
+            done = ~observed & np.isfinite(pred[..., 0])
+            result.append((np.where(observed[..., None], xy, pred), done))
+        return result

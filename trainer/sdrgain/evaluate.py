@@ -28,8 +28,8 @@ as the query; budgets reported):
 - the paper-architecture model (models/sdr-gain-paper), when present.
 Ratios are ours / baseline (< 1: ours is better) with paired bootstrap 95 % intervals over test
 images; "beats" only where the whole interval is below 1. The radii's coverage is measured per
-benchmark and part. The paper's own protocol (both readings of its eq. 3) and its ablations run
-beside, in a second process (paper.py).
+benchmark and part. The paper's own protocol (both readings of its eq. 3, its ablations;
+paper.py) and the vanilla GAIN's training run beside, in two worker processes.
 """
 
 from __future__ import annotations
@@ -174,12 +174,12 @@ def fitted_baselines(train_set: D.Poses, mix: dict, S: Settings) -> list[Method]
     return out
 
 
-def vanilla_gain(train_set: D.Poses, S: Settings) -> Method:
+def train_vanilla_gain(train_set: D.Poses, S: Settings):
     """GAIN as Yoon et al. wrote it (MSE on observed entries, adversarial term with hints, no L1
     penalty, alpha 100), one generator over all 18 keypoints without rotation, trained on every
-    labelled person (masks as the default model's, over its labelled keypoints)."""
+    labelled person (masks as the default model's, over its labelled keypoints). (served
+    generator, training record, training persons); run in a worker process (the longest fit)."""
     from .train import Sampler, TrainConfig, train
-    from .train import runner as torch_runner
 
     part = P.whole_part(rotate=False)
     cfg = TrainConfig(part="all", mask="mixture", mix={"keypoint": 0.4, "real": 0.4, "legs": 0.1, "arm": 0.1},
@@ -188,10 +188,17 @@ def vanilla_gain(train_set: D.Poses, S: Settings) -> Method:
     pool = train_set.subset(train_set.obs.sum(1) >= 6)
     sampler = Sampler(pool.xy, part, cfg, M_patterns(train_set), labelled=pool.obs)
     served, rec = train(sampler, cfg, progress=False)
+    return served, rec, int(len(pool))
+
+
+def vanilla_gain_method(trained, S: Settings) -> Method:
+    from .train import runner as torch_runner
+
+    served, rec, persons = trained
     log(f"  trained vanilla GAIN: {rec['seconds']:.0f} s")
-    return pipeline_method("GAIN (vanilla, whole pose)", {"all": torch_runner(served)}, {"all": part}, rec["seconds"],
-                           {"config": rec["config"], "optimisation_steps": S.gain_iterations,
-                            "training_persons": int(len(pool))})
+    return pipeline_method("GAIN (vanilla, whole pose)", {"all": torch_runner(served)}, {"all": P.whole_part(rotate=False)},
+                           rec["seconds"], {"config": rec["config"], "optimisation_steps": S.gain_iterations,
+                                            "training_persons": persons})
 
 
 def M_patterns(poses: D.Poses) -> np.ndarray:
@@ -320,10 +327,17 @@ def benches_of_test_split(test_set: D.Poses, S: Settings) -> dict:
     return _cap(BM.build(test_set, seed=S.seed + 1), S.test_max, S.seed)
 
 
-def _paper_job(args_tuple):
-    train_xy, test_xy, S, recipe = args_tuple
+def _job(task):
+    """One piece of the run in a worker process (single-threaded, as the main one): a reading of
+    the paper protocol, its ablations, or the vanilla GAIN's training."""
+    what, S, payload = task
     torch.set_num_threads(S.threads)
-    return P.run(train_xy, test_xy, S, recipe)
+    if what == "vanilla GAIN":
+        return train_vanilla_gain(payload, S)
+    train_xy, test_xy, recipe = payload
+    if what == "ablations":
+        return P.ablations(train_xy, test_xy, S.paper, recipe)
+    return P.reading(what, train_xy, test_xy, S.paper, recipe)
 
 
 class Stages:
@@ -366,7 +380,6 @@ def _methods(model_dir: Path, paper_dir: Path | None, train_set: D.Poses, fit: D
     methods.append(knn_method(B.FrameKNN(comp.xy, comp.obs, k=10, weights="distance"),
                               "k-NN (k 10, distance, complete persons as donors)"))
     methods += fitted_baselines(train_set, mix, S)
-    methods.append(vanilla_gain(train_set, S))
     stages.done("baselines fitted")
     return methods, knn_choice, knn_val
 
@@ -433,23 +446,30 @@ def main(args) -> int:
                         "may overlap the test persons")
     stages.done("data")
 
-    # the paper protocol runs beside, in its own process (both single-threaded)
+    # the longest pieces (the paper protocol's readings and ablations, the vanilla GAIN's
+    # training) run beside in two worker processes, the longest first; with the main process
+    # that is three single-threaded processes on two cores, which keeps both busy to the end
     paper_dir = Path(getattr(args, "paper_model", None) or PAPER_DIR)
     paper_manifest = json.loads((paper_dir / "manifest.json").read_text()) \
         if (paper_dir / "manifest.json").exists() else None
     recipe = P.served_recipe(paper_manifest.get("training", {}), S.paper.recipe_iterations) if paper_manifest else {}
     comp_train, comp_test = train_set.subset(train_set.complete()), test_set.subset(test_set.complete())
-    pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
-    paper_future = pool.submit(_paper_job, (comp_train.xy, comp_test.xy, S.paper, recipe))
+    paper_payload = (comp_train.xy, comp_test.xy, recipe)
+    pool = ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn"))
+    gain_future = pool.submit(_job, ("vanilla GAIN", S, train_set))
+    paper_futures = {what: pool.submit(_job, (what, S, paper_payload))
+                     for what in (*P.READINGS, *(("ablations",) if S.paper.ablations else ()))}
 
     mix = manifest.get("training", {}).get("student", {}).get("config", {}).get("mix") or dict(W.DEFAULT_MIX)
     methods, knn_choice, knn_val = _methods(model_dir, paper_dir if paper_manifest else None, train_set, fit,
                                             val_benches, mix, S, stages)
+    methods.append(vanilla_gain_method(gain_future.result(), S))
+    stages.done("vanilla GAIN (waited for)")
     results = score(methods, benches, S)
     for m in methods:
         results[m.name]["latency"] = latency(m, benches["keypoint"], S.latency_poses)
     stages.done("scoring")
-    paper = paper_future.result()
+    paper = P.assemble({what: f.result() for what, f in paper_futures.items()}, comp_train.xy, comp_test.xy, S.paper)
     pool.shutdown()
     stages.done("paper protocol (waited for)")
 
@@ -647,7 +667,9 @@ def _baselines(doc: dict) -> list[str]:
          f"{'yes' if kc['mirrored'] else 'no'} (lowest mean error over the five benchmarks). Validation scores:", ""]
     L += [table(["variant"] + [labels[k] for k in labels],
                 [[n] + [_f(v["kinds"][k]) for k in labels] for n, v in doc["knn_validation"].items()]), ""]
-    L += ["- Training budgets (fit time on one thread; optimisation steps where there are any):", ""]
+    L += ["- Training budgets (optimisation steps where there are any; fit time: wall seconds of one "
+          "single-threaded process while the run's three processes share the machine's cores, so up to ~1.5× "
+          "the same fit alone):", ""]
     rows = []
     for n, r in res.items():
         info = r["info"] or {}
@@ -656,9 +678,9 @@ def _baselines(doc: dict) -> list[str]:
         rows.append([n, fit, str(info.get("optimisation_steps") or "—"), _f(r.get("latency"), "{:.2e} s")])
     return L + [table(["method", "fit / train", "optimisation steps", "latency, 1 pose (Python, batch 1)"], rows),
                 "", f"The default model trained for {_f(doc['model'].get('steps'), '{:,}')} steps of 512 rows "
-                "(MODEL_CARD.md); the PyPOTS models got "
-                "about a minute of training each on one thread (Crossformer's step costs ~6× the others'), vanilla "
-                "GAIN 100,000 iterations of 512 rows.", ""]
+                "(MODEL_CARD.md); the PyPOTS models the steps listed (Crossformer's step costs ~6× the others'), "
+                f"vanilla GAIN {_f(doc['settings'].get('gain_iterations'), '{:,}')} iterations of "
+                f"{doc['settings'].get('gain_batch')} rows.", ""]
 
 
 def _paper_section(doc: dict) -> list[str]:

@@ -368,11 +368,12 @@ def ablations(train_xy: np.ndarray, test_xy: np.ndarray, S: Settings, recipe: di
     return out
 
 
-def run(train_xy: np.ndarray, test_xy: np.ndarray, S: Settings, recipe: dict) -> dict:
-    """Both readings (and the ablations, when S.ablations) on complete train / test persons."""
-    doc = {"readings": {r: reading(r, train_xy, test_xy, S, recipe) for r in READINGS},
+def assemble(parts: dict, train_xy: np.ndarray, test_xy: np.ndarray, S: Settings) -> dict:
+    """The protocol's record from its pieces (each reading, and "ablations"), which `evaluate`
+    computes in worker processes side by side."""
+    doc = {"readings": {r: parts[r] for r in READINGS},
            "train_persons": int(len(train_xy)), "test_persons": int(len(test_xy)), "p_m": P_M,
            "settings": dataclasses.asdict(S)}
-    if S.ablations:
-        doc["ablations"] = ablations(train_xy, test_xy, S, recipe)
+    if "ablations" in parts:
+        doc["ablations"] = parts["ablations"]
     return doc

@@ -116,6 +116,22 @@ def test_frame_knn_uses_donors_with_the_keypoint_labelled(complete_poses):
     assert mirrored.info["donors"] == 2 * len(xy)
 
 
+def test_frame_knn_variants_at_once_match_each_alone(real_poses):
+    # the shared search of the validation grid gives what each variant gives on its own
+    fit = real_poses.subset(np.arange(0, len(real_poses), 2))
+    val = real_poses.subset(np.arange(1, len(real_poses), 2))
+    obs = M.make("keypoint", np.random.default_rng(3), len(val), 0.3) & val.obs
+    grid = [(1, "uniform", False), (3, "distance", False), (5, "distance", True), (2, "uniform", True)]
+    together = B.FrameKNN(fit.xy, fit.obs, k=1, mirrored=True).complete_variants(val.xy, obs, grid)
+    for (k, weights, mirrored), (out, done) in zip(grid, together):
+        alone, done_alone = B.FrameKNN(fit.xy, fit.obs, k=k, weights=weights, mirrored=mirrored).complete(val.xy, obs)
+        np.testing.assert_array_equal(done, done_alone)
+        assert done.any()
+        np.testing.assert_allclose(out[done], alone[done], atol=1e-6)
+    with pytest.raises(ValueError, match="mirrored"):
+        B.FrameKNN(fit.xy, fit.obs, mirrored=False).complete_variants(val.xy, obs, [(3, "distance", True)])
+
+
 # ----------------------------------------------------------------------------- statistics
 
 
