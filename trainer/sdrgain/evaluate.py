@@ -178,7 +178,8 @@ def train_vanilla_gain(train_set: D.Poses, S: Settings):
     """GAIN as Yoon et al. wrote it (MSE on observed entries, adversarial term with hints, no L1
     penalty, alpha 100), one generator over all 18 keypoints without rotation, trained on every
     labelled person (masks as the default model's, over its labelled keypoints). (served
-    generator, training record, training persons); run in a worker process (the longest fit)."""
+    generator, its part, training record, training persons); run in a worker process (the
+    longest fit)."""
     from .train import Sampler, TrainConfig, train
 
     part = P.whole_part(rotate=False)
@@ -188,17 +189,18 @@ def train_vanilla_gain(train_set: D.Poses, S: Settings):
     pool = train_set.subset(train_set.obs.sum(1) >= 6)
     sampler = Sampler(pool.xy, part, cfg, M_patterns(train_set), labelled=pool.obs)
     served, rec = train(sampler, cfg, progress=False)
-    return served, rec, int(len(pool))
+    return served, part, rec, int(len(pool))
 
 
 def vanilla_gain_method(trained, S: Settings) -> Method:
     from .train import runner as torch_runner
 
-    served, rec, persons = trained
+    served, part, rec, persons = trained
     log(f"  trained vanilla GAIN: {rec['seconds']:.0f} s")
-    return pipeline_method("GAIN (vanilla, whole pose)", {"all": torch_runner(served)}, {"all": P.whole_part(rotate=False)},
-                           rec["seconds"], {"config": rec["config"], "optimisation_steps": S.gain_iterations,
-                                            "training_persons": persons})
+    return pipeline_method("GAIN (vanilla, whole pose)", {"all": torch_runner(served)},
+                           {"all": part}, rec["seconds"],
+                           {"config": rec["config"], "optimisation_steps": S.gain_iterations,
+                            "training_persons": persons})
 
 
 def M_patterns(poses: D.Poses) -> np.ndarray:
@@ -447,7 +449,7 @@ def main(args) -> int:
     stages.done("data")
 
     # the longest pieces (the paper protocol's readings and ablations, the vanilla GAIN's
-    # training) run beside in two worker processes, the longest first; with the main process
+    # training, the longest, first) run beside in two worker processes; with the main process
     # that is three single-threaded processes on two cores, which keeps both busy to the end
     paper_dir = Path(getattr(args, "paper_model", None) or PAPER_DIR)
     paper_manifest = json.loads((paper_dir / "manifest.json").read_text()) \
