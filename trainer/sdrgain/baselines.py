@@ -333,8 +333,12 @@ class FrameKNN:
         preds = [np.full(xy.shape, np.nan) for _ in variants]
         code = (observed.astype(np.int64) << np.arange(observed.shape[1])).sum(1)
         anchor_c, anchor_o = self.anchors
-        # the donor sets the variants use: all (mirrored ones included) or the first n_plain
-        pools = {m: (len(self.labelled) if m else self.n_plain) for m in sorted({bool(v[2]) for v in variants})}
+        # the donor sets the variants use, all (mirrored ones included) or the first n_plain:
+        # set -> (its end, its variants, the most neighbours any of them takes)
+        pools = {}
+        for m in sorted({bool(v[2]) for v in variants}):
+            mine = [i for i, v in enumerate(variants) if bool(v[2]) == m]
+            pools[m] = (len(self.labelled) if m else self.n_plain, mine, max(variants[i][0] for i in mine))
         for c in np.unique(code[ok]):
             qi = np.flatnonzero((code == c) & ok)
             seen = observed[qi[0]]
@@ -363,12 +367,11 @@ class FrameKNN:
             outs = [np.full((len(qi), xy.shape[1], 2), np.nan) for _ in variants]
             for j in np.flatnonzero(~seen):
                 lab_j = self.labelled_t[j, donors]
-                for m, end in pools.items():
+                for end, mine, k_most in pools.values():
                     has = np.flatnonzero(lab_j[:np.searchsorted(donors, end)])
                     if len(has) == 0:
                         continue
-                    mine = [i for i, v in enumerate(variants) if bool(v[2]) == m]
-                    kmax = min(max(variants[i][0] for i in mine), len(has))
+                    kmax = min(k_most, len(has))
                     dj = dist[:, has]
                     nb = np.argpartition(dj, kmax - 1, axis=1)[:, :kmax]
                     dnb = np.take_along_axis(dj, nb, 1)

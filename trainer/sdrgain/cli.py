@@ -323,9 +323,12 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="sdrgain", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
 
-    def common(p):
+    def data_options(p, split_help="seed of the 8:2 image split"):
         p.add_argument("--data", type=Path, default=DEFAULT_DATA, help="COCO person_keypoints JSON (.json or .json.gz)")
-        p.add_argument("--split-seed", type=int, default=0, help="seed of the 8:2 image split")
+        p.add_argument("--split-seed", type=int, default=0, help=split_help)
+
+    def common(p):
+        data_options(p)
         p.add_argument("--fixtures", type=Path, default=DEFAULT_FIXTURES, help="golden fixture file to write")
         p.add_argument("--fixture-cases", type=int, default=300)
 
@@ -363,8 +366,7 @@ def main(argv=None) -> int:
 
     v = sub.add_parser("validate", help="train a whole-pose configuration on the fit persons and score it on the "
                                         "validation persons beside the baselines (tuning without the test split)")
-    v.add_argument("--data", type=Path, default=DEFAULT_DATA, help="COCO person_keypoints JSON (.json or .json.gz)")
-    v.add_argument("--split-seed", type=int, default=0, help="seed of the 8:2 image split (the test split is not used)")
+    data_options(v, "seed of the 8:2 image split (the test split is not used)")
     split_options(v)
     v.add_argument("--repeat", type=int, default=2, help="synthetic mask draws per validation complete person")
     v.add_argument("--baselines", action="store_true", help="also fit and score the k-NN variants")
@@ -377,8 +379,7 @@ def main(argv=None) -> int:
 
     vp = sub.add_parser("validate-paper", help="the paper architecture's tuning loop (90 %% of the training split "
                                                "fitted, the other 10 %% scored)")
-    vp.add_argument("--data", type=Path, default=DEFAULT_DATA, help="COCO person_keypoints JSON (.json or .json.gz)")
-    vp.add_argument("--split-seed", type=int, default=0, help="seed of the 8:2 image split (the test split is not used)")
+    data_options(vp, "seed of the 8:2 image split (the test split is not used)")
     vp.add_argument("--val-fraction", type=float, default=0.1, help="share of the training images held out")
     vp.add_argument("--val-seed", type=int, default=123, help="seed of the held-out share")
     vp.add_argument("--repeat", type=int, default=4, help="mask draws per held-out complete person")
@@ -404,8 +405,7 @@ def main(argv=None) -> int:
     r.set_defaults(func=cmd_reexport)
 
     e = sub.add_parser("evaluate", help="the paper's comparison table and ablations on our split")
-    e.add_argument("--data", type=Path, default=DEFAULT_DATA)
-    e.add_argument("--split-seed", type=int, default=0)
+    data_options(e)
     split_options(e)
     e.add_argument("--model", type=Path, default=DEFAULT_MODEL, help="the default model (scored first)")
     e.add_argument("--paper-model", type=Path, default=PAPER_MODEL,
@@ -415,8 +415,7 @@ def main(argv=None) -> int:
     e.set_defaults(func=cmd_evaluate)
 
     c = sub.add_parser("compare", help="two models on the test benchmarks, paired: ratio of errors with its interval")
-    c.add_argument("--data", type=Path, default=DEFAULT_DATA)
-    c.add_argument("--split-seed", type=int, default=0)
+    data_options(c)
     split_options(c)
     c.add_argument("--model", type=Path, required=True, help="the numerator (a model directory)")
     c.add_argument("--against", type=Path, default=DEFAULT_MODEL, help="the denominator (default: the shipped model)")

@@ -79,7 +79,6 @@ def knn_scores(fit, benches, grid=KNN_GRID) -> dict:
     from . import baselines as B
     from . import benchmarks as BM
 
-    grid = [tuple(v) for v in grid]
     # one search serves every variant: the distances are shared (FrameKNN.complete_variants)
     knn = B.FrameKNN(fit.xy, fit.obs, k=grid[0][0], weights=grid[0][1], mirrored=any(m for _, _, m in grid))
     done_by_kind = {kind: knn.complete_variants(b.xy, b.observed, grid) for kind, b in benches.items()}
