@@ -63,13 +63,10 @@ impl ConnectionLimit {
         }
     }
 
-    /// `io` with a permit, or `None` (and `io` closed) at a limit. A Unix socket's peer is on
-    /// this host and has no address: only the listener's limit applies to it.
-    pub fn admit(&self, io: Stream) -> Option<Admitted<Stream>> {
-        let peer = match &io {
-            Stream::Tcp(s) => s.peer_addr().ok().map(|a| a.ip()),
-            Stream::Unix(_) => None,
-        };
+    /// `io` with a permit, or `None` (and `io` closed) at a limit. `peer` is the address
+    /// [`Listener::accept`] gave; a Unix socket's peer is on this host and has none: only the
+    /// listener's limit applies to it.
+    pub fn admit(&self, io: Stream, peer: Option<IpAddr>) -> Option<Admitted<Stream>> {
         let slot = match peer {
             Some(ip) => Some(self.take_peer_slot(ip)?),
             None => None,
@@ -229,15 +226,16 @@ impl Drop for Listener {
 }
 
 impl Listener {
-    /// The next connection (TCP without Nagle: small request/response exchanges).
-    pub async fn accept(&self) -> io::Result<Stream> {
+    /// The next connection and its peer's address (none on a Unix socket); TCP without
+    /// Nagle: small request/response exchanges.
+    pub async fn accept(&self) -> io::Result<(Stream, Option<IpAddr>)> {
         match self {
             Listener::Tcp(l) => {
-                let (tcp, _) = l.accept().await?;
+                let (tcp, peer) = l.accept().await?;
                 let _ = tcp.set_nodelay(true);
-                Ok(Stream::Tcp(tcp))
+                Ok((Stream::Tcp(tcp), Some(peer.ip())))
             }
-            Listener::Unix(l, ..) => Ok(Stream::Unix(l.accept().await?.0)),
+            Listener::Unix(l, ..) => Ok((Stream::Unix(l.accept().await?.0), None)),
         }
     }
 

@@ -223,10 +223,10 @@ pub fn grpc_incoming(
         let (tx, limit) = (tx.clone(), limit.clone());
         tokio::spawn(async move {
             loop {
-                let stream = tokio::select! {
+                let (stream, peer) = tokio::select! {
                     _ = tx.closed() => return,
                     accepted = listener.accept() => match accepted {
-                        Ok(stream) => stream,
+                        Ok(accepted) => accepted,
                         Err(e) => {
                             // e.g. out of file descriptors: wait a little instead of spinning
                             tracing::warn!(error = %e, "cannot accept a gRPC connection");
@@ -235,7 +235,7 @@ pub fn grpc_incoming(
                         }
                     },
                 };
-                let Some(admitted) = limit.admit(stream) else {
+                let Some(admitted) = limit.admit(stream, peer) else {
                     continue;
                 };
                 match &tls {

@@ -73,11 +73,11 @@ pub async fn serve(
     let tls = tls.filter(|_| matches!(listener, Listener::Tcp(_)));
     let mut open = JoinSet::new();
     loop {
-        let stream = tokio::select! {
+        let (stream, peer) = tokio::select! {
             // the guard `wait_for` returns is not Send: dropped inside
             _ = async { let _ = stop.wait_for(|s| *s).await; } => break,
             accepted = listener.accept() => match accepted {
-                Ok(stream) => stream,
+                Ok(accepted) => accepted,
                 Err(e) => {
                     // e.g. out of file descriptors: wait a little instead of spinning
                     tracing::warn!(error = %e, "cannot accept an HTTP connection");
@@ -88,7 +88,7 @@ pub async fn serve(
         };
         // reap finished connections so the set holds only open ones
         while open.try_join_next().is_some() {}
-        let Some(admitted) = connections.admit(stream) else {
+        let Some(admitted) = connections.admit(stream, peer) else {
             continue;
         };
         let activity = Arc::new(Activity::new());

@@ -1,0 +1,128 @@
+"""The graphs benches/ort.rs times (issue 13: where a one-pose run's time goes), and how much
+accuracy the int8 one costs. Runs with the trainer's environment (.venv: onnx, onnxruntime,
+the trainer's package); scripts/bench-ort calls both commands.
+
+    .venv/bin/python scripts/ort_variants.py write DIR      # DIR/*.onnx
+    .venv/bin/python scripts/ort_variants.py accuracy DIR   # int8 against float32, validation persons
+
+`write` puts in DIR: the shipped files (head.onnx, body.onnx, pose.onnx, copied), floor.onnx
+(one Mul node: the cost of any run), paper-one-graph.onnx (the paper model's head and body as one
+graph, tensors prefixed `head.` / `body.`, each part its own batch axis), pose-int8.onnx (the
+default model's weights quantized to int8 per output channel, activations quantized at run time:
+onnxruntime.quantization.quantize_dynamic) with its manifest.json (the shipped one, digest
+updated), so that the trainer can score it as a model directory.
+
+`accuracy` scores pose-int8 against the shipped pose.onnx on the *validation* persons (the
+training split's held-out share; the test split is not read), paired, with the bootstrap
+interval over images: the same benchmarks and scoring as `python -m sdrgain compare`.
+"""
+
+import hashlib
+import json
+import shutil
+import sys
+import types
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER = ROOT / "models" / "sdr-gain-paper"
+DEFAULT = ROOT / "models" / "sdr-gain-coco"
+
+
+def write(out: Path) -> None:
+    import onnx
+    from onnx import TensorProto, compose, helper
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    out.mkdir(parents=True, exist_ok=True)
+    for f in (PAPER / "head.onnx", PAPER / "body.onnx", DEFAULT / "pose.onnx"):
+        shutil.copyfile(f, out / f.name)
+
+    def tensor(name, width):
+        return helper.make_tensor_value_info(name, TensorProto.FLOAT, ["N", width])
+
+    graph = helper.make_graph(
+        [helper.make_node("Mul", ["values", "mask"], ["imputed"])],
+        "floor",
+        [tensor("values", 10), tensor("mask", 10)],
+        [tensor("imputed", 10)],
+    )
+    floor = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    floor.ir_version = 8
+    onnx.checker.check_model(floor)
+    onnx.save(floor, out / "floor.onnx")
+
+    parts = []
+    for name in ("head", "body"):
+        m = compose.add_prefix(onnx.load(PAPER / f"{name}.onnx"), f"{name}.")
+        # each part its own batch axis: a call may give one part rows and the other none
+        for v in list(m.graph.input) + list(m.graph.output):
+            v.type.tensor_type.shape.dim[0].dim_param = f"{name}.N"
+        parts.append(m)
+    merged = compose.merge_models(parts[0], parts[1], io_map=[])
+    onnx.checker.check_model(merged)
+    onnx.save(merged, out / "paper-one-graph.onnx")
+    check_one_graph(out)
+
+    int8 = out / "int8"
+    int8.mkdir(exist_ok=True)
+    quantize_dynamic(str(DEFAULT / "pose.onnx"), str(int8 / "pose.onnx"), weight_type=QuantType.QInt8, per_channel=True)
+    shutil.copyfile(int8 / "pose.onnx", out / "pose-int8.onnx")
+    manifest = json.loads((DEFAULT / "manifest.json").read_text())
+    manifest["parts"][0]["sha256"] = hashlib.sha256((int8 / "pose.onnx").read_bytes()).hexdigest()
+    (int8 / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    print(f"wrote {', '.join(sorted(p.name for p in out.glob('*.onnx')))} and int8/ in {out}")
+
+
+def check_one_graph(out: Path) -> None:
+    """The merged graph computes what the two files compute (else the timing compares unlike
+    work)."""
+    import numpy as np
+    import onnxruntime as ort
+
+    def session(path):
+        return ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+
+    rng = np.random.default_rng(0)
+    feeds, expected = {}, {}
+    for name, width in (("head", 10), ("body", 26)):
+        values = rng.random((4, width), dtype=np.float32)
+        mask = (rng.random((4, width)) < 0.6).astype(np.float32)
+        feeds.update({f"{name}.values": values, f"{name}.mask": mask})
+        expected[name] = session(out / f"{name}.onnx").run(["imputed"], {"values": values, "mask": mask})[0]
+    got = session(out / "paper-one-graph.onnx").run(["head.imputed", "body.imputed"], feeds)
+    for (name, want), have in zip(expected.items(), got, strict=True):
+        if not np.allclose(want, have, atol=1e-6):
+            sys.exit(f"paper-one-graph.onnx: part {name} differs from {name}.onnx")
+
+
+def accuracy(out: Path) -> None:
+    sys.path.insert(0, str(ROOT / "trainer"))
+    from sdrgain import benchmarks as BM
+    from sdrgain import cli
+    from sdrgain import evaluate as EV
+
+    args = types.SimpleNamespace(data=cli.DEFAULT_DATA, split_seed=0, val_fraction=0.1, val_seed=123)
+    _, _, _, _, val = cli.fit_split(args)
+    benches = BM.build(val, seed=EV.FULL.seed + 1)
+    a, b = EV.model_method("int8", out / "int8"), EV.model_method("float32", DEFAULT)
+    ra, rb = EV.run_method(a, benches), EV.run_method(b, benches)
+    print("pose.onnx with int8 weights against the shipped float32 pose.onnx, validation persons\n")
+    print("| benchmark | keypoints | int8 | float32 | ratio [95 % interval] |\n|---|---:|---:|---:|---|")
+    rows = {}
+    for kind, bench in benches.items():
+        sel = bench.scored & ra[kind][1] & rb[kind][1]
+        r = EV.bootstrap_ratio(ra[kind][0], rb[kind][0], sel, bench.group, EV.FULL.bootstrap, EV.FULL.seed)
+        e8, e32 = BM.summary(ra[kind][0], sel)["mean_err"], BM.summary(rb[kind][0], sel)["mean_err"]
+        rows[kind] = {"n": int(sel.sum()), "int8": e8, "float32": e32, **r}
+        print(
+            f"| {BM.LABEL[kind]} | {int(sel.sum())} | {e8:.4f} | {e32:.4f} | "
+            f"{r['ratio']:.3f} [{r['ci95'][0]:.3f}, {r['ci95'][1]:.3f}] |"
+        )
+    (out / "int8-accuracy.json").write_text(json.dumps(rows, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 3 or sys.argv[1] not in ("write", "accuracy"):
+        sys.exit(__doc__)
+    {"write": write, "accuracy": accuracy}[sys.argv[1]](Path(sys.argv[2]))
