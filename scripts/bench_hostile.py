@@ -268,6 +268,8 @@ def main(argv=None) -> int:
         "closed_after_ms_p50": round(life[len(life) // 2], 1) if life else None,
         "closed_after_ms_max": round(life[-1], 1) if life else None,
         "closed_within_100ms": sum(1 for t in life if t < 100),
+        # this client's own CPU (user + system): on a shared machine, taken from the server's
+        "cpu_s": round(sum(os.times()[:2]), 2),
     }
     if args.json:
         with open(args.json, "w") as f:
