@@ -13,7 +13,8 @@
 //! Python; `scripts/bench-ort` runs both and the int8 variant's accuracy check). Run:
 //! `cargo bench --bench ort -- DIR [--quick]`. Cells are timed in interleaved rounds (each
 //! cell once per round), so that a slow spell of the machine lands on every cell alike; the
-//! table gives the median and p99 of every call, and the spread of the rounds' medians.
+//! table gives the median and p99 of every call, and the spread of the rounds' medians. Inputs
+//! go by name (a small vector a call; the server passes them by position), in every cell alike.
 
 use std::{
     path::{Path, PathBuf},
