@@ -92,59 +92,45 @@ fn plan() -> Vec<Cell> {
             ],
         )
     };
+    let cell = |label, runs| Cell { label, runs };
     vec![
-        Cell {
-            label: "floor: one Mul node, 1 row",
-            runs: vec![part("floor.onnx", 10, 1)],
-        },
-        Cell {
-            label: "paper head alone, 1 row",
-            runs: vec![part("head.onnx", 10, 1)],
-        },
-        Cell {
-            label: "paper head, memory pattern off",
-            runs: vec![with(Options::NoMemoryPattern, part("head.onnx", 10, 1))],
-        },
-        Cell {
-            label: "paper head, batch axis fixed at 1",
-            runs: vec![with(Options::StaticBatch1, part("head.onnx", 10, 1))],
-        },
-        Cell {
-            label: "paper head, optimisation level 1",
-            runs: vec![with(Options::Basic, part("head.onnx", 10, 1))],
-        },
-        Cell {
-            label: "paper body alone, 1 row",
-            runs: vec![part("body.onnx", 26, 1)],
-        },
-        Cell {
-            label: "paper head + body, two runs (server)",
-            runs: vec![part("head.onnx", 10, 1), part("body.onnx", 26, 1)],
-        },
-        Cell {
-            label: "paper one graph, 1 row each part",
-            runs: vec![one_graph(1, 1)],
-        },
-        Cell {
-            label: "paper one graph, head 1 row, body 0",
-            runs: vec![one_graph(1, 0)],
-        },
-        Cell {
-            label: "default pose.onnx, 1 row",
-            runs: vec![part("pose.onnx", 36, 1)],
-        },
-        Cell {
-            label: "default pose-int8.onnx, 1 row",
-            runs: vec![part("pose-int8.onnx", 36, 1)],
-        },
-        Cell {
-            label: "default pose.onnx, 512 rows",
-            runs: vec![part("pose.onnx", 36, 512)],
-        },
-        Cell {
-            label: "default pose-int8.onnx, 512 rows",
-            runs: vec![part("pose-int8.onnx", 36, 512)],
-        },
+        cell(
+            "floor: one Mul node, 1 row",
+            vec![part("floor.onnx", 10, 1)],
+        ),
+        cell("paper head alone, 1 row", vec![part("head.onnx", 10, 1)]),
+        cell(
+            "paper head, memory pattern off",
+            vec![with(Options::NoMemoryPattern, part("head.onnx", 10, 1))],
+        ),
+        cell(
+            "paper head, batch axis fixed at 1",
+            vec![with(Options::StaticBatch1, part("head.onnx", 10, 1))],
+        ),
+        cell(
+            "paper head, optimisation level 1",
+            vec![with(Options::Basic, part("head.onnx", 10, 1))],
+        ),
+        cell("paper body alone, 1 row", vec![part("body.onnx", 26, 1)]),
+        cell(
+            "paper head + body, two runs (server)",
+            vec![part("head.onnx", 10, 1), part("body.onnx", 26, 1)],
+        ),
+        cell("paper one graph, 1 row each part", vec![one_graph(1, 1)]),
+        cell("paper one graph, head 1 row, body 0", vec![one_graph(1, 0)]),
+        cell("default pose.onnx, 1 row", vec![part("pose.onnx", 36, 1)]),
+        cell(
+            "default pose-int8.onnx, 1 row",
+            vec![part("pose-int8.onnx", 36, 1)],
+        ),
+        cell(
+            "default pose.onnx, 512 rows",
+            vec![part("pose.onnx", 36, 512)],
+        ),
+        cell(
+            "default pose-int8.onnx, 512 rows",
+            vec![part("pose-int8.onnx", 36, 512)],
+        ),
     ]
 }
 
