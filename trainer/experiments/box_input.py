@@ -11,8 +11,15 @@ of the labelled keypoints' box. The ratio comes with a paired bootstrap over val
 
     cd trainer && ../.venv/bin/python experiments/box_input.py [--steps 10000]
 
-About 5 min on one core. A lead, not a result: COCO's boxes are drawn by hand around the
-visible person, while a detector's box is noisier, and the k-NN baseline was not given the box.
+The k-NN gets the same information both ways: every fit person with at least 6 labelled
+keypoints is a donor, normalized in the query's frame (its keypoints at the query's visible
+set), k 20, distance-weighted. Its distance runs over the visible keypoints, plus the box
+corners at a weight chosen here on these same validation rows (so its box column is
+optimistic).
+
+About 10 min on one core. A lead, not a result: COCO's boxes are drawn by hand around the
+visible person, while a detector's box is noisier; and this network is a small recipe, not the
+default model's.
 """
 
 import argparse
@@ -85,6 +92,39 @@ def arm(fit, val, box_of: dict, with_box: bool, steps: int):
     return np.where(ov.numpy() > 0, err, np.nan), image, len(xf)
 
 
+def frame(xy: np.ndarray, visible: np.ndarray):
+    """Centre and scale of the observed frame of [N, 18, 2] poses at one visible set."""
+    lo, hi = xy[:, visible].min(1), xy[:, visible].max(1)
+    return (lo + hi) / 2, np.maximum((hi - lo).max(1), 1.0)
+
+
+def knn(fit, val, box_of: dict, weights: list[float], k: int = 20) -> dict:
+    """weight -> errors [N, 18] / labelled diagonal (NaN where not hidden), the rows of `rows`."""
+    donors = fit.subset(np.flatnonzero(fit.obs.sum(1) >= 6))
+    dbox = np.array([box_of[i] for i in donors.ids], dtype=np.float64)
+    vis, occ = val.visible(), val.occluded()
+    ok = np.flatnonzero((vis.sum(1) >= 3) & occ.any(1))
+    out = {w: np.full((len(ok), 18), np.nan) for w in weights}
+    for row, n in enumerate(ok):
+        v, h = vis[n], occ[n]
+        cand = donors.obs[:, v].all(1) & donors.obs[:, h].all(1)
+        xy, box = donors.xy[cand], dbox[cand]
+        c, s = frame(xy, v)
+        dn, dnb = (xy - c[:, None]) / s[:, None, None], (box - np.tile(c, 2)) / s[:, None]
+        qc, qs = frame(val.xy[n : n + 1], v)
+        qn, qnb = (val.xy[n] - qc[0]) / qs[0], (np.asarray(box_of[val.ids[n]]) - np.tile(qc[0], 2)) / qs[0]
+        labelled = val.xy[n][val.obs[n]]
+        diag = np.hypot(*(labelled.max(0) - labelled.min(0)))
+        dv, db = ((dn[:, v] - qn[v]) ** 2).sum((1, 2)), ((dnb - qnb) ** 2).sum(1)
+        for w in weights:
+            dist = np.sqrt(dv + w * db)
+            nn = np.argpartition(dist, min(k, len(dist) - 1))[:k]
+            wt = 1 / np.maximum(dist[nn], 1e-6)
+            pred = (dn[nn][:, h] * wt[:, None, None]).sum(0) / wt.sum()
+            out[w][row, h] = np.hypot(*((pred - qn[h]) * qs[0]).T) / diag
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=10000)
@@ -94,15 +134,29 @@ def main() -> int:
     _, _, _, fit, val = cli.fit_split(args)
     box_of = boxes(cli.DEFAULT_DATA)
     (with_box, image, n), (without, _, _) = (arm(fit, val, box_of, b, a.steps) for b in (True, False))
+    weights = [0.0, 0.02, 0.05, 0.1, 0.2]
+    by_knn = knn(fit, val, box_of, weights)
+    best = min(weights[1:], key=lambda w: np.nanmean(by_knn[w]))
     hidden = ~np.isnan(with_box)
-    r = EV.bootstrap_ratio(np.nan_to_num(with_box), np.nan_to_num(without), hidden, image, 2000, 0)
-    print(f"real occlusions, validation persons ({hidden.sum()} keypoints; {n} training rows, {a.steps} steps)\n")
-    print("| keypoints | with the box | without | ratio |\n|---|---:|---:|---|")
-    print(f"| all | {np.nanmean(with_box):.4f} | {np.nanmean(without):.4f} | "
-          f"{r['ratio']:.3f} [{r['ci95'][0]:.3f}, {r['ci95'][1]:.3f}] |")
-    for name, ix in PARTS.items():
-        w, wo = np.nanmean(with_box[:, ix]), np.nanmean(without[:, ix])
-        print(f"| {name} | {w:.4f} | {wo:.4f} | {w / wo:.3f} |")
+
+    def ratio(x, y):
+        r = EV.bootstrap_ratio(np.nan_to_num(x), np.nan_to_num(y), hidden, image, 2000, 0)
+        return f"{r['ratio']:.3f} [{r['ci95'][0]:.3f}, {r['ci95'][1]:.3f}]"
+
+    print(f"real occlusions, validation persons ({hidden.sum()} keypoints; {n} training rows, {a.steps} steps; "
+          f"k-NN box weight {best}, the best of {weights[1:]})\n")
+    print("| keypoints | network with the box | without | ratio | k-NN with the box | without | ratio | "
+          "network / k-NN, both with the box | both without |\n|---|---:|---:|---|---:|---:|---|---|---|")
+    sel = {"all": slice(None), **PARTS}
+    for name, ix in sel.items():
+        e = [np.nanmean(x[:, ix]) for x in (with_box, without, by_knn[best], by_knn[0.0])]
+        if name == "all":
+            cells = [ratio(with_box, without), ratio(by_knn[best], by_knn[0.0]), ratio(with_box, by_knn[best]),
+                     ratio(without, by_knn[0.0])]
+        else:
+            cells = [f"{e[0] / e[1]:.3f}", f"{e[2] / e[3]:.3f}", f"{e[0] / e[2]:.3f}", f"{e[1] / e[3]:.3f}"]
+        print(f"| {name} | {e[0]:.4f} | {e[1]:.4f} | {cells[0]} | {e[2]:.4f} | {e[3]:.4f} | {cells[1]} | "
+              f"{cells[2]} | {cells[3]} |")
     return 0
 
 
