@@ -25,7 +25,7 @@ use ort::{
     session::{Session, builder::GraphOptimizationLevel},
     value::TensorRef,
 };
-use sdr_gain::model::{locate_ort_library, ort_environment};
+use sdr_gain::model::{Provider, locate_ort_library, ort_environment, session_builder};
 
 /// The server's allocator (src/main.rs).
 #[global_allocator]
@@ -165,17 +165,14 @@ impl Loaded {
     }
 }
 
-/// A session with the server's options (src/model.rs `Model::session_builder`, CPU), changed
-/// as `options` says.
+/// A session with the server's options (`sdr_gain::model::session_builder`, CPU, one intra-op
+/// thread), changed as `options` says.
 fn open(
     env: &ort::environment::Environment,
     path: &Path,
     options: Options,
 ) -> ort::Result<Session> {
-    let builder = Session::builder(env)?
-        .with_optimization_level(GraphOptimizationLevel::Level3)?
-        .with_intra_threads(1)?
-        .with_inter_threads(1)?;
+    let builder = session_builder(env, Provider::Cpu, 1)?;
     let mut builder = match options {
         Options::Server => builder,
         Options::NoMemoryPattern => builder.with_memory_pattern(false)?,

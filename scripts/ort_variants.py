@@ -106,17 +106,12 @@ def accuracy(out: Path) -> None:
     _, _, _, _, val = cli.fit_split(args)
     benches = BM.build(val, seed=EV.FULL.seed + 1)
     a, b = EV.model_method("int8", out / "int8"), EV.model_method("float32", DEFAULT)
-    ra, rb = EV.run_method(a, benches), EV.run_method(b, benches)
+    rows = EV.paired(a, b, benches, EV.FULL)
     print("pose.onnx with int8 weights against the shipped float32 pose.onnx, validation persons\n")
     print("| benchmark | keypoints | int8 | float32 | ratio [95 % interval] |\n|---|---:|---:|---:|---|")
-    rows = {}
-    for kind, bench in benches.items():
-        sel = bench.scored & ra[kind][1] & rb[kind][1]
-        r = EV.bootstrap_ratio(ra[kind][0], rb[kind][0], sel, bench.group, EV.FULL.bootstrap, EV.FULL.seed)
-        e8, e32 = BM.summary(ra[kind][0], sel)["mean_err"], BM.summary(rb[kind][0], sel)["mean_err"]
-        rows[kind] = {"n": int(sel.sum()), "int8": e8, "float32": e32, **r}
+    for kind, r in rows.items():
         print(
-            f"| {BM.LABEL[kind]} | {int(sel.sum())} | {e8:.4f} | {e32:.4f} | "
+            f"| {BM.LABEL[kind]} | {r['n']} | {r['model']:.4f} | {r['against']:.4f} | "
             f"{r['ratio']:.3f} [{r['ci95'][0]:.3f}, {r['ci95'][1]:.3f}] |"
         )
     (out / "int8-accuracy.json").write_text(json.dumps(rows, indent=2) + "\n")

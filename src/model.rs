@@ -278,8 +278,7 @@ impl Model {
                     path: part.path.clone(),
                     reason,
                 };
-                let session = self
-                    .session_builder()
+                let session = session_builder(&self.env, self.provider, self.intra_op_threads)
                     .map_err(|e| fail(format!("cannot configure ONNX Runtime: {e}")))?
                     .commit_from_memory(bytes)
                     .map_err(|e| fail(format!("ONNX Runtime cannot load it: {e}")))?;
@@ -288,19 +287,26 @@ impl Model {
             .collect::<Result<Vec<_>, _>>()?;
         Ok(Sessions { parts })
     }
+}
 
-    fn session_builder(&self) -> ort::Result<ort::session::builder::SessionBuilder> {
-        let builder = Session::builder(&self.env)?
-            .with_optimization_level(GraphOptimizationLevel::Level3)
-            .map_err(plain)?
-            .with_intra_threads(self.intra_op_threads)
-            .map_err(plain)?
-            .with_inter_threads(1)
-            .map_err(plain)?;
-        match self.provider {
-            Provider::Cpu => Ok(builder),
-            Provider::Cuda => cuda_builder(builder),
-        }
+/// The session options every inference session gets (benches/ort.rs times ONNX Runtime with
+/// them too): full graph optimisation, `intra_op_threads` intra-op threads, one inter-op
+/// thread, and the provider.
+pub fn session_builder(
+    env: &Environment,
+    provider: Provider,
+    intra_op_threads: usize,
+) -> ort::Result<ort::session::builder::SessionBuilder> {
+    let builder = Session::builder(env)?
+        .with_optimization_level(GraphOptimizationLevel::Level3)
+        .map_err(plain)?
+        .with_intra_threads(intra_op_threads)
+        .map_err(plain)?
+        .with_inter_threads(1)
+        .map_err(plain)?;
+    match provider {
+        Provider::Cpu => Ok(builder),
+        Provider::Cuda => cuda_builder(builder),
     }
 }
 

@@ -47,19 +47,25 @@ def boxes(path: Path) -> dict:
             for a in doc["annotations"]}
 
 
+def frame(xy: np.ndarray, visible: np.ndarray):
+    """Centre and scale of the observed frame of [N, 18, 2] poses: the centre of the visible
+    keypoints' box and its larger side (visible: [N, 18], or [18] for every pose alike)."""
+    visible = np.broadcast_to(visible, xy.shape[:2])
+    lo = np.where(visible[..., None], xy, np.inf).min(1)
+    hi = np.where(visible[..., None], xy, -np.inf).max(1)
+    return (lo + hi) / 2, np.maximum((hi - lo).max(1), 1.0)
+
+
 def rows(poses, box_of: dict, with_box: bool):
     """Inputs, targets (observed frame), hidden-keypoint mask, frame scale, labelled diagonal, image."""
     vis, occ = poses.visible(), poses.occluded()
     ok = (vis.sum(1) >= 3) & occ.any(1)
-    xy, vis, occ, lab = poses.xy[ok], vis[ok], occ[ok], poses.obs[ok]
+    xy, vis, occ = poses.xy[ok], vis[ok], occ[ok]
     box = np.array([box_of[i] for i in poses.ids[ok]], dtype=np.float64)
-    lo = np.where(vis[..., None], xy, np.inf).min(1)
-    hi = np.where(vis[..., None], xy, -np.inf).max(1)
-    centre, scale = (lo + hi) / 2, np.maximum((hi - lo).max(1), 1.0)
+    centre, scale = frame(xy, vis)
     norm = (xy - centre[:, None]) / scale[:, None, None]
     nbox = (box - np.tile(centre, 2)) / scale[:, None]
-    labelled = np.where(lab[..., None], xy, np.nan)
-    diag = np.hypot(*(np.nanmax(labelled, 1) - np.nanmin(labelled, 1)).T)
+    diag = poses.bbox_diag()[ok]
     x = [np.where(vis[..., None], norm, 0).reshape(len(norm), -1), vis.astype(np.float64)]
     x = np.concatenate(x + ([nbox] if with_box else []), axis=1)
     as_t = lambda a: torch.tensor(a, dtype=torch.float32)  # noqa: E731
@@ -92,17 +98,11 @@ def arm(fit, val, box_of: dict, with_box: bool, steps: int):
     return np.where(ov.numpy() > 0, err, np.nan), image, len(xf)
 
 
-def frame(xy: np.ndarray, visible: np.ndarray):
-    """Centre and scale of the observed frame of [N, 18, 2] poses at one visible set."""
-    lo, hi = xy[:, visible].min(1), xy[:, visible].max(1)
-    return (lo + hi) / 2, np.maximum((hi - lo).max(1), 1.0)
-
-
 def knn(fit, val, box_of: dict, weights: list[float], k: int = 20) -> dict:
     """weight -> errors [N, 18] / labelled diagonal (NaN where not hidden), the rows of `rows`."""
     donors = fit.subset(np.flatnonzero(fit.obs.sum(1) >= 6))
     dbox = np.array([box_of[i] for i in donors.ids], dtype=np.float64)
-    vis, occ = val.visible(), val.occluded()
+    vis, occ, diags = val.visible(), val.occluded(), val.bbox_diag()
     ok = np.flatnonzero((vis.sum(1) >= 3) & occ.any(1))
     out = {w: np.full((len(ok), 18), np.nan) for w in weights}
     for row, n in enumerate(ok):
@@ -113,15 +113,13 @@ def knn(fit, val, box_of: dict, weights: list[float], k: int = 20) -> dict:
         dn, dnb = (xy - c[:, None]) / s[:, None, None], (box - np.tile(c, 2)) / s[:, None]
         qc, qs = frame(val.xy[n : n + 1], v)
         qn, qnb = (val.xy[n] - qc[0]) / qs[0], (np.asarray(box_of[val.ids[n]]) - np.tile(qc[0], 2)) / qs[0]
-        labelled = val.xy[n][val.obs[n]]
-        diag = np.hypot(*(labelled.max(0) - labelled.min(0)))
         dv, db = ((dn[:, v] - qn[v]) ** 2).sum((1, 2)), ((dnb - qnb) ** 2).sum(1)
         for w in weights:
             dist = np.sqrt(dv + w * db)
             nn = np.argpartition(dist, min(k, len(dist) - 1))[:k]
             wt = 1 / np.maximum(dist[nn], 1e-6)
             pred = (dn[nn][:, h] * wt[:, None, None]).sum(0) / wt.sum()
-            out[w][row, h] = np.hypot(*((pred - qn[h]) * qs[0]).T) / diag
+            out[w][row, h] = np.hypot(*((pred - qn[h]) * qs[0]).T) / diags[n]
     return out
 
 

@@ -499,6 +499,20 @@ def main(args) -> int:
     return 0
 
 
+def paired(a: Method, b: Method, benches: dict, S: Settings) -> dict:
+    """kind -> keypoints both complete (n), each one's mean error there (model, against) and
+    the ratio a / b with its paired bootstrap interval over the benchmark's groups (images)."""
+    ra, rb = run_method(a, benches), run_method(b, benches)
+    rows = {}
+    for kind, bench in benches.items():
+        sel = bench.scored & ra[kind][1] & rb[kind][1]
+        rows[kind] = {"n": int(sel.sum()),
+                      "model": BM.summary(ra[kind][0], sel)["mean_err"],
+                      "against": BM.summary(rb[kind][0], sel)["mean_err"],
+                      **bootstrap_ratio(ra[kind][0], rb[kind][0], sel, bench.group, S.bootstrap, S.seed)}
+    return rows
+
+
 def compare(args) -> int:
     """Two models on the test split's benchmarks, paired: the error of --model over that of
     --against on the hidden keypoints both complete, with the paired bootstrap interval over test
@@ -511,14 +525,7 @@ def compare(args) -> int:
     poses, tr, te, _, _ = fit_split(args)
     benches = benches_of_test_split(poses.subset(te), S)
     a, b = (model_method(str(d), Path(d)) for d in (args.model, args.against))
-    ra, rb = run_method(a, benches), run_method(b, benches)
-    rows = {}
-    for kind, bench in benches.items():
-        sel = bench.scored & ra[kind][1] & rb[kind][1]
-        rows[kind] = {"n": int(sel.sum()),
-                      "model": BM.summary(ra[kind][0], sel)["mean_err"],
-                      "against": BM.summary(rb[kind][0], sel)["mean_err"],
-                      **bootstrap_ratio(ra[kind][0], rb[kind][0], sel, bench.group, S.bootstrap, S.seed)}
+    rows = paired(a, b, benches, S)
     doc = {"model": a.info, "against": b.info, "quick": bool(args.quick), "kinds": rows}
     head = f"{a.info['manifest']} ({a.info['version']}) / {b.info['manifest']} ({b.info['version']})"
     lines = [f"| benchmark | keypoints | {a.info['version']} | {b.info['version']} | ratio [95 % interval] |",

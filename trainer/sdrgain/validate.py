@@ -81,13 +81,13 @@ def knn_scores(fit, benches, grid=KNN_GRID) -> dict:
 
     # one search serves every variant: the distances are shared (FrameKNN.complete_variants)
     knn = B.FrameKNN(fit.xy, fit.obs, k=grid[0][0], weights=grid[0][1], mirrored=any(m for _, _, m in grid))
-    done_by_kind = {kind: knn.complete_variants(b.xy, b.observed, grid) for kind, b in benches.items()}
+    completed = {kind: knn.complete_variants(b.xy, b.observed, grid) for kind, b in benches.items()}
     out = {}
     for i, (k, weights, mirrored) in enumerate(grid):
         name = B.FrameKNN.variant_name(k, weights, mirrored)
         out[name] = {"k": k, "weights": weights, "mirrored": mirrored, "kinds": {}}
         for kind, b in benches.items():
-            xy, done = done_by_kind[kind][i]
+            xy, done = completed[kind][i]
             out[name]["kinds"][kind] = BM.summary(BM.errors(xy, b), b.scored & done)["mean_err"]
         print(f"  {name}: " + ", ".join(f"{k_} {v:.4f}" for k_, v in out[name]["kinds"].items()), file=sys.stderr)
     return out
