@@ -47,6 +47,8 @@ struct Golden {
 #[derive(Deserialize)]
 struct Case {
     keypoints: Vec<Keypoint>,
+    #[serde(default)]
+    bbox: Option<[f64; 4]>,
     parts: std::collections::HashMap<String, PartCase>,
 }
 
@@ -74,6 +76,8 @@ fn poses(model_dir: &std::path::Path) -> Vec<Pose> {
         .filter(|c| c.parts.values().all(|p| p.status == "imputed"))
         .map(|c| Pose {
             keypoints: c.keypoints,
+            // two cases in three of a box model's fixtures carry the person box
+            bbox: c.bbox,
         })
         .collect();
     assert!(!poses.is_empty(), "no fixture case with every part imputed");
@@ -264,6 +268,7 @@ fn main() {
                 s.run_chunked(
                     &rows.values,
                     &rows.mask,
+                    &rows.boxes,
                     rows.rows,
                     defaults.max_batch,
                     out,

@@ -63,13 +63,16 @@ impl Default for BatcherConfig {
     }
 }
 
-/// One part's rows of a job: `rows × d` values and mask, row-major, float32.
+/// One part's rows of a job: `rows × d` values and mask, and for a part with the `box` input
+/// `rows × BOX_WIDTH` box values, row-major, float32.
 #[derive(Debug, Default, Clone)]
 pub struct PartRows {
     /// Normalized values (missing entries 0).
     pub values: Vec<f32>,
     /// 1 observed, 0 missing.
     pub mask: Vec<f32>,
+    /// The `box` input's rows ([`crate::transforms::box_row`]); empty for a part without it.
+    pub boxes: Vec<f32>,
     /// Number of rows.
     pub rows: usize,
 }
@@ -612,27 +615,35 @@ impl Runner {
     /// output buffer.
     fn run_part(&mut self, p: usize, input: Input<'_>) -> Result<(), String> {
         let buf = &mut self.buffers;
-        let (values, mask, total): (&[f32], &[f32], usize) = match input {
-            Input::Own(r) => (&r.values, &r.mask, r.rows),
+        let (values, mask, boxes, total): (&[f32], &[f32], &[f32], usize) = match input {
+            Input::Own(r) => (&r.values, &r.mask, &r.boxes, r.rows),
             Input::Packed(batch) => {
                 buf.values.clear();
                 buf.mask.clear();
+                buf.boxes.clear();
                 let mut total = 0;
                 for job in batch.iter() {
                     let r = &job.parts[p];
                     buf.values.extend_from_slice(&r.values);
                     buf.mask.extend_from_slice(&r.mask);
+                    buf.boxes.extend_from_slice(&r.boxes);
                     total += r.rows;
                 }
-                (&buf.values, &buf.mask, total)
+                (&buf.values, &buf.mask, &buf.boxes, total)
             }
         };
         let out = &mut buf.outputs[p];
         out.clear();
         let (metrics, name) = (&self.metrics, self.names[p]);
-        self.sessions.parts[p].run_chunked(values, mask, total, self.max_batch, out, |rows| {
-            metrics.batch(name, rows)
-        })
+        self.sessions.parts[p].run_chunked(
+            values,
+            mask,
+            boxes,
+            total,
+            self.max_batch,
+            out,
+            |rows| metrics.batch(name, rows),
+        )
     }
 }
 
@@ -650,6 +661,8 @@ struct Buffers {
     values: Vec<f32>,
     /// Packed mask of a multi-job batch.
     mask: Vec<f32>,
+    /// Packed box rows of a multi-job batch.
+    boxes: Vec<f32>,
     /// Outputs per part.
     outputs: Vec<Vec<f32>>,
 }
@@ -659,6 +672,7 @@ impl Buffers {
         Buffers {
             values: Vec::new(),
             mask: Vec::new(),
+            boxes: Vec::new(),
             outputs: vec![Vec::new(); parts],
         }
     }

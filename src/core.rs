@@ -49,6 +49,11 @@ pub struct Pose {
     /// `[x, y, c]` or null per keypoint of the layout.
     #[serde(deserialize_with = "deserialize_keypoints")]
     pub keypoints: Vec<Keypoint>,
+    /// The person box `[x_min, y_min, x_max, y_max]` (pixels, the keypoints' image
+    /// coordinates) from the detector; absent or null: none. Read by a model with the `box`
+    /// input (CONTRACT section 5), validated and otherwise unused.
+    #[serde(default, deserialize_with = "deserialize_bbox")]
+    pub bbox: Option<[f64; 4]>,
 }
 
 /// `POST /v1/complete` response body.
@@ -180,6 +185,38 @@ impl<'de> Deserialize<'de> for KeypointIn {
     }
 }
 
+/// Deserializes a person box, `[x_min, y_min, x_max, y_max]` or null, with messages that say
+/// what it must be.
+fn deserialize_bbox<'de, D: Deserializer<'de>>(d: D) -> Result<Option<[f64; 4]>, D::Error> {
+    const RULE: &str = "a bbox must be [x_min, y_min, x_max, y_max] (four numbers) or null";
+    struct BboxVisitor;
+    impl<'de> Visitor<'de> for BboxVisitor {
+        type Value = Option<[f64; 4]>;
+        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+            f.write_str("a person box [x_min, y_min, x_max, y_max] (four numbers) or null")
+        }
+        fn visit_unit<E: de::Error>(self) -> Result<Self::Value, E> {
+            Ok(None)
+        }
+        fn visit_none<E: de::Error>(self) -> Result<Self::Value, E> {
+            Ok(None)
+        }
+        fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Self::Value, A::Error> {
+            let mut v = [0.0f64; 4];
+            for (i, slot) in v.iter_mut().enumerate() {
+                *slot = seq
+                    .next_element()?
+                    .ok_or_else(|| de::Error::custom(format!("{RULE}, got {i} numbers")))?;
+            }
+            if seq.next_element::<de::IgnoredAny>()?.is_some() {
+                return Err(de::Error::custom(format!("{RULE}, got more than 4")));
+            }
+            Ok(Some(v))
+        }
+    }
+    d.deserialize_any(BboxVisitor)
+}
+
 /// Request limits enforced by the core.
 #[derive(Clone, Debug)]
 pub struct CoreConfig {
@@ -240,6 +277,8 @@ pub struct PartInfo {
     pub min_extent_px: f64,
     /// Probabilities of the part's uncertainty radii (empty without radii).
     pub radius_levels: Vec<f64>,
+    /// Whether the part's model reads the poses' `bbox` (its `box` input).
+    pub uses_bbox: bool,
 }
 
 /// Batching settings in [`ModelInfo`].
@@ -319,6 +358,7 @@ impl Loaded {
                     min_observed: s.min_observed,
                     min_extent_px: s.min_extent_px,
                     radius_levels: s.radius_levels.clone(),
+                    uses_bbox: s.box_input,
                 })
                 .collect(),
             batching: BatchingInfo {
@@ -527,8 +567,8 @@ impl Core {
     }
 
     /// A new model's check before it serves: every probe pose (one keypoint missing at a time,
-    /// and the legs) completes on it with observed keypoints unchanged and every missing one
-    /// filled with a finite point.
+    /// and the legs, without and with the person box) completes on it with observed keypoints
+    /// unchanged and every missing one filled with a finite point.
     fn self_check(&self, loaded: &Arc<Loaded>) -> Result<(), StartupError> {
         let refuse = |why: String| {
             StartupError::Config(format!(
@@ -536,16 +576,22 @@ impl Core {
                 loaded.model_id
             ))
         };
+        // the legs' probe twice: without a box, and with the person's (for a model that reads
+        // it; one that does not ignores it)
+        let legs = vec![9, 10, 12, 13];
         let missing: Vec<Vec<usize>> = (0..OP18_LEN)
             .map(|k| vec![k])
-            .chain([vec![9, 10, 12, 13]])
+            .chain([legs.clone(), legs])
             .collect();
+        let with_box = missing.len() - 1;
         let poses = missing
             .iter()
-            .map(|m| Pose {
+            .enumerate()
+            .map(|(i, m)| Pose {
                 keypoints: (0..OP18_LEN)
                     .map(|k| (!m.contains(&k)).then_some(PROBE_POSE[k]))
                     .collect(),
+                bbox: (i == with_box).then_some(PROBE_BOX),
             })
             .collect();
         let req = CompleteRequest {
@@ -804,9 +850,16 @@ impl Core {
                     if part.values.capacity() == 0 {
                         part.values.reserve(n * f.d);
                         part.mask.reserve(n * f.d);
+                        if spec.box_input {
+                            part.boxes.reserve(n * transforms::BOX_WIDTH);
+                        }
                     }
                     part.values.extend(f.normalized().iter().map(|&v| v as f32));
                     part.mask.extend(f.mask().iter().map(|&v| v as f32));
+                    if spec.box_input {
+                        let row = transforms::box_row(pose.bbox, &f.frame);
+                        part.boxes.extend(row.iter().map(|&v| v as f32));
+                    }
                     rows.push(part.rows as u32);
                     part.rows += 1;
                     runs = true;
@@ -939,6 +992,10 @@ pub const PROBE_POSE: [[f64; 3]; OP18_LEN] = [
     [184.0, 346.0, 0.8],
 ];
 
+/// The person box of [`PROBE_POSE`] (its keypoints' extent, a little wider, as a detector
+/// draws it): the box of the self-check's probe.
+pub const PROBE_BOX: [f64; 4] = [105.0, 325.0, 200.0, 625.0];
+
 /// Checks every rule a request must meet; the error names the field and the rule.
 pub fn validate(req: &CompleteRequest, max_poses: usize) -> Result<(), Error> {
     if req.poses.is_empty() {
@@ -989,6 +1046,43 @@ pub fn validate(req: &CompleteRequest, max_poses: usize) -> Result<(), Error> {
                     ));
                 }
             }
+        }
+        if let Some(b) = &pose.bbox {
+            validate_bbox(b, i)?;
+        }
+    }
+    Ok(())
+}
+
+/// A person box's rules: four finite numbers in [0, 1e6] pixels, the max corner beyond the
+/// min one on both axes.
+fn validate_bbox(b: &[f64; 4], i: usize) -> Result<(), Error> {
+    let names = ["x_min", "y_min", "x_max", "y_max"];
+    for (k, (value, what)) in b.iter().zip(names).enumerate() {
+        if !value.is_finite() {
+            return Err(Error::invalid(
+                format!("poses[{i}].bbox[{k}]"),
+                format!("{what} must be a finite number, got {value}"),
+            ));
+        }
+        if !(0.0..=MAX_COORDINATE).contains(value) {
+            return Err(Error::invalid(
+                format!("poses[{i}].bbox[{k}]"),
+                format!("{what} must be in [0, 1e6] pixels, got {value}"),
+            ));
+        }
+    }
+    for axis in 0..2 {
+        let (lo, hi) = (b[axis], b[axis + 2]);
+        if hi <= lo {
+            return Err(Error::invalid(
+                format!("poses[{i}].bbox"),
+                format!(
+                    "{} must be greater than {}, got {lo} and {hi}",
+                    names[axis + 2],
+                    names[axis]
+                ),
+            ));
         }
     }
     Ok(())
@@ -1097,6 +1191,93 @@ mod tests {
         );
         check(&|r| r.min_confidence = f64::NAN, "min_confidence", "finite");
         check(&|r| r.min_confidence = -0.1, "min_confidence", "[0, 1e6]");
+    }
+
+    #[test]
+    fn bbox_parses_as_four_numbers_or_null() {
+        let with = |bbox: &str| {
+            let kps = pose18();
+            let pose = format!("{},\"bbox\": {bbox}}}", &kps[..kps.len() - 1]);
+            parse(&format!("{{\"poses\": [{pose}]}}"))
+        };
+        let r = with("[1, 2.5, 30, 40]").unwrap();
+        assert_eq!(r.poses[0].bbox, Some([1.0, 2.5, 30.0, 40.0]));
+        validate(&r, 4).unwrap();
+        let r = with("null").unwrap();
+        assert_eq!(r.poses[0].bbox, None);
+        validate(&r, 4).unwrap();
+        let r = parse(&format!("{{\"poses\": [{}]}}", pose18())).unwrap();
+        assert_eq!(r.poses[0].bbox, None);
+        for (bad, needle) in [
+            ("[1, 2, 3]", "got 3 numbers"),
+            ("[]", "got 0 numbers"),
+            ("[1, 2, 3, 4, 5]", "got more than 4"),
+            ("[1, \"a\", 3, 4]", "poses[0].bbox"),
+            ("5", "four numbers"),
+            ("{\"x_min\": 1}", "four numbers"),
+        ] {
+            let e = with(bad).unwrap_err();
+            assert!(
+                e.starts_with("poses[0].bbox") && e.contains(needle),
+                "{bad}: {e}"
+            );
+        }
+    }
+
+    #[test]
+    fn bbox_validation_rules() {
+        let mut ok = parse(&format!("{{\"poses\": [{}]}}", pose18())).unwrap();
+        ok.poses[0].bbox = Some([10.0, 20.0, 30.0, 60.0]);
+        validate(&ok, 4).unwrap();
+        let check = |bbox: [f64; 4], field: &str, rule: &str| {
+            let mut r = ok.clone();
+            r.poses.push(r.poses[0].clone());
+            r.poses[1].bbox = Some(bbox);
+            let e = validate(&r, 4).unwrap_err();
+            let msg = e.to_string();
+            assert!(matches!(e, Error::InvalidArgument { .. }), "{msg}");
+            assert!(msg.starts_with(field), "{msg} should start with {field}");
+            assert!(msg.contains(rule), "{msg} should contain {rule}");
+        };
+        check(
+            [f64::NAN, 20.0, 30.0, 60.0],
+            "poses[1].bbox[0]: ",
+            "x_min must be a finite number, got NaN",
+        );
+        check(
+            [10.0, f64::INFINITY, 30.0, 60.0],
+            "poses[1].bbox[1]: ",
+            "y_min must be a finite number, got inf",
+        );
+        check(
+            [10.0, 20.0, f64::NEG_INFINITY, 60.0],
+            "poses[1].bbox[2]: ",
+            "x_max must be a finite number",
+        );
+        check(
+            [-1.0, 20.0, 30.0, 60.0],
+            "poses[1].bbox[0]: ",
+            "x_min must be in [0, 1e6] pixels, got -1",
+        );
+        check(
+            [10.0, 20.0, 30.0, 2e6],
+            "poses[1].bbox[3]: ",
+            "y_max must be in [0, 1e6] pixels, got 2000000",
+        );
+        check(
+            [30.0, 20.0, 30.0, 60.0],
+            "poses[1].bbox: ",
+            "x_max must be greater than x_min, got 30 and 30",
+        );
+        check(
+            [10.0, 60.0, 30.0, 20.0],
+            "poses[1].bbox: ",
+            "y_max must be greater than y_min, got 60 and 20",
+        );
+        // the edges of the range are fine
+        let mut edge = ok.clone();
+        edge.poses[0].bbox = Some([0.0, 0.0, MAX_COORDINATE, MAX_COORDINATE]);
+        validate(&edge, 4).unwrap();
     }
 
     #[test]

@@ -9,7 +9,7 @@ use sha2::{Digest, Sha256};
 use crate::{
     error::StartupError,
     layout::{MAX_COORDINATE, OP18_LEN, OPENPOSE18},
-    transforms::{MAX_LEVELS, PartSpec, intern},
+    transforms::{BOX_WIDTH, MAX_LEVELS, PartSpec, intern},
 };
 
 /// The manifest schema this server writes about (2: parts declared by the manifest, optional
@@ -265,7 +265,7 @@ fn validate_part(rp: &RawPart, dir: &Path) -> Result<Part, String> {
     let anchors = check_keypoints(rp)?;
     check_numbers(rp)?;
     check_file(rp)?;
-    check_tensors(rp)?;
+    let box_input = check_tensors(rp)?;
     Ok(Part {
         spec: PartSpec {
             name: intern(&rp.name),
@@ -276,6 +276,7 @@ fn validate_part(rp: &RawPart, dir: &Path) -> Result<Part, String> {
             min_observed: rp.min_observed,
             min_extent_px: rp.min_extent_px,
             radius_levels: rp.radius_levels.clone(),
+            box_input,
         },
         path: dir.join(&rp.file),
         sha256: rp.sha256.to_ascii_lowercase(),
@@ -357,10 +358,11 @@ fn check_file(rp: &RawPart) -> Result<(), String> {
     Ok(())
 }
 
-/// The declared tensors are the contract's (CONTRACT section 5): inputs values and mask,
-/// output imputed, each float32 [null, d]; and, with `radius_levels`, a second output radius
-/// float32 [null, levels × n] (levels strictly increasing in (0, 1)).
-fn check_tensors(rp: &RawPart) -> Result<(), String> {
+/// The declared tensors are the contract's (CONTRACT section 5): inputs values and mask, each
+/// float32 [null, d], optionally followed by box, float32 [null, 5]; output imputed, float32
+/// [null, d]; and, with `radius_levels`, a second output radius float32 [null, levels × n]
+/// (levels strictly increasing in (0, 1)). Returns whether the part has the `box` input.
+fn check_tensors(rp: &RawPart) -> Result<bool, String> {
     let n = rp.indices.len();
     let d = 2 * n;
     let tensor = |name: &str, width: usize| TensorDecl {
@@ -368,19 +370,26 @@ fn check_tensors(rp: &RawPart) -> Result<(), String> {
         dtype: "float32".into(),
         shape: vec![None, Some(width as i64)],
     };
-    if rp.inputs != [tensor("values", d), tensor("mask", d)] {
+    let plain = [tensor("values", d), tensor("mask", d)];
+    let with_box = [plain[0].clone(), plain[1].clone(), tensor("box", BOX_WIDTH)];
+    let box_input = if rp.inputs == plain {
+        false
+    } else if rp.inputs == with_box {
+        true
+    } else {
         return Err(format!(
-            "inputs must be values and mask, float32 [null, {d}] (CONTRACT section 5), got {:?}",
+            "inputs must be values and mask, float32 [null, {d}], optionally followed by box, \
+             float32 [null, {BOX_WIDTH}] (CONTRACT section 5), got {:?}",
             rp.inputs
         ));
-    }
+    };
     let levels = &rp.radius_levels;
     if levels.len() > MAX_LEVELS
         || levels.iter().any(|l| !(*l > 0.0 && *l < 1.0))
         || levels.windows(2).any(|w| w[0] >= w[1])
     {
         return Err(format!(
-            "radius_levels must be at most {MAX_LEVELS} probabilities in (0, 1), strictly              increasing, got {levels:?}"
+            "radius_levels must be at most {MAX_LEVELS} probabilities in (0, 1), strictly increasing, got {levels:?}"
         ));
     }
     let want: Vec<TensorDecl> = if levels.is_empty() {
@@ -399,7 +408,7 @@ fn check_tensors(rp: &RawPart) -> Result<(), String> {
             rp.outputs
         ));
     }
-    Ok(())
+    Ok(box_input)
 }
 
 /// Reads a part's ONNX file and checks its digest against the manifest; returns the bytes.
@@ -511,6 +520,76 @@ mod tests {
         assert_eq!(
             (m.parts[0].spec.name, m.parts[0].spec.anchors),
             ("legs", (0, 3))
+        );
+    }
+
+    /// The default model's form with the person box as a third input.
+    fn with_box_json() -> serde_json::Value {
+        let mut v = whole_json();
+        v["parts"][0]["inputs"]
+            .as_array_mut()
+            .unwrap()
+            .push(serde_json::json!({"name": "box", "dtype": "float32", "shape": [null, 5]}));
+        v
+    }
+
+    #[test]
+    fn a_box_input_is_declared_after_values_and_mask() {
+        let m = check(with_box_json()).unwrap();
+        assert!(m.parts[0].spec.box_input);
+        let plain = check(whole_json()).unwrap();
+        assert!(!plain.parts[0].spec.box_input);
+        assert!(!check(manifest_json()).unwrap().parts[1].spec.box_input);
+        // one part with the box, one without
+        let mut v = manifest_json();
+        v["parts"][1]["inputs"]
+            .as_array_mut()
+            .unwrap()
+            .push(serde_json::json!({"name": "box", "dtype": "float32", "shape": [null, 5]}));
+        let m = check(v).unwrap();
+        assert_eq!(
+            m.parts.iter().map(|p| p.spec.box_input).collect::<Vec<_>>(),
+            [false, true]
+        );
+    }
+
+    #[test]
+    fn a_box_input_of_another_form_is_refused() {
+        let needle = "optionally followed by box, float32 [null, 5]";
+        for bad in [
+            serde_json::json!({"name": "box", "dtype": "float32", "shape": [null, 4]}),
+            serde_json::json!({"name": "box", "dtype": "float32", "shape": [null, 36]}),
+            serde_json::json!({"name": "box", "dtype": "float32", "shape": [1, 5]}),
+            serde_json::json!({"name": "box", "dtype": "float64", "shape": [null, 5]}),
+            serde_json::json!({"name": "bbox", "dtype": "float32", "shape": [null, 5]}),
+        ] {
+            rejects_from(
+                with_box_json(),
+                |v| v["parts"][0]["inputs"][2] = bad.clone(),
+                needle,
+            );
+        }
+        // box first, or twice, or a fourth input
+        rejects_from(
+            with_box_json(),
+            |v| v["parts"][0]["inputs"].as_array_mut().unwrap().swap(0, 2),
+            needle,
+        );
+        rejects_from(
+            with_box_json(),
+            |v| {
+                let inputs = v["parts"][0]["inputs"].as_array_mut().unwrap();
+                inputs.push(inputs[2].clone());
+            },
+            needle,
+        );
+        // box alone with values
+        rejects_from(
+            with_box_json(),
+            |v| {
+                v["parts"][0]["inputs"].as_array_mut().unwrap().remove(1);
+            },
+            needle,
         );
     }
 

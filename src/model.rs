@@ -8,14 +8,14 @@ use std::{
 
 use ort::{
     environment::Environment,
-    session::{Session, builder::GraphOptimizationLevel},
+    session::{Session, SessionInputValue, builder::GraphOptimizationLevel},
     value::{TensorElementType, TensorRef, ValueType},
 };
 
 use crate::{
     error::StartupError,
     manifest::{Manifest, verify_file},
-    transforms::PartSpec,
+    transforms::{BOX_WIDTH, PartSpec},
 };
 
 /// Execution provider.
@@ -365,6 +365,28 @@ fn check_provider(provider: Provider) -> Result<(), StartupError> {
     }
 }
 
+/// The inputs of a part's model (CONTRACT section 5), in the order [`PartSession`] keeps
+/// their tensors before it puts them in the session's order.
+const INPUT_NAMES: [&str; 3] = ["values", "mask", "box"];
+
+/// The session's inputs `names` as indices into [`INPUT_NAMES`], in the session's order, when
+/// they are exactly the first `wanted` of them (in any order).
+fn input_order(names: &[&str], wanted: usize) -> Option<[usize; 3]> {
+    let mut order = [0, 1, 2];
+    let mut seen = [false; 3];
+    if names.len() != wanted {
+        return None;
+    }
+    for (name, slot) in names.iter().zip(order.iter_mut()) {
+        let at = INPUT_NAMES[..wanted].iter().position(|n| n == name)?;
+        if std::mem::replace(&mut seen[at], true) {
+            return None;
+        }
+        *slot = at;
+    }
+    Some(order)
+}
+
 /// One part's session, with its input and output order resolved.
 pub struct PartSession {
     /// The ONNX Runtime session.
@@ -373,16 +395,19 @@ pub struct PartSession {
     d: usize,
     /// Width of the `radius` output per row (0: the model has none).
     radius_width: usize,
-    /// Whether the session's first input is `values` (else `mask` comes first).
-    values_first: bool,
+    /// Whether the model has the `box` input (then 3 inputs, else 2).
+    box_input: bool,
+    /// The session's inputs in its order, as indices into [`INPUT_NAMES`] (the first 2 only
+    /// without a box input).
+    input_order: [usize; 3],
     /// Position of `imputed` among the session's outputs (and of `radius`, the other one).
     imputed_at: usize,
 }
 
 impl PartSession {
     /// Checks the session's tensors against the contract (names, float32, [N, width] with
-    /// dynamic N): inputs values and mask, outputs imputed and, when the manifest declares
-    /// radius levels, radius.
+    /// dynamic N): inputs values, mask and, when the manifest declares it, box (by name, in
+    /// any order); outputs imputed and, when the manifest declares radius levels, radius.
     fn new(session: Session, spec: &PartSpec) -> Result<PartSession, String> {
         let d = spec.d();
         let radius_width = spec.radius_width();
@@ -402,17 +427,30 @@ impl PartSession {
             }
         };
         let inputs: Vec<&str> = session.inputs().iter().map(|o| o.name()).collect();
-        let values_first = match inputs.as_slice() {
-            ["values", "mask"] => true,
-            ["mask", "values"] => false,
-            other => {
-                return Err(format!(
-                    "inputs must be `values` and `mask` (CONTRACT section 5), the file has {other:?}"
-                ));
-            }
+        let file_has_box = inputs.contains(&"box");
+        let Some(order) = input_order(&inputs, if spec.box_input { 3 } else { 2 }) else {
+            return Err(match (spec.box_input, file_has_box) {
+                (false, true) => format!(
+                    "the file has a `box` input but the manifest declares none (its inputs must \
+                     be `values` and `mask`, CONTRACT section 5); the file has {inputs:?}"
+                ),
+                (true, false) => format!(
+                    "the manifest declares a `box` input but the file has none (its inputs must \
+                     be `values`, `mask` and `box`, CONTRACT section 5); the file has {inputs:?}"
+                ),
+                (false, false) => format!(
+                    "inputs must be `values` and `mask` (CONTRACT section 5), the file has \
+                     {inputs:?}"
+                ),
+                (true, true) => format!(
+                    "inputs must be `values`, `mask` and `box` (CONTRACT section 5), the file \
+                     has {inputs:?}"
+                ),
+            });
         };
-        for o in session.inputs() {
-            check(o.name(), d, o.dtype())?;
+        for (o, &at) in session.inputs().iter().zip(&order) {
+            let width = if at == 2 { BOX_WIDTH } else { d };
+            check(o.name(), width, o.dtype())?;
         }
         let outputs: Vec<&str> = session.outputs().iter().map(|o| o.name()).collect();
         let imputed_at = match (outputs.as_slice(), radius_width) {
@@ -444,7 +482,8 @@ impl PartSession {
             session,
             d,
             radius_width,
-            values_first,
+            box_input: spec.box_input,
+            input_order: order,
             imputed_at,
         })
     }
@@ -454,17 +493,29 @@ impl PartSession {
         self.d
     }
 
+    /// Whether the model has the `box` input ([`BOX_WIDTH`] values per row).
+    pub fn box_input(&self) -> bool {
+        self.box_input
+    }
+
+    /// Values of the `box` input per row: [`BOX_WIDTH`] with the input, else 0.
+    pub fn box_width(&self) -> usize {
+        if self.box_input { BOX_WIDTH } else { 0 }
+    }
+
     /// Output values per row: `imputed` (d) then `radius` (0 without radii).
     pub fn out_width(&self) -> usize {
         self.d + self.radius_width
     }
 
-    /// Runs `rows` rows (`values`, `mask`: `rows × d`, row-major) and appends the
+    /// Runs `rows` rows (`values`, `mask`: `rows × d`, row-major; `boxes`: `rows ×`
+    /// [`BOX_WIDTH`] for a model with the `box` input, empty otherwise) and appends the
     /// `rows × out_width` outputs to `out`, each row its `imputed` then its `radius` values.
     pub fn run(
         &mut self,
         values: &[f32],
         mask: &[f32],
+        boxes: &[f32],
         rows: usize,
         out: &mut Vec<f32>,
     ) -> Result<(), String> {
@@ -477,15 +528,39 @@ impl PartSession {
                 mask.len()
             ));
         }
+        if boxes.len() != rows * self.box_width() {
+            return Err(format!(
+                "batch of {rows} rows needs {} box values (the model {} a box input), got {}",
+                rows * self.box_width(),
+                if self.box_input { "has" } else { "has no" },
+                boxes.len()
+            ));
+        }
         let shape = [rows, self.d];
         let v = TensorRef::from_array_view((shape, values)).map_err(|e| e.to_string())?;
         let m = TensorRef::from_array_view((shape, mask)).map_err(|e| e.to_string())?;
-        let inputs = if self.values_first {
-            ort::inputs![v, m]
+        let order = self.input_order;
+        let outputs = if self.box_input {
+            let b = TensorRef::from_array_view(([rows, BOX_WIDTH], boxes))
+                .map_err(|e| e.to_string())?;
+            let mut by_name: [Option<SessionInputValue<'_>>; 3] =
+                [Some(v.into()), Some(m.into()), Some(b.into())];
+            let mut take = |i: usize| {
+                by_name[order[i]]
+                    .take()
+                    .ok_or_else(|| "an input given twice (this is a bug)".to_string())
+            };
+            let inputs = [take(0)?, take(1)?, take(2)?];
+            self.session.run(inputs)
         } else {
-            ort::inputs![m, v]
-        };
-        let outputs = self.session.run(inputs).map_err(|e| e.to_string())?;
+            let inputs = if order[0] == 0 {
+                ort::inputs![v, m]
+            } else {
+                ort::inputs![m, v]
+            };
+            self.session.run(inputs)
+        }
+        .map_err(|e| e.to_string())?;
         let extract = |at: usize, width: usize| -> Result<&[f32], String> {
             let (shape, data) = outputs[at]
                 .try_extract_tensor::<f32>()
@@ -518,18 +593,27 @@ impl PartSession {
 
 impl PartSession {
     /// Runs `rows` rows in session runs of at most `max_batch` rows, appending the outputs to
-    /// `out`; `ran` is told the rows of each run.
+    /// `out`; `ran` is told the rows of each run. `boxes` as in [`PartSession::run`].
+    #[allow(clippy::too_many_arguments)]
     pub fn run_chunked(
         &mut self,
         values: &[f32],
         mask: &[f32],
+        boxes: &[f32],
         rows: usize,
         max_batch: usize,
         out: &mut Vec<f32>,
         mut ran: impl FnMut(usize),
     ) -> Result<(), String> {
-        let d = self.d;
+        let (d, bw) = (self.d, self.box_width());
         let max_batch = max_batch.max(1);
+        if boxes.len() != rows * bw {
+            return Err(format!(
+                "batch of {rows} rows needs {} box values, got {}",
+                rows * bw,
+                boxes.len()
+            ));
+        }
         let mut start = 0;
         while start < rows {
             let n = max_batch.min(rows - start);
@@ -542,7 +626,8 @@ impl PartSession {
                     mask.len()
                 ));
             };
-            self.run(v, m, n, out)?;
+            let b = &boxes[start * bw..(start + n) * bw];
+            self.run(v, m, b, n, out)?;
             ran(n);
             start += n;
         }
@@ -558,7 +643,8 @@ pub struct Sessions {
 
 impl Sessions {
     /// Runs every part at batch 1 and at `max_batch` (allocates ORT's buffers up front) and
-    /// checks that the outputs are finite.
+    /// checks that the outputs are finite. A part with the `box` input gets rows with and
+    /// without a box.
     pub fn warm_up(&mut self, max_batch: usize) -> Result<(), String> {
         for part in &mut self.parts {
             for rows in [1, max_batch.max(1)] {
@@ -566,8 +652,16 @@ impl Sessions {
                 let values = vec![0.5f32; n];
                 // Alternate observed / missing entries, as real inputs do.
                 let mask: Vec<f32> = (0..n).map(|i| (i % 3 == 0) as u8 as f32).collect();
+                // Every other row with a box around the observed ones, the rest without.
+                let with_box = [0.25f32, 0.2, 0.75, 0.8, 1.0];
+                let boxes: Vec<f32> = (0..rows * part.box_width())
+                    .map(|i| match (i / BOX_WIDTH) % 2 {
+                        0 => with_box[i % BOX_WIDTH],
+                        _ => 0.0,
+                    })
+                    .collect();
                 let mut out = Vec::with_capacity(rows * part.out_width());
-                part.run(&values, &mask, rows, &mut out)?;
+                part.run(&values, &mask, &boxes, rows, &mut out)?;
                 if let Some(bad) = out.iter().find(|v| !v.is_finite()) {
                     return Err(format!("warm-up produced a non-finite output {bad}"));
                 }
@@ -580,6 +674,18 @@ impl Sessions {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn inputs_are_found_by_name() {
+        assert_eq!(input_order(&["values", "mask"], 2), Some([0, 1, 2]));
+        assert_eq!(input_order(&["mask", "values"], 2), Some([1, 0, 2]));
+        assert_eq!(input_order(&["box", "values", "mask"], 3), Some([2, 0, 1]));
+        assert_eq!(input_order(&["values", "mask", "box"], 2), None);
+        assert_eq!(input_order(&["values", "mask"], 3), None);
+        assert_eq!(input_order(&["values", "values"], 2), None);
+        assert_eq!(input_order(&["values", "box"], 2), None);
+        assert_eq!(input_order(&["values", "mask", "mask"], 3), None);
+    }
 
     #[test]
     fn library_names() {

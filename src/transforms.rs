@@ -32,6 +32,9 @@ pub struct PartSpec {
     /// Probabilities of the model's uncertainty radii (CONTRACT section 5), increasing; empty
     /// when the model has no `radius` output.
     pub radius_levels: Vec<f64>,
+    /// Whether the model reads the person box (its optional `box` input, CONTRACT section 5):
+    /// one row of [`BOX_WIDTH`] values per pose, [`box_row`].
+    pub box_input: bool,
 }
 
 impl PartSpec {
@@ -54,6 +57,33 @@ impl PartSpec {
     pub fn out_width(&self) -> usize {
         self.d() + self.radius_width()
     }
+}
+
+/// Values per row of a part's optional `box` input (CONTRACT section 5): the two corners
+/// in the part's normalized space and the presence flag.
+pub const BOX_WIDTH: usize = 5;
+
+/// The `box` input row of one pose for one part (CONTRACT section 5): the person box
+/// `[x_min, y_min, x_max, y_max]` (image pixels) has its two corners (x_min, y_min) and
+/// (x_max, y_max) go through exactly the keypoints' forward transform of the part (rotation
+/// about the frame's centre, then `(r − origin) / k`), giving
+/// `[x_min', y_min', x_max', y_max', 1]`; without a box `[0, 0, 0, 0, 0]`. Meaningful for a
+/// part with status `imputed` (the only one the model sees).
+pub fn box_row(bbox: Option<[f64; 4]>, frame: &Frame) -> [f64; BOX_WIDTH] {
+    let Some([x_min, y_min, x_max, y_max]) = bbox else {
+        return [0.0; BOX_WIDTH];
+    };
+    let (sin, cos) = frame.theta.sin_cos();
+    let k = frame.scale;
+    let [ax, ay] = rotate([x_min, y_min], cos, sin, frame.centre);
+    let [bx, by] = rotate([x_max, y_max], cos, sin, frame.centre);
+    [
+        (ax - frame.origin[0]) / k,
+        (ay - frame.origin[1]) / k,
+        (bx - frame.origin[0]) / k,
+        (by - frame.origin[1]) / k,
+        1.0,
+    ]
 }
 
 /// A part name for the life of the process: part names come from the manifest but are labels
@@ -361,6 +391,7 @@ pub fn whole_pose_part() -> PartSpec {
         min_observed: 3,
         min_extent_px: 1.0,
         radius_levels: vec![0.5, 0.9],
+        box_input: false,
     }
 }
 
@@ -376,6 +407,7 @@ pub fn contract_parts() -> Vec<PartSpec> {
             min_observed: 2,
             min_extent_px: 1.0,
             radius_levels: Vec::new(),
+            box_input: false,
         },
         PartSpec {
             name: "body",
@@ -386,6 +418,7 @@ pub fn contract_parts() -> Vec<PartSpec> {
             min_observed: 3,
             min_extent_px: 1.0,
             radius_levels: Vec::new(),
+            box_input: false,
         },
     ]
 }
@@ -499,6 +532,88 @@ mod tests {
                 assert!((back[j][0] - p.xy[idx][0]).abs() < 1e-9);
                 assert!((back[j][1] - p.xy[idx][1]).abs() < 1e-9);
             }
+        }
+    }
+
+    #[test]
+    fn box_row_without_a_box_is_zeros() {
+        let body = &contract_parts()[1];
+        let p = pose_from(&[(1, 100.0, 50.0), (2, 80.0, 52.0), (5, 121.0, 47.0)]);
+        let f = forward(&p, body);
+        assert_eq!(box_row(None, &f.frame), [0.0; BOX_WIDTH]);
+    }
+
+    #[test]
+    fn box_row_in_an_unrotated_frame_is_the_normalized_corners() {
+        let frame = Frame {
+            theta: 0.0,
+            centre: [0.0, 0.0],
+            origin: [10.0, 20.0],
+            scale: 4.0,
+            status: Status::Imputed,
+        };
+        assert_eq!(
+            box_row(Some([14.0, 22.0, 30.0, 60.0]), &frame),
+            [1.0, 0.5, 5.0, 10.0, 1.0]
+        );
+        // the identity frame: pixels as they are, and the presence flag
+        let identity = Frame {
+            origin: [0.0, 0.0],
+            scale: 1.0,
+            ..frame
+        };
+        assert_eq!(
+            box_row(Some([1.5, 2.5, 3.5, 4.5]), &identity),
+            [1.5, 2.5, 3.5, 4.5, 1.0]
+        );
+    }
+
+    #[test]
+    fn box_corners_go_through_the_keypoints_transform() {
+        // A rotated part (the head, tilted ears): a corner placed on an observed keypoint
+        // lands exactly on that keypoint's normalized value, bit for bit.
+        let head = &contract_parts()[0];
+        let p = pose_from(&[(0, 15.0, 10.0), (16, 10.0, 9.0), (17, 20.0, 13.0)]);
+        let f = forward(&p, head);
+        assert_eq!(f.frame.status, Status::Imputed);
+        assert!(f.frame.theta != 0.0);
+        let (n, nose, l_ear) = (head.n(), 0, 4);
+        let row = box_row(Some([15.0, 10.0, 20.0, 13.0]), &f.frame);
+        assert_eq!(
+            row,
+            [
+                f.normalized[nose],
+                f.normalized[n + nose],
+                f.normalized[l_ear],
+                f.normalized[n + l_ear],
+                1.0
+            ]
+        );
+        // and the corners rotate like keypoints: the box's diagonal keeps its length (in
+        // units of k) but not its direction
+        let diag = |r: &[f64]| (r[2] - r[0]).hypot(r[3] - r[1]);
+        let want = (5.0f64).hypot(3.0) / f.frame.scale;
+        assert!((diag(&row) - want).abs() < 1e-12, "{row:?}");
+        let unrotated = box_row(
+            Some([15.0, 10.0, 20.0, 13.0]),
+            &Frame {
+                theta: 0.0,
+                ..f.frame
+            },
+        );
+        assert!((row[3] - row[1] - (unrotated[3] - unrotated[1])).abs() > 1e-3);
+        // the inverse of a row's corners gives the box back
+        let back = inverse_all(
+            &PartSpec {
+                indices: vec![0, 14],
+                anchors: (0, 1),
+                ..head.clone()
+            },
+            &f.frame,
+            &[row[0], row[2], row[1], row[3]],
+        );
+        for (got, want) in back.iter().zip([[15.0, 10.0], [20.0, 13.0]]) {
+            assert!((got[0] - want[0]).abs() < 1e-9 && (got[1] - want[1]).abs() < 1e-9);
         }
     }
 }

@@ -41,6 +41,9 @@ struct Case {
     /// Pixel radii per keypoint (null where not imputed); absent for a model without radii.
     #[serde(default)]
     radius: Option<Vec<Option<Vec<f64>>>>,
+    /// The person box `[x_min, y_min, x_max, y_max]` sent with the pose; absent or null: none.
+    #[serde(default)]
+    bbox: Option<[f64; 4]>,
 }
 
 #[derive(Deserialize)]
@@ -56,6 +59,10 @@ struct PartCase {
     model_output: Option<Vec<f64>>,
     #[serde(default)]
     model_radius: Option<Vec<f64>>,
+    /// The part's `box` input row as the trainer computed it (float64; CONTRACT section 5);
+    /// absent for a model without that input.
+    #[serde(default, rename = "box")]
+    box_row: Option<Vec<f64>>,
 }
 
 /// The fixture files, one per shipped model: the default one in the image's axes (`rotate:
@@ -64,6 +71,12 @@ const FIXTURES: [&str; 2] = [
     "tests/fixtures/golden.json",
     "tests/fixtures/golden-paper.json",
 ];
+
+/// Extra fixture files to check besides [`FIXTURES`] (a model not shipped, such as one being
+/// trained): `SDR_GAIN_GOLDEN_EXTRA`, paths separated by `:`. The model of each is the
+/// directory of the fixture file when it holds a `manifest.json`, else the fixture's
+/// `manifest` as for the shipped ones.
+const EXTRA_ENV: &str = "SDR_GAIN_GOLDEN_EXTRA";
 
 /// The model directory the fixtures were written for: the manifest path is taken relative to
 /// the crate root (an absolute path from the trainer's machine is re-rooted at `models/`).
@@ -87,30 +100,55 @@ fn model_dir_of(manifest: &str) -> PathBuf {
         .unwrap_or_else(common::model_dir)
 }
 
-/// Every fixture file with its name; a missing one fails the test (the trainer writes both).
-fn load_all() -> Vec<(String, Golden)> {
-    FIXTURES
-        .iter()
-        .map(|rel| {
-            let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(rel);
+/// A fixture file and the model directory it is checked against.
+struct Fixture {
+    /// The file, as named in messages.
+    name: String,
+    /// Its content.
+    golden: Golden,
+    /// The model directory.
+    model_dir: PathBuf,
+}
+
+/// Every fixture file with its name and model; a missing one fails the test (the trainer
+/// writes both shipped ones), as does a missing extra one (`SDR_GAIN_GOLDEN_EXTRA`).
+fn load_all() -> Vec<Fixture> {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let extra = std::env::var(EXTRA_ENV).unwrap_or_default();
+    let shipped = FIXTURES.iter().map(|rel| (root.join(rel), false));
+    let extra = extra
+        .split(':')
+        .filter(|p| !p.is_empty())
+        .map(|p| (PathBuf::from(p), true));
+    shipped
+        .chain(extra)
+        .map(|(path, is_extra)| {
+            let name = path.display().to_string();
             let text = std::fs::read_to_string(&path).unwrap_or_else(|e| {
                 panic!(
-                    "golden fixtures {}: {e}; the trainer writes them (python -m sdrgain train / \
-                     train-paper / fixtures)",
-                    path.display()
+                    "golden fixtures {name}: {e}; the trainer writes them (python -m sdrgain train / \
+                     train-paper / fixtures)"
                 )
             });
             let golden: Golden =
-                serde_json::from_str(&text).unwrap_or_else(|e| panic!("{rel} parses: {e}"));
-            (rel.to_string(), golden)
+                serde_json::from_str(&text).unwrap_or_else(|e| panic!("{name} parses: {e}"));
+            let beside = path.parent().filter(|d| d.join("manifest.json").is_file());
+            let model_dir = match beside {
+                Some(dir) if is_extra => dir.to_path_buf(),
+                _ => model_dir_of(&golden.manifest),
+            };
+            Fixture {
+                name,
+                golden,
+                model_dir,
+            }
         })
         .collect()
 }
 
-fn load_model(golden: &Golden) -> sdr_gain::Model {
-    let dir = model_dir_of(&golden.manifest);
+fn load_model(dir: &Path) -> sdr_gain::Model {
     sdr_gain::Model::load(&sdr_gain::ModelOptions {
-        dir: dir.clone(),
+        dir: dir.to_path_buf(),
         provider: sdr_gain::Provider::Cpu,
         ort_library: None,
         intra_op_threads: 1,
@@ -134,20 +172,23 @@ fn assert_vec(what: &str, got: &[f64], want: &[f64], tol: f64) {
 
 #[test]
 fn intermediates_and_model_outputs_match_the_trainer() {
-    for (name, golden) in load_all() {
-        intermediates_of(&name, &golden);
+    for f in load_all() {
+        intermediates_of(&f.name, &f.golden, &f.model_dir);
     }
 }
 
-fn intermediates_of(name: &str, golden: &Golden) {
+fn intermediates_of(name: &str, golden: &Golden, model_dir: &Path) {
     assert!(!golden.cases.is_empty(), "{name}: fixtures have no cases");
-    let model = load_model(golden);
+    let model = load_model(model_dir);
     let specs = model.specs();
     let mut sessions = model.sessions().expect("sessions");
     let tol = golden.tolerance.intermediate;
     let mut checked_outputs = 0;
     let mut checked_radii = 0;
+    let mut checked_boxes = 0;
+    let mut with_bbox = 0;
     for case in &golden.cases {
+        with_bbox += usize::from(case.bbox.is_some());
         let ctx = |part: &str, what: &str| format!("{name} case {} {part} {what}", case.id);
         assert_eq!(case.keypoints.len(), case.layout.len(), "case {}", case.id);
         let pose = layout::to_openpose18(case.layout, &case.keypoints, case.min_confidence);
@@ -196,6 +237,23 @@ fn intermediates_of(name: &str, golden: &Golden) {
                 &want.normalized,
                 tol,
             );
+            let box_row = transforms::box_row(case.bbox, &f.frame);
+            match &want.box_row {
+                Some(expected) => {
+                    assert!(
+                        spec.box_input,
+                        "{}: the fixture has a box row but the model has no box input",
+                        ctx(spec.name, "box")
+                    );
+                    assert_vec(&ctx(spec.name, "box"), &box_row, expected, tol);
+                    checked_boxes += 1;
+                }
+                None => assert!(
+                    !(spec.box_input && f.frame.status == transforms::Status::Imputed),
+                    "{}: the model has a box input but the fixture no box row",
+                    ctx(spec.name, "box")
+                ),
+            }
             match &want.model_output {
                 None => assert_ne!(
                     f.frame.status,
@@ -206,9 +264,13 @@ fn intermediates_of(name: &str, golden: &Golden) {
                 Some(expected) => {
                     let values: Vec<f32> = f.normalized().iter().map(|&v| v as f32).collect();
                     let mask: Vec<f32> = f.mask().iter().map(|&v| v as f32).collect();
+                    let boxes: Vec<f32> = match spec.box_input {
+                        true => box_row.iter().map(|&v| v as f32).collect(),
+                        false => Vec::new(),
+                    };
                     let mut out = Vec::new();
                     sessions.parts[p]
-                        .run(&values, &mask, 1, &mut out)
+                        .run(&values, &mask, &boxes, 1, &mut out)
                         .expect("ORT run");
                     let got: Vec<f64> = out.iter().map(|&v| f64::from(v)).collect();
                     let (point, radius) = got.split_at(spec.d());
@@ -236,22 +298,29 @@ fn intermediates_of(name: &str, golden: &Golden) {
         with_radii,
         "{name}: radii checked iff the model has them"
     );
+    let with_box = specs.iter().any(|s| s.box_input);
+    assert_eq!(
+        checked_boxes > 0,
+        with_box,
+        "{name}: box rows checked iff the model has a box input"
+    );
     eprintln!(
-        "golden {name}: {} cases, {checked_outputs} model outputs ({checked_radii} with radii) \
-         checked against ONNX Runtime",
+        "golden {name}: {} cases ({with_bbox} with a bbox), {checked_outputs} model outputs \
+         ({checked_radii} with radii), {checked_boxes} box rows checked against ONNX Runtime",
         golden.cases.len()
     );
 }
 
 #[test]
 fn served_pipeline_matches_the_trainer() {
-    for (_, golden) in load_all() {
-        served_pipeline_of(&golden);
+    for f in load_all() {
+        served_pipeline_of(&f.golden, &f.model_dir);
     }
 }
 
-fn served_pipeline_of(golden: &Golden) {
-    let core = Core::new(load_model(golden), CoreConfig::default(), Metrics::new()).expect("core");
+fn served_pipeline_of(golden: &Golden, model_dir: &Path) {
+    let core =
+        Core::new(load_model(model_dir), CoreConfig::default(), Metrics::new()).expect("core");
     let tol = golden.tolerance.pixels;
     // One request per case (its own layout and threshold), then all of one kind as a batch.
     for case in &golden.cases {
@@ -260,6 +329,7 @@ fn served_pipeline_of(golden: &Golden) {
             min_confidence: case.min_confidence,
             poses: vec![Pose {
                 keypoints: case.keypoints.clone(),
+                bbox: case.bbox,
             }],
         };
         let resp = core.complete_blocking(&req).expect("complete");
@@ -277,6 +347,7 @@ fn served_pipeline_of(golden: &Golden) {
             .iter()
             .map(|c| Pose {
                 keypoints: c.keypoints.clone(),
+                bbox: c.bbox,
             })
             .collect(),
     };

@@ -11,8 +11,8 @@ use common::{
 };
 use prost::Message;
 use sdr_gain::grpc::pb::{
-    CompleteRequest, CompleteStreamRequest, CompleteStreamResponse, Keypoint, Layout, PartStatus,
-    Pose, complete_stream_response::Result as FrameResult,
+    BoundingBox, CompleteRequest, CompleteStreamRequest, CompleteStreamResponse, Keypoint, Layout,
+    PartStatus, Pose, complete_stream_response::Result as FrameResult,
     pose_completion_client::PoseCompletionClient,
 };
 use tokio::sync::mpsc;
@@ -160,6 +160,99 @@ async fn invalid_arguments_name_the_field() {
     c.complete(pb_request(vec![pb_pose(&[3])]))
         .await
         .expect("ok");
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bbox_is_converted_and_checked() {
+    let server = start(TestConfig::default()).await;
+    let mut c = grpc_client(server.grpc).await;
+    let with = |bbox: [f64; 4]| {
+        let mut p = pb_pose(&[4, 12]);
+        let [x_min, y_min, x_max, y_max] = bbox;
+        p.bbox = Some(BoundingBox {
+            x_min,
+            y_min,
+            x_max,
+            y_max,
+        });
+        p
+    };
+    // the default model reads the box: the same request through the core, with the box as
+    // HTTP's `bbox`, gives the same answer; without the box the imputed keypoints differ
+    let bbox = [105.0, 325.0, 200.0, 625.0];
+    let resp = c
+        .complete(pb_request(vec![with(bbox), pb_pose(&[4, 12])]))
+        .await
+        .expect("ok")
+        .into_inner();
+    let direct = sdr_gain::core::Pose {
+        keypoints: common::person18_missing(&[4, 12]),
+        bbox: Some(bbox),
+    };
+    let want = server
+        .core
+        .complete(&sdr_gain::CompleteRequest {
+            layout: sdr_gain::layout::Layout::Openpose18,
+            min_confidence: 0.0,
+            poses: vec![direct],
+        })
+        .await
+        .expect("core");
+    for k in [4, 12] {
+        let (got, want) = (
+            &resp.poses[0].keypoints[k],
+            want.poses[0].keypoints[k].unwrap(),
+        );
+        assert_eq!([got.x, got.y], [want[0], want[1]], "keypoint {k}");
+        assert_ne!(resp.poses[0].keypoints[k], resp.poses[1].keypoints[k]);
+    }
+    assert_eq!(resp.poses[0].imputed, resp.poses[1].imputed);
+    for (bbox, needle) in [
+        (
+            [200.0, 325.0, 105.0, 625.0],
+            "poses[1].bbox: x_max must be greater than x_min, got 200 and 105",
+        ),
+        (
+            [105.0, 325.0, 200.0, f64::NAN],
+            "poses[1].bbox[3]: y_max must be a finite number, got NaN",
+        ),
+        (
+            [105.0, -2.0, 200.0, 625.0],
+            "poses[1].bbox[1]: y_min must be in [0, 1e6] pixels, got -2",
+        ),
+        // an unset box message is all zeros: no box of any extent
+        (
+            [0.0; 4],
+            "poses[1].bbox: x_max must be greater than x_min, got 0 and 0",
+        ),
+    ] {
+        let req = pb_request(vec![pb_pose(&[]), with(bbox)]);
+        let status = c.complete(req.clone()).await.expect_err("rejected");
+        assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+        assert_eq!(status.message(), needle);
+        // the same rule per frame of a stream
+        let mut answers = c
+            .complete_stream(tokio_stream::iter([CompleteStreamRequest {
+                frame_id: 7,
+                request: Some(req),
+            }]))
+            .await
+            .expect("stream")
+            .into_inner();
+        let a = answers
+            .message()
+            .await
+            .expect("message")
+            .expect("an answer");
+        match a.result {
+            Some(FrameResult::Error(e)) => {
+                assert_eq!(e.code, Code::InvalidArgument as i32);
+                assert_eq!(e.message, needle);
+            }
+            other => panic!("frame answered {other:?}"),
+        }
+    }
     server.stop().await.unwrap();
 }
 
@@ -363,6 +456,7 @@ async fn layouts_over_grpc() {
                 c: if i == 10 || i == 8 { 0.0 } else { 0.8 },
             })
             .collect(),
+        bbox: None,
     };
     let resp = c
         .complete(CompleteRequest {

@@ -676,6 +676,134 @@ async fn health_readiness_models_openapi_and_metrics() {
     server.stop().await.unwrap();
 }
 
+/// A pose's `bbox`: accepted and checked with every model, read by a model with the `box`
+/// input only; `/v1/models` says which parts read it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bbox_is_checked_and_given_to_a_model_that_reads_it() {
+    let server = start(TestConfig::default()).await;
+    let url = server.url("/v1/complete");
+    let (status, models) = get(&server.url("/v1/models")).await;
+    assert_eq!(status, StatusCode::OK);
+    let models: Value = serde_json::from_slice(&models).unwrap();
+    assert_eq!(models["models"][0]["parts"][0]["uses_bbox"], true);
+    // the default model reads the box: with one its imputed keypoints move (the observed ones
+    // stay as sent); a null box is no box
+    let mut with_box = pose_json(&[4, 12]);
+    with_box["bbox"] = json!([105.0, 325.0, 200.0, 625.0]);
+    let mut null_box = pose_json(&[4, 12]);
+    null_box["bbox"] = Value::Null;
+    let (status, v) = post(
+        &url,
+        &json!({"poses": [with_box, null_box, pose_json(&[4, 12])]}),
+    )
+    .await;
+    assert_eq!(status, StatusCode::OK, "{v}");
+    assert_eq!(v["poses"][1], v["poses"][2]);
+    assert_eq!(v["poses"][0]["imputed"], v["poses"][2]["imputed"]);
+    for j in [4, 12] {
+        assert_ne!(
+            v["poses"][0]["keypoints"][j], v["poses"][2]["keypoints"][j],
+            "keypoint {j} did not move with the box"
+        );
+    }
+    for j in (0..18).filter(|j| ![4, 12].contains(j)) {
+        assert_eq!(v["poses"][0]["keypoints"][j], v["poses"][2]["keypoints"][j]);
+    }
+    let bad = |bbox: Value| json!({"poses": [{"keypoints": person18_missing(&[4]), "bbox": bbox}]});
+    for (body, needle) in [
+        (
+            bad(json!([200.0, 325.0, 105.0, 625.0])),
+            "poses[0].bbox: x_max must be greater than x_min, got 200 and 105",
+        ),
+        (
+            bad(json!([105.0, 625.0, 200.0, 625.0])),
+            "poses[0].bbox: y_max must be greater than y_min, got 625 and 625",
+        ),
+        (
+            bad(json!([-1.0, 325.0, 200.0, 625.0])),
+            "poses[0].bbox[0]: x_min must be in [0, 1e6] pixels, got -1",
+        ),
+        (
+            bad(json!([105.0, 325.0, 200.0, 2e6])),
+            "poses[0].bbox[3]: y_max must be in [0, 1e6] pixels",
+        ),
+        (
+            bad(json!([105.0, 325.0, 200.0])),
+            "poses[0].bbox: a bbox must be [x_min, y_min, x_max, y_max] (four numbers) or null, \
+             got 3 numbers",
+        ),
+        (
+            bad(json!([105.0, 325.0, 200.0, 625.0, 1.0])),
+            "poses[0].bbox: a bbox must be [x_min, y_min, x_max, y_max] (four numbers) or null, \
+             got more than 4",
+        ),
+        (bad(json!("wide")), "poses[0].bbox"),
+    ] {
+        let (status, v) = post(&url, &body).await;
+        assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{v}");
+        let (code, message) = error_of(&v);
+        assert_eq!(code, "invalid_argument");
+        assert!(
+            message.starts_with(needle),
+            "{message:?} should start with {needle:?}"
+        );
+    }
+    server.stop().await.unwrap();
+
+    // the paper model reads no box: with one the answer is the same as without
+    let server = start(TestConfig {
+        model: common::paper_model_dir(),
+        ..TestConfig::default()
+    })
+    .await;
+    let (_, models) = get(&server.url("/v1/models")).await;
+    let models: Value = serde_json::from_slice(&models).unwrap();
+    assert!(
+        models["models"][0]["parts"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|p| p["uses_bbox"] == false)
+    );
+    let mut with_box = pose_json(&[4, 12]);
+    with_box["bbox"] = json!([105.0, 325.0, 200.0, 625.0]);
+    let (status, v) = post(
+        &server.url("/v1/complete"),
+        &json!({"poses": [with_box, pose_json(&[4, 12])]}),
+    )
+    .await;
+    assert_eq!(status, StatusCode::OK, "{v}");
+    assert_eq!(v["poses"][0], v["poses"][1]);
+    server.stop().await.unwrap();
+
+    // a model with the box input: the box reaches it (its missing keypoints come out at the
+    // box's first corner)
+    let dir = common::onnx::write_box_model("http-box", &common::onnx::BoxModel::default());
+    let server = start(TestConfig {
+        model: dir.clone(),
+        ..TestConfig::default()
+    })
+    .await;
+    let (_, models) = get(&server.url("/v1/models")).await;
+    let models: Value = serde_json::from_slice(&models).unwrap();
+    assert_eq!(models["models"][0]["parts"][0]["uses_bbox"], true);
+    let legs = [9, 10, 12, 13];
+    let mut pose = pose_json(&legs);
+    pose["bbox"] = json!([101.5, 322.25, 205.0, 630.0]);
+    let (status, v) = post(&server.url("/v1/complete"), &json!({"poses": [pose]})).await;
+    assert_eq!(status, StatusCode::OK, "{v}");
+    for j in legs {
+        let k = &v["poses"][0]["keypoints"][j];
+        let (x, y) = (k[0].as_f64().unwrap(), k[1].as_f64().unwrap());
+        assert!(
+            (x - 101.5).abs() < 1e-2 && (y - 322.25).abs() < 1e-2,
+            "keypoint {j} at ({x}, {y})"
+        );
+    }
+    server.stop().await.unwrap();
+    std::fs::remove_dir_all(dir).ok();
+}
+
 /// `GET /demo`: the page, with a policy that allows nothing from another origin.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn demo_page_is_served_with_its_content_security_policy() {

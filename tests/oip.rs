@@ -159,7 +159,8 @@ async fn rest_health_metadata_and_readiness() {
         assert_eq!(m["versions"], json!([version]));
         assert_eq!(
             m["inputs"],
-            json!([{"name": "KEYPOINTS", "datatype": "FP32", "shape": [-1, -1, 3]}])
+            json!([{"name": "KEYPOINTS", "datatype": "FP32", "shape": [-1, -1, 3]},
+                   {"name": "BBOX", "datatype": "FP32", "shape": [-1, 4]}])
         );
         let outputs: Vec<&str> = m["outputs"]
             .as_array()
@@ -179,6 +180,8 @@ async fn rest_health_metadata_and_readiness() {
         );
         assert_eq!(m["properties"]["parts"], "pose");
         assert_eq!(m["properties"]["radius_levels"], "0.5,0.9");
+        assert_eq!(m["properties"]["optional_inputs"], "BBOX");
+        assert_eq!(m["properties"]["uses_bbox"], "true");
         let (status, r) = get(&server.url(&format!("{route}/ready"))).await;
         assert_eq!(
             (status, r),
@@ -546,6 +549,11 @@ async fn grpc_inference_service() {
         .into_inner();
     assert_eq!(m.versions, vec![version.clone()]);
     assert_eq!(m.inputs[0].name, "KEYPOINTS");
+    assert_eq!(
+        (m.inputs[1].name.as_str(), &m.inputs[1].shape[..]),
+        ("BBOX", &[-1, 4][..])
+    );
+    assert_eq!(m.properties["optional_inputs"], "BBOX");
     assert_eq!(m.outputs.len(), 5);
     assert_eq!(m.properties["parts"], "pose");
     assert!(
@@ -843,4 +851,160 @@ fn requests(text: &str, outcome: &str, route: &str, transport: &str) -> Option<f
             "sdr_gain_requests_total{{outcome=\"{outcome}\",route=\"{route}\",transport=\"{transport}\"}}"
         ),
     )
+}
+
+/// `BBOX` [N, 4] FP32 beside `KEYPOINTS`: one box per pose.
+fn bbox_input(boxes: &[[f32; 4]]) -> Value {
+    json!({"name": "BBOX", "datatype": "FP32", "shape": [boxes.len(), 4], "data": boxes})
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bbox_tensor_is_accepted_and_checked() {
+    let server = start(TestConfig::default()).await;
+    let name = server.core.info().name.clone();
+    let url = server.url(&format!("/v2/models/{name}/infer"));
+    let boxes = [
+        [105.0f32, 325.0, 200.0, 625.0],
+        [100.0, 320.0, 210.0, 630.0],
+    ];
+    // the default model reads the box: the answer with BBOX differs from the one without,
+    // and is the same whichever input comes first
+    let plain = infer_body(&poses());
+    let mut with_box = plain.clone();
+    with_box["inputs"]
+        .as_array_mut()
+        .unwrap()
+        .push(bbox_input(&boxes));
+    let (status, without) = post(&url, &plain).await;
+    assert_eq!(status, StatusCode::OK, "{without}");
+    let (status, with) = post(&url, &with_box).await;
+    assert_eq!(status, StatusCode::OK, "{with}");
+    assert_ne!(with["outputs"], without["outputs"]);
+    // BBOX first is as good
+    with_box["inputs"].as_array_mut().unwrap().swap(0, 1);
+    let (status, first) = post(&url, &with_box).await;
+    assert_eq!(status, StatusCode::OK, "{first}");
+    assert_eq!(first["outputs"], with["outputs"]);
+    let with_boxes = |b: Value| {
+        let mut body = plain.clone();
+        body["inputs"].as_array_mut().unwrap().push(b);
+        body
+    };
+    let mut fp64 = bbox_input(&boxes);
+    fp64["datatype"] = json!("FP64");
+    for (body, starts) in [
+        (
+            with_boxes(bbox_input(&boxes[..1])),
+            "inputs[1].shape: BBOX must be [N, 4] (x_min, y_min, x_max, y_max per pose) with N = \
+             KEYPOINTS' N (2), got [1, 4]",
+        ),
+        (
+            with_boxes(json!({"name": "BBOX", "datatype": "FP32", "shape": [2, 5],
+                              "data": vec![0.0; 10]})),
+            "inputs[1].shape: BBOX must be [N, 4]",
+        ),
+        (
+            with_boxes(json!({"name": "BBOX", "datatype": "FP32", "shape": [2, 4],
+                              "data": [1.0, 2.0]})),
+            "inputs[1].data: BBOX of shape [2, 4] needs 8 values, got 2",
+        ),
+        (
+            with_boxes(fp64),
+            "inputs[1].datatype: BBOX must be FP32, got FP64",
+        ),
+        (
+            with_boxes(bbox_input(&[boxes[0], [100.0, 320.0, 90.0, 630.0]])),
+            "BBOX[1]: x_max must be greater than x_min, got 100 and 90",
+        ),
+        (
+            with_boxes(bbox_input(&[[-1.0, 325.0, 200.0, 625.0], boxes[1]])),
+            "BBOX[0][0]: x_min must be in [0, 1e6] pixels, got -1",
+        ),
+        (
+            {
+                let mut b = with_boxes(bbox_input(&boxes));
+                let again = b["inputs"][1].clone();
+                b["inputs"].as_array_mut().unwrap().push(again);
+                b
+            },
+            "inputs[2].name: BBOX given more than once",
+        ),
+    ] {
+        let (status, e) = post(&url, &body).await;
+        assert_eq!(status, StatusCode::BAD_REQUEST, "{e}");
+        let message = e["error"].as_str().unwrap_or_else(|| panic!("{e}"));
+        assert!(
+            message.starts_with(starts),
+            "{message} should start with {starts}"
+        );
+    }
+    // gRPC: BBOX as raw contents beside KEYPOINTS', and its size checked
+    let mut c = GrpcInferenceServiceClient::new(common::channel(server.grpc).await);
+    let (keypoints, mut raw) = grpc_input(&poses(), false);
+    raw.push(
+        boxes
+            .iter()
+            .flatten()
+            .flat_map(|v| v.to_le_bytes())
+            .collect(),
+    );
+    let bbox = InferInputTensor {
+        name: "BBOX".into(),
+        datatype: "FP32".into(),
+        shape: vec![2, 4],
+        parameters: Default::default(),
+        contents: None,
+    };
+    let req = pb::ModelInferRequest {
+        model_name: name.clone(),
+        inputs: vec![keypoints, bbox],
+        raw_input_contents: raw,
+        ..Default::default()
+    };
+    let r = c.model_infer(req.clone()).await.unwrap().into_inner();
+    assert_eq!(r.outputs[0].name, "KEYPOINTS");
+    let mut short = req;
+    short.raw_input_contents[1].truncate(12);
+    let e = c.model_infer(short).await.unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+    assert!(
+        e.message()
+            .starts_with("raw_input_contents[1]: BBOX of shape [2, 4] needs 32 bytes"),
+        "{}",
+        e.message()
+    );
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bbox_tensor_reaches_a_model_that_reads_it() {
+    let dir = common::onnx::write_box_model("oip-box", &common::onnx::BoxModel::default());
+    let server = start(TestConfig {
+        model: dir.clone(),
+        ..TestConfig::default()
+    })
+    .await;
+    let (status, m) = get(&server.url("/v2/models/box-test")).await;
+    assert_eq!(status, StatusCode::OK, "{m}");
+    assert_eq!(m["properties"]["uses_bbox"], "true");
+    // the legs missing; the box model puts them at the box's first corner
+    let legs = [9, 10, 12, 13];
+    let boxes = [[101.5f32, 322.25, 205.0, 630.0]];
+    let mut body = infer_body(&[pose32(&legs)]);
+    body["inputs"]
+        .as_array_mut()
+        .unwrap()
+        .push(bbox_input(&boxes));
+    let (status, answer) = post(&server.url("/v2/models/box-test/infer"), &body).await;
+    assert_eq!(status, StatusCode::OK, "{answer}");
+    let keypoints = f32s(&output(&answer, "KEYPOINTS")["data"]);
+    for j in legs {
+        let (x, y) = (keypoints[3 * j], keypoints[3 * j + 1]);
+        assert!(
+            (x - boxes[0][0]).abs() < 1e-2 && (y - boxes[0][1]).abs() < 1e-2,
+            "keypoint {j} at ({x}, {y})"
+        );
+    }
+    server.stop().await.unwrap();
+    std::fs::remove_dir_all(dir).ok();
 }

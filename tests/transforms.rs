@@ -182,7 +182,7 @@ proptest! {
         let req = CompleteRequest {
             layout,
             min_confidence,
-            poses: poses.iter().map(|k| Pose { keypoints: k.clone() }).collect(),
+            poses: poses.iter().map(|k| Pose { keypoints: k.clone(), bbox: None }).collect(),
         };
         let resp = core().complete_blocking(&req).expect("complete");
         prop_assert_eq!(resp.poses.len(), poses.len());

@@ -189,6 +189,7 @@ fn pb_request(layout: Layout, min_confidence: f64, poses: &[Vec<Keypoint>]) -> p
                         pb::Keypoint { x, y, c }
                     })
                     .collect(),
+                bbox: None,
             })
             .collect(),
     }

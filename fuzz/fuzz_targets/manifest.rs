@@ -69,7 +69,10 @@ fn probes() -> &'static [CompleteRequest] {
             .map(|keypoints| CompleteRequest {
                 layout: Layout::Openpose18,
                 min_confidence: 0.1,
-                poses: vec![Pose { keypoints }],
+                poses: vec![Pose {
+                    keypoints,
+                    bbox: None,
+                }],
             })
             .collect()
     })

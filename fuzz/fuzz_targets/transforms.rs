@@ -59,7 +59,10 @@ fuzz_target!(|data: &[u8]| {
     let req = CompleteRequest {
         layout,
         min_confidence,
-        poses: vec![Pose { keypoints }],
+        poses: vec![Pose {
+            keypoints,
+            bbox: None,
+        }],
     };
     let valid = core::validate(&req, MAX_POSES).is_ok();
     let mut model = |_: usize, _: usize| {

@@ -288,6 +288,16 @@ pub fn check_pipeline(
                             assert!((-1e-9..=1.0 + 1e-9).contains(&v), "observed entry {v}");
                         }
                     }
+                    // The box row (CONTRACT 5): zeros without a box; with a valid one its
+                    // corners are finite at the float32 boundary, its flag 1.
+                    let row = transforms::box_row(pose.bbox, &f.frame);
+                    match pose.bbox {
+                        None => assert_eq!(row, [0.0; transforms::BOX_WIDTH]),
+                        Some(_) => {
+                            assert!(row.iter().all(|v| (*v as f32).is_finite()), "box {row:?}");
+                            assert_eq!(row[4], 1.0);
+                        }
+                    }
                     // Round trip: forward then inverse gives the observed keypoints back.
                     let back = transforms::inverse_all(spec, &f.frame, f.normalized());
                     let [cx, cy] = f.frame.centre;

@@ -91,6 +91,7 @@ fn pb_request(set: &PoseSet, k: usize, j: usize) -> pb::CompleteRequest {
                         pb::Keypoint { x, y, c }
                     })
                     .collect(),
+                bbox: None,
             })
             .collect(),
     }

@@ -37,6 +37,7 @@ pub fn from_pb(req: pb::CompleteRequest) -> Result<CompleteRequest, Error> {
                     .into_iter()
                     .map(|k| Some([k.x, k.y, k.c]))
                     .collect(),
+                bbox: p.bbox.map(|b| [b.x_min, b.y_min, b.x_max, b.y_max]),
             })
             .collect(),
     })
@@ -122,6 +123,34 @@ pub fn error_pb(e: &Error) -> pb::Error {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn bbox_is_converted_when_set() {
+        let pose = |bbox| pb::Pose {
+            keypoints: vec![pb::Keypoint {
+                x: 1.0,
+                y: 2.0,
+                c: 0.5,
+            }],
+            bbox,
+        };
+        let req = from_pb(pb::CompleteRequest {
+            layout: 0,
+            min_confidence: 0.0,
+            poses: vec![
+                pose(Some(pb::BoundingBox {
+                    x_min: 1.0,
+                    y_min: 2.0,
+                    x_max: 3.0,
+                    y_max: 4.0,
+                })),
+                pose(None),
+            ],
+        })
+        .unwrap();
+        assert_eq!(req.poses[0].bbox, Some([1.0, 2.0, 3.0, 4.0]));
+        assert_eq!(req.poses[1].bbox, None);
+    }
 
     #[test]
     fn unknown_layout_is_invalid() {

@@ -120,7 +120,10 @@ pub fn openpose_request(
             }
             keypoints.push(Some(v));
         }
-        poses.push(Pose { keypoints });
+        poses.push(Pose {
+            keypoints,
+            bbox: None,
+        });
     }
     if poses.is_empty() {
         return Ok(None);

@@ -15,7 +15,7 @@ use crate::{
     error::Error,
     layout::Layout,
 };
-use tensor::{IMPUTED, InputTensor, KEYPOINTS, OutputTensor, PART_STATUS};
+use tensor::{BBOX, IMPUTED, InputTensor, KEYPOINTS, OutputTensor, PART_STATUS};
 
 /// The server's name in the server metadata.
 pub const SERVER_NAME: &str = "sdr-gain";
@@ -111,7 +111,8 @@ pub struct ModelMetadata {
     /// Output tensors.
     pub outputs: Vec<TensorMetadata>,
     /// `parts` (PART_STATUS's columns), `layouts`, `default_layout`, `radius_levels`,
-    /// `max_poses_per_request`.
+    /// `max_poses_per_request`, `optional_inputs` (`BBOX`: a request may leave it out) and
+    /// `uses_bbox` (whether the model reads the boxes).
     pub properties: BTreeMap<String, String>,
 }
 
@@ -229,16 +230,28 @@ pub fn model_metadata(
             "max_poses_per_request".to_string(),
             info.max_poses_per_request.to_string(),
         ),
+        ("optional_inputs".to_string(), BBOX.to_string()),
+        (
+            "uses_bbox".to_string(),
+            info.parts.iter().any(|p| p.uses_bbox).to_string(),
+        ),
     ]);
     Ok(ModelMetadata {
         name: info.name.clone(),
         versions: vec![info.version.clone()],
         platform: PLATFORM,
-        inputs: vec![TensorMetadata {
-            name: KEYPOINTS.into(),
-            datatype: "FP32",
-            shape: vec![-1, -1, 3],
-        }],
+        inputs: vec![
+            TensorMetadata {
+                name: KEYPOINTS.into(),
+                datatype: "FP32",
+                shape: vec![-1, -1, 3],
+            },
+            TensorMetadata {
+                name: BBOX.into(),
+                datatype: "FP32",
+                shape: vec![-1, 4],
+            },
+        ],
         outputs: output_metadata(info),
         properties,
     })
@@ -274,14 +287,18 @@ fn settings(parameters: &BTreeMap<String, Param>) -> Result<(Layout, f64), Error
 }
 
 /// The core's field names in the protocol's terms: the poses are `KEYPOINTS`
-/// (`poses[i].keypoints[j][a]` is `KEYPOINTS[i][j][a]`), the threshold a parameter.
+/// (`poses[i].keypoints[j][a]` is `KEYPOINTS[i][j][a]`), their boxes `BBOX`
+/// (`poses[i].bbox[k]` is `BBOX[i][k]`), the threshold a parameter.
 fn in_oip_terms(e: Error) -> Error {
     match e {
         Error::InvalidArgument { field, rule } => {
             let field = if field == "min_confidence" {
                 "parameters.min_confidence".to_string()
             } else if let Some(rest) = field.strip_prefix("poses") {
-                format!("{KEYPOINTS}{}", rest.replacen(".keypoints", "", 1))
+                match rest.split_once(".bbox") {
+                    Some((pose, k)) => format!("{BBOX}{pose}{k}"),
+                    None => format!("{KEYPOINTS}{}", rest.replacen(".keypoints", "", 1)),
+                }
             } else {
                 field
             };
@@ -291,39 +308,53 @@ fn in_oip_terms(e: Error) -> Error {
     }
 }
 
-/// The core's request of an inference request: parameters, the one input, checked as the
-/// core checks `/v1/complete` (then in [`Core::complete_with_deadline`]).
+/// The core's request of an inference request: parameters, the input `KEYPOINTS` and the
+/// optional `BBOX` (in either order), checked as the core checks `/v1/complete` (then in
+/// [`Core::complete_with_deadline`]).
 fn to_complete(req: &InferRequest) -> Result<CompleteRequest, Error> {
     let (layout, min_confidence) = settings(&req.parameters)?;
+    let (mut keypoints, mut boxes) = (None, None);
     for (i, t) in req.inputs.iter().enumerate() {
-        if t.name != KEYPOINTS {
+        let slot = match t.name.as_str() {
+            KEYPOINTS => &mut keypoints,
+            BBOX => &mut boxes,
+            _ => {
+                return Err(Error::invalid(
+                    format!("inputs[{i}].name"),
+                    format!(
+                        "unknown input {}; the model's inputs are {KEYPOINTS} and {BBOX} \
+                         (optional)",
+                        shown(&t.name)
+                    ),
+                ));
+            }
+        };
+        if slot.replace((i, t)).is_some() {
             return Err(Error::invalid(
                 format!("inputs[{i}].name"),
-                format!(
-                    "unknown input {}; the model's one input is {KEYPOINTS}",
-                    shown(&t.name)
-                ),
-            ));
-        }
-        if i > 0 {
-            return Err(Error::invalid(
-                format!("inputs[{i}].name"),
-                format!("{KEYPOINTS} given more than once"),
+                format!("{} given more than once", t.name),
             ));
         }
     }
-    let Some(input) = req.inputs.first() else {
+    let Some((at, input)) = keypoints else {
         return Err(Error::invalid(
             "inputs",
             format!("needs the input {KEYPOINTS} ([N, K, 3] FP32)"),
         ));
     };
+    let mut poses = tensor::poses_of(input, at, layout)?;
+    if let Some((at, input)) = boxes {
+        let boxes = tensor::boxes_of(input, at, poses.len())?;
+        for (pose, b) in poses.iter_mut().zip(boxes) {
+            pose.bbox = Some(b);
+        }
+    }
     Ok(CompleteRequest {
         layout,
         // The confidences arrive as FP32: the threshold is compared in FP32 too, so that c =
         // 0.1 with min_confidence 0.1 is missing here as it is on /v1 (f32(0.1) > 0.1 in f64).
         min_confidence: f64::from(min_confidence as f32),
-        poses: tensor::poses_of(input, 0, layout)?,
+        poses,
     })
 }
 
@@ -505,5 +536,97 @@ mod tests {
         assert_eq!(f("poses[2].keypoints[5][1]"), "KEYPOINTS[2][5][1]: r");
         assert_eq!(f("poses"), "KEYPOINTS: r");
         assert_eq!(f("min_confidence"), "parameters.min_confidence: r");
+        assert_eq!(f("poses[3].bbox[2]"), "BBOX[3][2]: r");
+        assert_eq!(f("poses[0].bbox"), "BBOX[0]: r");
+    }
+
+    fn keypoints_input(n: usize) -> InputTensor {
+        InputTensor {
+            name: KEYPOINTS.into(),
+            datatype: "FP32".into(),
+            shape: vec![n as i64, 18, 3],
+            data: InputData::Fp32(vec![10.0; n * 18 * 3]),
+        }
+    }
+
+    fn bbox_input(shape: Vec<i64>, data: Vec<f32>) -> InputTensor {
+        InputTensor {
+            name: BBOX.into(),
+            datatype: "FP32".into(),
+            shape,
+            data: InputData::Fp32(data),
+        }
+    }
+
+    fn request(inputs: Vec<InputTensor>) -> InferRequest {
+        InferRequest {
+            id: String::new(),
+            parameters: BTreeMap::new(),
+            inputs,
+            outputs: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn bbox_gives_every_pose_its_box_in_either_order() {
+        let boxes = bbox_input(vec![2, 4], vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.5, 8.0]);
+        for inputs in [
+            vec![keypoints_input(2), boxes.clone()],
+            vec![boxes.clone(), keypoints_input(2)],
+        ] {
+            let c = to_complete(&request(inputs)).unwrap();
+            assert_eq!(c.poses.len(), 2);
+            assert_eq!(c.poses[0].bbox, Some([1.0, 2.0, 3.0, 4.0]));
+            assert_eq!(c.poses[1].bbox, Some([5.0, 6.0, 7.5, 8.0]));
+        }
+        let c = to_complete(&request(vec![keypoints_input(2)])).unwrap();
+        assert!(c.poses.iter().all(|p| p.bbox.is_none()));
+    }
+
+    #[test]
+    fn bbox_rules() {
+        let check = |inputs: Vec<InputTensor>, needle: &str| {
+            let e = to_complete(&request(inputs)).unwrap_err().to_string();
+            assert!(e.starts_with(needle), "{e:?} should start with {needle:?}");
+        };
+        check(
+            vec![keypoints_input(2), bbox_input(vec![1, 4], vec![0.0; 4])],
+            "inputs[1].shape: BBOX must be [N, 4] (x_min, y_min, x_max, y_max per pose) with \
+             N = KEYPOINTS' N (2), got [1, 4]",
+        );
+        check(
+            vec![bbox_input(vec![2, 3], vec![0.0; 6]), keypoints_input(2)],
+            "inputs[0].shape: BBOX must be [N, 4]",
+        );
+        check(
+            vec![
+                keypoints_input(1),
+                bbox_input(vec![1, 4], vec![0.0; 4]),
+                bbox_input(vec![1, 4], vec![0.0; 4]),
+            ],
+            "inputs[2].name: BBOX given more than once",
+        );
+        check(
+            vec![bbox_input(vec![1, 4], vec![0.0; 4])],
+            "inputs: needs the input KEYPOINTS",
+        );
+        check(
+            vec![keypoints_input(1), keypoints_input(1)],
+            "inputs[1].name: KEYPOINTS given more than once",
+        );
+        let mut other = keypoints_input(1);
+        other.name = "BOXES".into();
+        check(
+            vec![keypoints_input(1), other],
+            "inputs[1].name: unknown input \"BOXES\"; the model's inputs are KEYPOINTS and BBOX",
+        );
+        // the core's rules on a box, in the protocol's terms
+        let c = to_complete(&request(vec![
+            keypoints_input(2),
+            bbox_input(vec![2, 4], vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 5.0, 8.0]),
+        ]))
+        .unwrap();
+        let e = in_oip_terms(crate::core::validate(&c, 10).unwrap_err()).to_string();
+        assert_eq!(e, "BBOX[1]: x_max must be greater than x_min, got 5 and 5");
     }
 }

@@ -1,7 +1,8 @@
-//! Tensors of the Open Inference Protocol, as both transports hand them over: the input
-//! `KEYPOINTS` to the core's poses, and the core's answer to the output tensors. The wire
-//! forms (JSON `data`, the REST binary extension, gRPC typed contents and raw contents) are
-//! the transports'; this module sees only numbers or little-endian bytes.
+//! Tensors of the Open Inference Protocol, as both transports hand them over: the inputs
+//! `KEYPOINTS` (and the optional `BBOX`) to the core's poses, and the core's answer to the
+//! output tensors. The wire forms (JSON `data`, the REST binary extension, gRPC typed
+//! contents and raw contents) are the transports'; this module sees only numbers or
+//! little-endian bytes.
 
 use crate::{
     core::{CompleteResponse, Pose},
@@ -9,8 +10,11 @@ use crate::{
     layout::Layout,
 };
 
-/// The only input tensor: `[N, K, 3]` FP32, x, y, c per keypoint.
+/// The input tensor of the poses: `[N, K, 3]` FP32, x, y, c per keypoint.
 pub const KEYPOINTS: &str = "KEYPOINTS";
+/// The optional input tensor of the person boxes: `[N, 4]` FP32, x_min, y_min, x_max, y_max
+/// per pose of `KEYPOINTS`.
+pub const BBOX: &str = "BBOX";
 /// Output: per pose and keypoint, filled in by the model (BOOL `[N, K]`).
 pub const IMPUTED: &str = "IMPUTED";
 /// Output: per pose and part (manifest order), the part's status (BYTES `[N, P]`).
@@ -105,18 +109,11 @@ pub fn radius_name(level: f64) -> String {
 
 /// The poses of the `KEYPOINTS` tensor (`inputs[index]`): FP32, shape `[N, K, 3]` with K the
 /// layout's keypoints, as many values as the shape says. Every keypoint is present (a tensor
-/// has no nulls): one is missing when its c ≤ min_confidence, as in the other APIs.
+/// has no nulls): one is missing when its c ≤ min_confidence, as in the other APIs. The
+/// poses have no box ([`boxes_of`] gives them theirs).
 pub fn poses_of(input: &InputTensor, index: usize, layout: Layout) -> Result<Vec<Pose>, Error> {
     let at = format!("inputs[{index}]");
-    if input.datatype != "FP32" {
-        return Err(Error::invalid(
-            format!("{at}.datatype"),
-            format!(
-                "{KEYPOINTS} must be FP32, got {}",
-                super::shown_str(&input.datatype)
-            ),
-        ));
-    }
+    check_fp32(input, &at, KEYPOINTS)?;
     let k = layout.len();
     let shape_rule = || {
         format!(
@@ -134,44 +131,7 @@ pub fn poses_of(input: &InputTensor, index: usize, layout: Layout) -> Result<Vec
         .ok()
         .and_then(|n| n.checked_mul(k * 3))
         .ok_or_else(|| Error::invalid(format!("{at}.shape"), shape_rule()))?;
-    let values: Vec<f32> = match &input.data {
-        InputData::Fp32(v) => {
-            if v.len() != want {
-                return Err(Error::invalid(
-                    format!("{at}.data"),
-                    format!(
-                        "{KEYPOINTS} of shape {:?} needs {want} values, got {}",
-                        input.shape, // [N, K, 3] by now
-                        v.len()
-                    ),
-                ));
-            }
-            v.clone()
-        }
-        InputData::Raw(bytes, from) => {
-            if Some(bytes.len()) != want.checked_mul(4) {
-                return Err(Error::invalid(
-                    from.clone(),
-                    format!(
-                        "{KEYPOINTS} of shape {:?} needs {} bytes (FP32, little-endian), got {}",
-                        input.shape,
-                        want.saturating_mul(4),
-                        bytes.len()
-                    ),
-                ));
-            }
-            bytes
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect()
-        }
-        InputData::None => {
-            return Err(Error::invalid(
-                format!("{at}.data"),
-                format!("{KEYPOINTS} carries no data"),
-            ));
-        }
-    };
+    let values = fp32_values(input, &at, KEYPOINTS, want)?;
     Ok(values
         .chunks_exact(k * 3)
         .map(|pose| Pose {
@@ -179,8 +139,86 @@ pub fn poses_of(input: &InputTensor, index: usize, layout: Layout) -> Result<Vec
                 .chunks_exact(3)
                 .map(|v| Some([f64::from(v[0]), f64::from(v[1]), f64::from(v[2])]))
                 .collect(),
+            bbox: None,
         })
         .collect())
+}
+
+/// The person boxes of the optional `BBOX` tensor (`inputs[index]`): FP32, shape `[N, 4]`
+/// (x_min, y_min, x_max, y_max per pose) with N the `poses` of `KEYPOINTS`, one box per pose.
+pub fn boxes_of(input: &InputTensor, index: usize, poses: usize) -> Result<Vec<[f64; 4]>, Error> {
+    let at = format!("inputs[{index}]");
+    check_fp32(input, &at, BBOX)?;
+    if input.shape[..] != [poses as i64, 4] {
+        return Err(Error::invalid(
+            format!("{at}.shape"),
+            format!(
+                "{BBOX} must be [N, 4] (x_min, y_min, x_max, y_max per pose) with N = \
+                 {KEYPOINTS}' N ({poses}), got {}",
+                super::shown(&input.shape)
+            ),
+        ));
+    }
+    let values = fp32_values(input, &at, BBOX, poses * 4)?;
+    Ok(values
+        .chunks_exact(4)
+        .map(|b| [b[0], b[1], b[2], b[3]].map(f64::from))
+        .collect())
+}
+
+/// The input `name` is FP32.
+fn check_fp32(input: &InputTensor, at: &str, name: &str) -> Result<(), Error> {
+    if input.datatype != "FP32" {
+        return Err(Error::invalid(
+            format!("{at}.datatype"),
+            format!(
+                "{name} must be FP32, got {}",
+                super::shown_str(&input.datatype)
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// The `want` FP32 values of the input `name` (at `at`, of a shape already checked), typed
+/// or raw little-endian.
+fn fp32_values(input: &InputTensor, at: &str, name: &str, want: usize) -> Result<Vec<f32>, Error> {
+    match &input.data {
+        InputData::Fp32(v) => {
+            if v.len() != want {
+                return Err(Error::invalid(
+                    format!("{at}.data"),
+                    format!(
+                        "{name} of shape {:?} needs {want} values, got {}",
+                        input.shape,
+                        v.len()
+                    ),
+                ));
+            }
+            Ok(v.clone())
+        }
+        InputData::Raw(bytes, from) => {
+            if Some(bytes.len()) != want.checked_mul(4) {
+                return Err(Error::invalid(
+                    from.clone(),
+                    format!(
+                        "{name} of shape {:?} needs {} bytes (FP32, little-endian), got {}",
+                        input.shape,
+                        want.saturating_mul(4),
+                        bytes.len()
+                    ),
+                ));
+            }
+            Ok(bytes
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect())
+        }
+        InputData::None => Err(Error::invalid(
+            format!("{at}.data"),
+            format!("{name} carries no data"),
+        )),
+    }
 }
 
 /// Every output tensor of `resp` (whose request had `k` keypoints per pose and a model of
@@ -313,6 +351,67 @@ mod tests {
             input(vec![1, 18, 3], InputData::None),
             "inputs[1].data",
             "no data",
+        );
+    }
+
+    #[test]
+    fn boxes_from_values_and_raw() {
+        let values = vec![1.0f32, 2.0, 3.0, 4.0, 5.5, 6.0, 7.0, 8.0];
+        let raw: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let t = |data| InputTensor {
+            name: BBOX.into(),
+            datatype: "FP32".into(),
+            shape: vec![2, 4],
+            data,
+        };
+        let want = vec![[1.0, 2.0, 3.0, 4.0], [5.5, 6.0, 7.0, 8.0]];
+        assert_eq!(boxes_of(&t(InputData::Fp32(values)), 1, 2).unwrap(), want);
+        assert_eq!(
+            boxes_of(&t(InputData::Raw(raw, "raw[1]".into())), 1, 2).unwrap(),
+            want
+        );
+    }
+
+    #[test]
+    fn boxes_rules() {
+        let check = |t: InputTensor, poses: usize, field: &str, rule: &str| {
+            let e = boxes_of(&t, 1, poses).unwrap_err().to_string();
+            assert!(e.starts_with(field) && e.contains(rule), "{e}");
+        };
+        let t = |shape: Vec<i64>, data| InputTensor {
+            name: BBOX.into(),
+            datatype: "FP32".into(),
+            shape,
+            data,
+        };
+        let mut fp64 = t(vec![1, 4], InputData::Fp32(vec![0.0; 4]));
+        fp64.datatype = "FP64".into();
+        check(fp64, 1, "inputs[1].datatype", "BBOX must be FP32, got FP64");
+        for shape in [vec![1, 4], vec![2, 5], vec![8], vec![2, 4, 1], vec![-1, 4]] {
+            check(
+                t(shape, InputData::Fp32(vec![])),
+                2,
+                "inputs[1].shape",
+                "BBOX must be [N, 4] (x_min, y_min, x_max, y_max per pose) with N = KEYPOINTS' N (2)",
+            );
+        }
+        check(
+            t(vec![2, 4], InputData::Fp32(vec![0.0; 7])),
+            2,
+            "inputs[1].data",
+            "BBOX of shape [2, 4] needs 8 values, got 7",
+        );
+        check(
+            t(vec![2, 4], InputData::Raw(vec![0; 3], "raw[1]".into())),
+            2,
+            "raw[1]",
+            "needs 32 bytes",
+        );
+        check(
+            t(vec![2, 4], InputData::None),
+            2,
+            "inputs[1].data",
+            "BBOX carries no data",
         );
     }
 

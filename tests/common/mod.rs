@@ -2,12 +2,14 @@
 //! 0, with the shipped model), [`process`] (the real binary as a child process), [`poses`]
 //! (test poses, JSON and protobuf), [`clients`] (HTTP and gRPC), [`raw_grpc`] (a bare HTTP/2
 //! gRPC client for malformed messages and server-side deadlines), [`metrics`] (reading the
-//! server's Prometheus metrics), [`openapi`] (answers checked against `docs/openapi.json`).
+//! server's Prometheus metrics), [`openapi`] (answers checked against `docs/openapi.json`),
+//! [`onnx`] (small ONNX models written by the tests, such as one with the `box` input).
 //! Each test file uses part of them.
 #![allow(dead_code, unused_imports)]
 
 pub mod clients;
 pub mod metrics;
+pub mod onnx;
 pub mod openapi;
 pub mod poses;
 pub mod process;

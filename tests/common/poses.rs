@@ -31,6 +31,7 @@ pub fn pb_pose(missing: &[usize]) -> pb::Pose {
                 pb::Keypoint { x, y, c }
             })
             .collect(),
+        bbox: None,
     }
 }
 

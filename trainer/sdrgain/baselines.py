@@ -279,24 +279,36 @@ class FrameKNN:
     donor and query are compared in one frame; donors normalized with their own, larger set of
     keypoints would sit in another. `mirrored` adds every donor mirrored left/right, as the
     trained models see mirrored poses. Donors at exactly the k-th distance (integer pixel
-    coordinates make such ties) are taken in an unspecified order."""
+    coordinates make such ties) are taken in an unspecified order.
+
+    With `boxes` (the donors' person boxes [P, 4]) and `box_weight` > 0, a query that comes with
+    its box is compared on the box too: the squared distance gains `box_weight` times that of
+    the two box corners, each box normalized in its pose's frame as the keypoints are (the
+    served model's `box` input, transforms.box_rows)."""
 
     def __init__(self, xy: np.ndarray, labelled: np.ndarray, k: int = 10, weights: str = "distance",
-                 mirrored: bool = False, part=None):
+                 mirrored: bool = False, part=None, boxes: np.ndarray | None = None, box_weight: float = 0.0):
         from . import transforms as T
-        from .wholepose import WHOLE, mirror
+        from .wholepose import WHOLE, mirror, mirror_box
 
         if weights not in ("distance", "uniform"):
             raise ValueError(f"weights must be distance or uniform, got {weights!r}")
+        if box_weight > 0 and boxes is None:
+            raise ValueError("a box weight needs the donors' boxes")
         xy, labelled = np.asarray(xy, np.float64), np.asarray(labelled, bool)
         if mirrored:
             mxy, (mlab,) = mirror(xy, [labelled], np.ones(len(xy), dtype=bool))
+            if boxes is not None:
+                boxes = np.concatenate([boxes, mirror_box(boxes, np.ones(len(xy), dtype=bool))])
             xy, labelled = np.concatenate([xy, mxy]), np.concatenate([labelled, mlab])
         self.part = part or WHOLE
         self.T = T
         self.k, self.weights, self.mirrored = k, weights, mirrored
-        self.name = self.variant_name(k, weights, mirrored)
+        self.box_weight = float(box_weight)
+        self.name = self.variant_name(k, weights, mirrored) + (f", box weight {box_weight:g}" if box_weight > 0 else "")
         self.info = {"k": k, "weights": weights, "mirrored": mirrored, "donors": int(len(xy))}
+        if box_weight > 0:
+            self.info["box_weight"] = self.box_weight
         self.labelled = labelled
         self.n_plain = len(xy) // 2 if mirrored else len(xy)  # donors before this index are unmirrored
         centre_kp, other_kp = (self.part.indices[a] for a in self.part.anchors)
@@ -307,16 +319,22 @@ class FrameKNN:
         self.plain = np.ascontiguousarray(xy.transpose(1, 2, 0))
         self.labelled_t = np.ascontiguousarray(labelled.T)
         self.anchors = (centre_kp, other_kp)
+        self.box_rotated = self.box_plain = None
+        if box_weight > 0:  # the two corners as two more points, [2, 2, donors] like the keypoints
+            corners = np.asarray(boxes, np.float64).reshape(-1, 2, 2)
+            self.box_rotated = np.ascontiguousarray(T.rotate(corners, theta, centre).transpose(1, 2, 0))
+            self.box_plain = np.ascontiguousarray(corners.transpose(1, 2, 0))
 
     @staticmethod
     def variant_name(k: int, weights: str, mirrored: bool) -> str:
         return f"k-NN (k {k}, {weights}{', mirrored donors' if mirrored else ''})"
 
-    def complete(self, xy: np.ndarray, observed: np.ndarray):
-        """(completed [N, 18, 2] with NaN where nothing was found, done [N, 18]: keypoints filled)."""
-        return self.complete_variants(xy, observed, [(self.k, self.weights, self.mirrored)])[0]
+    def complete(self, xy: np.ndarray, observed: np.ndarray, box: np.ndarray | None = None):
+        """(completed [N, 18, 2] with NaN where nothing was found, done [N, 18]: keypoints filled);
+        box: the queries' person boxes [N, 4] (NaN rows: none), used with a box weight."""
+        return self.complete_variants(xy, observed, [(self.k, self.weights, self.mirrored)], box)[0]
 
-    def complete_variants(self, xy: np.ndarray, observed: np.ndarray, variants) -> list:
+    def complete_variants(self, xy: np.ndarray, observed: np.ndarray, variants, box: np.ndarray | None = None) -> list:
         """complete() for several (k, weights, mirrored) at once: the donors' normalization and the
         distances, most of the cost, are computed once per observed set and shared (a variant
         without mirrored donors uses the unmirrored ones only). One (completed, done) per variant."""
@@ -330,6 +348,9 @@ class FrameKNN:
         _, _, frame, _ = T.forward(xy, observed, part, "observed")
         ok = frame.status == T.OK
         query = T.expand(T.normalize_with(xy, frame))
+        use_box = self.box_weight > 0 and box is not None
+        if use_box:
+            qbox = T.box_rows(box, frame)  # [N, 5]: corners in the query's frame, then "has a box"
         preds = [np.full(xy.shape, np.nan) for _ in variants]
         code = (observed.astype(np.int64) << np.arange(observed.shape[1])).sum(1)
         anchor_c, anchor_o = self.anchors
@@ -343,7 +364,8 @@ class FrameKNN:
             qi = np.flatnonzero((code == c) & ok)
             seen = observed[qi[0]]
             cols = np.flatnonzero(seen)
-            base = self.rotated if (seen[anchor_c] and seen[anchor_o]) else self.plain  # [18, 2, donors]
+            rotated = seen[anchor_c] and seen[anchor_o]
+            base = self.rotated if rotated else self.plain  # [18, 2, donors]
             donors = np.flatnonzero(self.labelled_t[cols].all(axis=0))
             # the donors' observed columns, [c, 2, donors]; taken block by block (several times
             # faster than a fancy index over the whole [donors, 18, 2] array)
@@ -363,7 +385,13 @@ class FrameKNN:
             sub /= scale
             b = sub.reshape(2 * len(cols), -1)  # rows in the query's order: (keypoint, axis)
             a = query[qi][:, cols].reshape(len(qi), -1)
-            dist = np.sqrt(np.maximum((a ** 2).sum(1)[:, None] + np.einsum("ij,ij->j", b, b)[None] - 2 * a @ b, 0.0))
+            d2 = (a ** 2).sum(1)[:, None] + np.einsum("ij,ij->j", b, b)[None] - 2 * a @ b
+            if use_box:  # the donors' corners in the query's frame, [4, donors] as x0, y0, x1, y1
+                bb = ((self.box_rotated if rotated else self.box_plain)[:, :, donors] - origin) / scale
+                bb = bb.reshape(4, -1)
+                qa, has = qbox[qi, :4], qbox[qi, 4:5]
+                d2 = d2 + self.box_weight * has * ((qa ** 2).sum(1)[:, None] + (bb ** 2).sum(0)[None] - 2 * qa @ bb)
+            dist = np.sqrt(np.maximum(d2, 0.0))
             outs = [np.full((len(qi), xy.shape[1], 2), np.nan) for _ in variants]
             for j in np.flatnonzero(~seen):
                 lab_j = self.labelled_t[j, donors]

@@ -6,6 +6,10 @@ metric, shared by `evaluate` (test split) and `validate` (validation persons).
   scored. Real occlusions with a known truth.
 - `keypoint`, `legs`, `arm`, `real`: synthetic masks (masks.py) on the complete persons
   (every keypoint labelled); every hidden COCO keypoint is scored.
+- `occluded_box` (with `box=True`): the `occluded` rows with each person's COCO box given too,
+  for methods that use a box (the others answer it as `occluded`). Only real occlusions get a
+  box: COCO draws it around the visible person, so under a synthetic mask it would frame the
+  keypoints hidden by the mask, which no detector's box does for a truly hidden one.
 
 The neck is never scored: it is not a COCO keypoint but the shoulders' midpoint (it is
 hidden with a shoulder, masks.neck_rule). Metric: distance between completed and true
@@ -24,7 +28,9 @@ from .layouts import OP18_INDEX
 
 KINDS = ("occluded", "keypoint", "legs", "arm", "real")
 SYNTHETIC = KINDS[1:]
-LABEL = {"occluded": "real occlusions (COCO v = 1)", "keypoint": "random keypoints (p 0.2)",
+BOX_KINDS = ("occluded_box",)
+LABEL = {"occluded": "real occlusions (COCO v = 1)", "occluded_box": "real occlusions, box given",
+         "keypoint": "random keypoints (p 0.2)",
          "legs": "legs (knees + ankles)", "arm": "one arm (elbow + wrist)", "real": "real COCO patterns"}
 P_M = 0.2
 PCK = (0.05, 0.1)
@@ -43,6 +49,7 @@ class Bench:
     scored: np.ndarray  # [N, 18] hidden keypoints with a known truth, scored
     diag: np.ndarray  # [N] bbox diagonal of the labelled keypoints
     group: np.ndarray  # [N] image id (the bootstrap's resampling unit)
+    box: np.ndarray | None = None  # [N, 4] person box given with the input; None: no box
 
     def __len__(self) -> int:
         return len(self.xy)
@@ -52,10 +59,11 @@ def _diag(p: Poses) -> np.ndarray:
     return p.bbox_diag()
 
 
-def build(poses: Poses, seed: int, repeat: int = 1, patterns: np.ndarray | None = None) -> dict[str, Bench]:
+def build(poses: Poses, seed: int, repeat: int = 1, patterns: np.ndarray | None = None,
+          box: bool = False) -> dict[str, Bench]:
     """Every benchmark of KINDS over `poses` (the test split, or validation persons); synthetic
     kinds draw `repeat` masks per complete person; `real` patterns from `patterns` (default:
-    the labelled patterns of `poses` itself)."""
+    the labelled patterns of `poses` itself); with `box` (and boxes in `poses`) BOX_KINDS too."""
     rng = np.random.default_rng(seed)
     group = poses.image if poses.image is not None else np.arange(len(poses))
     out = {}
@@ -65,6 +73,9 @@ def build(poses: Poses, seed: int, repeat: int = 1, patterns: np.ndarray | None 
     diag = _diag(poses)
     rows = np.flatnonzero(occ.any(axis=1) & (diag > 0))
     out["occluded"] = Bench("occluded", poses.xy[rows], vis[rows], occ[rows] & ~vis[rows], diag[rows], group[rows])
+    if box and poses.box is not None:
+        o = out["occluded"]  # the same arrays: a method without a box answers both alike
+        out["occluded_box"] = Bench("occluded_box", o.xy, o.observed, o.scored, o.diag, o.group, poses.box[rows])
     comp = np.flatnonzero(poses.complete())
     comp = np.tile(comp, repeat)
     n = len(comp)

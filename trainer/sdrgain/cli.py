@@ -129,7 +129,7 @@ def load_split(path: Path, seed: int):
 # validation persons than the same steps spent on the student itself, so the default has none.
 TEACHER = {"hidden": 1024, "layers": 3, "steps": 0, "lr": 1e-3, "rotate": False, "threads": 2}
 STUDENT = {"hidden": 256, "layers": 4, "residual": True, "steps": 100000, "jitter": 0.005, "rotate": False,
-           "threads": 1}
+           "box": True, "box_steps": 20000, "box_lr": 1e-3, "threads": 1}
 
 
 def fit_split(args):
@@ -152,15 +152,37 @@ def train_whole(fit, teacher_cfg, student_cfg, quiet: bool = False):
     if teacher_cfg.steps > 0:
         if say:
             say(f"teacher: {teacher_cfg.hidden} x {teacher_cfg.layers}, {teacher_cfg.steps} steps")
-        teacher, records["teacher"] = W.train(W.Sampler(fit.xy, fit.obs, fit.vis, teacher_cfg, W.part_of(teacher_cfg)),
+        teacher, records["teacher"] = W.train(W.Sampler(fit.xy, fit.obs, fit.vis, teacher_cfg, W.part_of(teacher_cfg),
+                                                        box=fit.box),
                                               teacher_cfg,
                                               log=say, log_every=5000)
+    start = None
+    if student_cfg.box and student_cfg.box_steps > 0:  # first without the box rows (WholeConfig.box_steps)
+        first = dataclasses.replace(student_cfg, box=False, box_steps=0)
+        if say:
+            say(f"student: {first.hidden} x {first.layers}, {first.steps} steps without the box")
+        start, records["student_before_box"] = W.train(W.Sampler(fit.xy, fit.obs, fit.vis, first, W.part_of(first)),
+                                                       first, teacher=teacher, log=say, log_every=5000)
+        student_cfg = dataclasses.replace(student_cfg, steps=student_cfg.box_steps, lr=student_cfg.box_lr,
+                                          box_steps=0)
     if say:
-        say(f"student: {student_cfg.hidden} x {student_cfg.layers}, {student_cfg.steps} steps")
-    student, records["student"] = W.train(W.Sampler(fit.xy, fit.obs, fit.vis, student_cfg, W.part_of(student_cfg)),
+        say(f"student: {student_cfg.hidden} x {student_cfg.layers}, {student_cfg.steps} steps"
+            + (" with the box" if student_cfg.box else ""))
+    student, records["student"] = W.train(W.Sampler(fit.xy, fit.obs, fit.vis, student_cfg, W.part_of(student_cfg),
+                                                    box=fit.box),
                                           student_cfg,
-                                          teacher=teacher, log=say, log_every=5000)
+                                          teacher=teacher, log=say, log_every=5000, start=start)
     return student, records
+
+
+def total_steps(training: dict) -> int | None:
+    """The optimisation steps behind a whole-pose model, from its manifest's `training`: the
+    student's, with those before its box phase and those of the model it started from."""
+    if "student" not in training:
+        return None
+    steps = training["student"].get("config", {}).get("steps") or 0
+    steps += training.get("student_before_box", {}).get("config", {}).get("steps") or 0
+    return steps + (training.get("init", {}).get("steps") or 0)
 
 
 def cmd_train(args) -> int:
@@ -175,7 +197,7 @@ def cmd_train(args) -> int:
     tcfg, scfg = whole_config(args, "teacher_"), whole_config(args)
     print(f"{len(fit)} persons to fit, {len(val)} validation persons (calibration)", file=sys.stderr)
     student, records = train_whole(fit, tcfg, scfg, args.quiet)
-    benches = BM.build(val, seed=args.val_seed + 1, repeat=2)
+    benches = BM.build(val, seed=args.val_seed + 1, repeat=2, box=scfg.box)
     part = W.part_of(scfg)
     factors, coverage = W.calibration_factors(student, benches, args.mirror_average, part)
     module = W.Exported(student, factors, args.mirror_average).eval()
@@ -191,12 +213,17 @@ def cmd_train(args) -> int:
     calibration = {"levels": list(W.LEVELS), "factors": factors.tolist(),
                    "method": "split conformal per keypoint on validation persons, every benchmark kind pooled",
                    "validation_coverage": coverage}
-    entry = E.part_entry(part, path, network, {"calibration": calibration}, radius_levels=W.LEVELS)
+    entry = E.part_entry(part, path, network, {"calibration": calibration}, radius_levels=W.LEVELS, box=scfg.box)
     for rec in records.values():
         rec["final"] = rec["history"][-1] if rec["history"] else None
     (out / "train-whole.json").write_text(json.dumps(records, indent=1) + "\n")
     training = {k: {kk: vv for kk, vv in r.items() if kk != "history"} for k, r in records.items()}
     training["onnx_parity_max_abs"] = diff
+    if scfg.init:  # what the network started from (a fine-tune)
+        init = json.loads((Path(scfg.init) / "manifest.json").read_text())
+        training["init"] = {"model": f"{init['model']['name']}@{init['model']['version']}",
+                            "sha256": E.sha256(Path(scfg.init) / "pose.onnx"),
+                            "steps": total_steps(init.get("training", {}))}
     data_info = {"source": Path(args.data).name, "sha256": D.sha256(args.data), "persons": len(poses),
                  "split": D.split_record(poses, tr, te, args.split_seed),
                  "validation": {"seed": args.val_seed, "fraction_of_training_images": args.val_fraction,
@@ -207,7 +234,7 @@ def cmd_train(args) -> int:
                              {"mode": "observed"})
     test_set = poses.subset(te)
     n = FX.write(out, Path(args.fixtures), test_set.xy, test_set.obs, M.real_patterns(test_set.obs),
-                 n=args.fixture_cases)
+                 n=args.fixture_cases, box=test_set.box)
     print(f"wrote {out}/manifest.json, {n} fixture cases to {args.fixtures} in {time.time() - t0:.0f} s; "
           f"validation coverage {coverage}", file=sys.stderr)
     return 0
@@ -238,7 +265,7 @@ def cmd_train_paper(args) -> int:
                  "licence": "COCO annotations, CC BY 4.0, the COCO Consortium"}
     E.write_manifest(out, args.name, args.version, parts, records, data_info, fill)
     n = FX.write(out, Path(args.fixtures), test_set.xy, test_set.obs, M.real_patterns(test_set.obs),
-                 n=args.fixture_cases)
+                 n=args.fixture_cases, box=test_set.box)
     print(f"wrote {out}/manifest.json, {n} fixture cases to {args.fixtures} in {time.time() - t0:.0f} s",
           file=sys.stderr)
     return 0
@@ -294,7 +321,7 @@ def cmd_fixtures(args) -> int:
     poses, _, te = load_split(args.data, args.split_seed)
     test_set = poses.subset(te)
     n = FX.write(Path(args.model), Path(args.fixtures), test_set.xy, test_set.obs,
-                 M.real_patterns(test_set.obs), n=args.fixture_cases)
+                 M.real_patterns(test_set.obs), n=args.fixture_cases, box=test_set.box)
     print(f"wrote {n} cases to {args.fixtures}", file=sys.stderr)
     return 0
 
@@ -421,6 +448,9 @@ def main(argv=None) -> int:
     c.add_argument("--against", type=Path, default=DEFAULT_MODEL, help="the denominator (default: the shipped model)")
     c.add_argument("--json", type=Path, help="also write the results here")
     c.add_argument("--quick", action="store_true", help="small sizes (for tests)")
+    c.add_argument("--on", choices=["test", "validation"], default="test",
+                   help="the test split's benchmarks (a decision between finished models), or the validation "
+                        "persons' (to choose a recipe without reading the test split)")
     c.set_defaults(func=cmd_compare)
 
     pre = argparse.ArgumentParser(add_help=False)

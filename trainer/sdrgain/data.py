@@ -23,13 +23,15 @@ class Poses:
     source: str  # where it came from, for the record
     vis: np.ndarray | None = None  # [P, 18] bool: labelled and visible (COCO v = 2); None: unknown
     image: np.ndarray | None = None  # [P] int64 image id (the split unit); None: unknown
+    box: np.ndarray | None = None  # [P, 4] float64 person box [x_min, y_min, x_max, y_max] (COCO bbox); None: unknown
 
     def __len__(self) -> int:
         return len(self.xy)
 
     def subset(self, idx) -> "Poses":
         pick = lambda a: None if a is None else a[idx]  # noqa: E731
-        return Poses(self.xy[idx], self.obs[idx], self.ids[idx], self.source, pick(self.vis), pick(self.image))
+        return Poses(self.xy[idx], self.obs[idx], self.ids[idx], self.source, pick(self.vis), pick(self.image),
+                     pick(self.box))
 
     def visible(self) -> np.ndarray:
         """[P, 18] visible keypoints (COCO v = 2; the neck only when both shoulders are); every
@@ -84,9 +86,12 @@ def load_coco(path: str | Path) -> Poses:
     kp = np.array([a["keypoints"] for a in anns], dtype=np.float64).reshape(-1, 17, 3)
     ids = np.array([a["id"] for a in anns], dtype=np.int64)
     image = np.array([a.get("image_id", -1) for a in anns], dtype=np.int64)
+    # COCO's bbox is [x, y, width, height], drawn around the visible person
+    box = np.array([a.get("bbox", [0.0, 0.0, 0.0, 0.0]) for a in anns], dtype=np.float64).reshape(-1, 4)
+    box[:, 2:] += box[:, :2]
     xy, obs = layouts.to_openpose18(kp[..., :2], kp[..., 2] > 0, "coco17")
     _, vis = layouts.to_openpose18(kp[..., :2], kp[..., 2] > 1, "coco17")
-    return Poses(xy, obs, ids, str(path), vis, image)
+    return Poses(xy, obs, ids, str(path), vis, image, box)
 
 
 def load_openpose(paths, layout: str = "openpose18", min_confidence: float = 0.0) -> Poses:

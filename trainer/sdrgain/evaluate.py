@@ -100,20 +100,25 @@ QUICK = Settings(test_max=60, val_max=60, rows=600, mf_rows=300, mf_trees=4, mf_
 
 @dataclass
 class Method:
-    """Something that completes poses: complete(xy, observed) -> (xy, done [N, 18], radius or None)."""
+    """Something that completes poses: complete(xy, observed) -> (xy, done [N, 18], radius or
+    None); a method that `uses_box` is called complete(xy, observed, box) on a benchmark with
+    boxes; one that is `box_only` is not run on the others."""
 
     name: str
     complete: object
     train_seconds: float | None = None  # None: trained elsewhere (a shipped model)
     info: dict = field(default_factory=dict)
+    uses_box: bool = False
+    box_only: bool = False
 
 
 def pipeline_method(name: str, runners: dict, parts: dict, seconds=None, info=None) -> Method:
-    def complete(xy, observed):
-        c = PL.complete(xy, observed, runners, parts)
+    def complete(xy, observed, box=None):
+        c = PL.complete(xy, observed, runners, parts, box=box)
         return c.xy, c.imputed, c.radius
 
-    return Method(name, complete, seconds, info or {})
+    uses_box = any(getattr(r, "takes_box", False) for r in runners.values())
+    return Method(name, complete, seconds, info or {}, uses_box)
 
 
 def model_method(name: str, model_dir: Path) -> Method:
@@ -125,11 +130,12 @@ def model_method(name: str, model_dir: Path) -> Method:
 
 
 def knn_method(knn: B.FrameKNN, name: str | None = None) -> Method:
-    def complete(xy, observed):
-        out, done = knn.complete(xy, observed)
+    def complete(xy, observed, box=None):
+        out, done = knn.complete(xy, observed, box)
         return out, done, None
 
-    return Method(name or knn.name, complete, 0.0, dict(knn.info))
+    with_box = knn.box_weight > 0
+    return Method(name or knn.name, complete, 0.0, dict(knn.info), with_box, with_box)
 
 
 def training_rows(train_set: D.Poses, mix: dict, n: int, seed: int):
@@ -138,7 +144,7 @@ def training_rows(train_set: D.Poses, mix: dict, n: int, seed: int):
     cfg = W.WholeConfig(mix=dict(mix), seed=seed)
     s = W.Sampler(train_set.xy, train_set.obs, train_set.vis, cfg, chunk=max(n, 1024))
     s.refill()
-    values, mask, truth, target, _ = (t.numpy().astype(np.float64) for t in s.buf)
+    values, mask, truth, target, _, _ = (t.numpy().astype(np.float64) for t in s.buf)
     values, mask, truth, target = values[:n], mask[:n], truth[:n], target[:n]
     known = np.concatenate([mask[:, :18] + target, mask[:, 18:] + target], axis=1) > 0
     return np.where(mask > 0, values, np.nan), np.where(known, truth, np.nan)
@@ -222,12 +228,22 @@ def choose_knn(fit: D.Poses, val_benches: dict) -> tuple[dict, dict]:
 # ----------------------------------------------------------------------------- scoring
 
 def run_method(m: Method, benches: dict) -> dict:
-    """kind -> (errors [N, 18], done [N, 18], radius [N, 18, L] px or None, seconds)."""
-    out = {}
+    """kind -> (errors [N, 18], done [N, 18], radius [N, 18, L] px or None, seconds). A method
+    without a box answers a benchmark with boxes as the one without (the same rows, run once);
+    a box-only method leaves the benchmarks without boxes unanswered."""
+    out, seen = {}, {}
     for kind, b in benches.items():
+        if m.box_only and b.box is None:
+            out[kind] = (np.full(b.scored.shape, np.nan), np.zeros_like(b.scored), None, 0.0)
+            continue
+        key = (id(b.xy), id(b.observed))
+        if not m.uses_box and key in seen:
+            out[kind] = seen[key]
+            continue
         t0 = time.perf_counter()
-        xy, done, radius = m.complete(b.xy, b.observed)
+        xy, done, radius = m.complete(b.xy, b.observed, b.box) if m.uses_box else m.complete(b.xy, b.observed)
         out[kind] = (BM.errors(xy, b), done & ~b.observed, radius, time.perf_counter() - t0)
+        seen[key] = out[kind]
     return out
 
 
@@ -311,22 +327,44 @@ def latency(m: Method, bench: BM.Bench, n: int, budget_s: float = 4.0) -> float:
 # ----------------------------------------------------------------------------- main
 
 def _cap(benches: dict, n: int, seed: int) -> dict:
+    """At most n rows per benchmark, drawn once for benchmarks that share their rows (a kind with
+    boxes and the same kind without keep sharing their arrays)."""
     if not n:
         return benches
     rng = np.random.default_rng(seed)
-    out = {}
+    out, done = {}, {}
     for k, b in benches.items():
         if len(b) > n:
-            i = np.sort(rng.choice(len(b), n, replace=False))
-            b = BM.Bench(b.kind, b.xy[i], b.observed[i], b.scored[i], b.diag[i], b.group[i])
+            key = (id(b.xy), id(b.observed))
+            if key not in done:
+                i = np.sort(rng.choice(len(b), n, replace=False))
+                done[key] = (i, b.xy[i], b.observed[i], b.scored[i], b.diag[i], b.group[i])
+            i, xy, obs, scored, diag, group = done[key]
+            b = BM.Bench(b.kind, xy, obs, scored, diag, group, None if b.box is None else b.box[i])
         out[k] = b
     return out
 
 
-def benches_of_test_split(test_set: D.Poses, S: Settings) -> dict:
+def benches_of_test_split(test_set: D.Poses, S: Settings, box: bool = False) -> dict:
     """The test split's benchmarks, as every reading of the test split builds them (`evaluate`,
-    `compare`): the same masks, seed and cap."""
-    return _cap(BM.build(test_set, seed=S.seed + 1), S.test_max, S.seed)
+    `compare`): the same masks, seed and cap (the real occlusions with boxes too, when asked)."""
+    return _cap(BM.build(test_set, seed=S.seed + 1, box=box), S.test_max, S.seed)
+
+
+BOX_WEIGHTS = (0.02, 0.05, 0.1, 0.2)  # the k-NN box weights validation chooses from
+
+
+def choose_box_weight(fit: D.Poses, val_benches: dict, knn_choice: dict) -> tuple[float, dict]:
+    """The box weight of the chosen k-NN with the lowest error on the validation persons' real
+    occlusions given their box; (it, every weight's error)."""
+    b = val_benches["occluded_box"]
+    scores = {}
+    for w in BOX_WEIGHTS:
+        knn = B.FrameKNN(fit.xy, fit.obs, boxes=fit.box, box_weight=w, **knn_choice)
+        xy, done = knn.complete(b.xy, b.observed, b.box)
+        scores[w] = BM.summary(BM.errors(xy, b), b.scored & done)["mean_err"]
+        log(f"  k-NN box weight {w:g}: real occlusions with the box {scores[w]:.4f}")
+    return min(scores, key=scores.get), scores
 
 
 def _job(task):
@@ -374,10 +412,18 @@ def _methods(model_dir: Path, paper_dir: Path | None, train_set: D.Poses, fit: D
     methods = [model_method(OURS, model_dir)]
     if paper_dir is not None:
         methods.append(model_method(PAPER_MODEL, paper_dir))
-    knn_choice, knn_val = choose_knn(fit, val_benches)
+    knn_choice, knn_val = choose_knn(fit, {k: b for k, b in val_benches.items() if b.box is None})
+    if "occluded_box" in val_benches:
+        knn_choice["box_weight"], knn_choice["box_weight_validation"] = choose_box_weight(fit, val_benches,
+                                                                                          knn_choice)
     stages.done("k-NN choice on validation persons")
-    best = B.FrameKNN(train_set.xy, train_set.obs, **knn_choice)
+    plain = {k: knn_choice[k] for k in ("k", "weights", "mirrored")}
+    best = B.FrameKNN(train_set.xy, train_set.obs, **plain)
     methods.append(knn_method(best, f"{best.name} — chosen on validation"))
+    if "box_weight" in knn_choice:
+        boxed = B.FrameKNN(train_set.xy, train_set.obs, boxes=train_set.box, box_weight=knn_choice["box_weight"],
+                           **plain)
+        methods.append(knn_method(boxed, f"{boxed.name} — chosen on validation"))
     comp = train_set.subset(train_set.complete())
     methods.append(knn_method(B.FrameKNN(comp.xy, comp.obs, k=10, weights="distance"),
                               "k-NN (k 10, distance, complete persons as donors)"))
@@ -426,7 +472,7 @@ def _write(doc: dict, out: Path, model_dir: Path, paper_dir: Path | None, paper_
 
 def main(args) -> int:
     from .cli import PAPER_MODEL as PAPER_DIR
-    from .cli import fit_split
+    from .cli import fit_split, total_steps
 
     t_start = time.time()
     quick = bool(getattr(args, "quick", False))
@@ -438,9 +484,10 @@ def main(args) -> int:
 
     poses, tr, te, fit, val = fit_split(args)
     train_set, test_set = poses.subset(tr), poses.subset(te)
-    benches = benches_of_test_split(test_set, S)
-    val_benches = _cap(BM.build(val, seed=args.val_seed + 1), S.val_max, S.seed)
     manifest = json.loads((model_dir / "manifest.json").read_text())
+    box = any(i["name"] == E.BOX for p in manifest["parts"] for i in p.get("inputs", []))
+    benches = benches_of_test_split(test_set, S, box)
+    val_benches = _cap(BM.build(val, seed=args.val_seed + 1, box=box), S.val_max, S.seed)
     split = D.split_record(poses, tr, te, args.split_seed)
     warnings = []
     if manifest.get("data", {}).get("split", {}).get("test_ids_sha256") not in (None, split["test_ids_sha256"]):
@@ -482,13 +529,13 @@ def main(args) -> int:
                    f"({S.threads} thread(s) per process)",
         "settings": dataclasses.asdict(S), "warnings": warnings,
         "model": {**manifest["model"], "dir": str(model_dir),
-                  "steps": manifest.get("training", {}).get("student", {}).get("config", {}).get("steps"),
+                  "steps": total_steps(manifest.get("training", {})),
                   "parts": [{k: p[k] for k in ("name", "file", "sha256")} for p in manifest["parts"]]},
         "data": {"source": Path(args.data).name, "sha256": D.sha256(args.data), "persons": len(poses),
                  "split": split, "validation_persons": len(val),
                  "benchmark_rows": {k: len(b) for k, b in benches.items()},
                  "scored_keypoints": {k: int(b.scored.sum()) for k, b in benches.items()}},
-        "labels": BM.LABEL, "ours": OURS, "knn_choice": knn_choice, "knn_validation": knn_val,
+        "labels": {k: BM.LABEL[k] for k in benches}, "ours": OURS, "knn_choice": knn_choice, "knn_validation": knn_val,
         "results": results, "paper": paper, "stage_seconds": stages.seconds,
     }
     doc["plots"] = plots(out, doc)
@@ -518,16 +565,23 @@ def compare(args) -> int:
     --against on the hidden keypoints both complete, with the paired bootstrap interval over test
     images (the same benchmarks, settings and seed as `evaluate`). For the decision between two
     finished models whose recipes were chosen on the validation persons; choosing a recipe here
-    would tune it to the test split."""
+    would tune it to the test split; `--on validation` reads the validation persons instead (the
+    benchmarks `validate` builds), for that choice."""
     from .cli import fit_split
 
     S = QUICK if args.quick else FULL
-    poses, tr, te, _, _ = fit_split(args)
-    benches = benches_of_test_split(poses.subset(te), S)
+    poses, tr, te, _, val = fit_split(args)
     a, b = (model_method(str(d), Path(d)) for d in (args.model, args.against))
+    box = a.uses_box or b.uses_box
+    if getattr(args, "on", "test") == "validation":
+        benches = _cap(BM.build(val, seed=args.val_seed + 1, box=box), S.test_max, S.seed)
+    else:
+        benches = benches_of_test_split(poses.subset(te), S, box)
     rows = paired(a, b, benches, S)
-    doc = {"model": a.info, "against": b.info, "quick": bool(args.quick), "kinds": rows}
-    head = f"{a.info['manifest']} ({a.info['version']}) / {b.info['manifest']} ({b.info['version']})"
+    on = getattr(args, "on", "test")
+    doc = {"model": a.info, "against": b.info, "quick": bool(args.quick), "on": on, "kinds": rows}
+    head = f"{a.info['manifest']} ({a.info['version']}) / {b.info['manifest']} ({b.info['version']}), " + \
+        ("the validation persons" if on == "validation" else "the test split")
     lines = [f"| benchmark | keypoints | {a.info['version']} | {b.info['version']} | ratio [95 % interval] |",
              "|---|---:|---:|---:|---|"]
     for kind, r in rows.items():
@@ -633,9 +687,12 @@ def _headline(doc: dict, name: str) -> list[str]:
     res, labels = doc["results"], doc["labels"]
     kinds, ours = list(labels), res[name]["kinds"]
     header = ["method"] + [labels[k] for k in kinds]
-    rows = [[n] + [_f(r["kinds"][k]["mean_err"]) + ("" if r["kinds"][k]["share_of_scored"] >= 0.99 else
-                                                   f" ({_pct(r['kinds'][k]['share_of_scored'])} filled)")
-                   for k in kinds] for n, r in res.items()]
+    def cell(e):
+        if not e["share_of_scored"]:
+            return "—"  # not run there (a box-only method on a benchmark without boxes)
+        return _f(e["mean_err"]) + ("" if e["share_of_scored"] >= 0.99 else f" ({_pct(e['share_of_scored'])} filled)")
+
+    rows = [[n] + [cell(r["kinds"][k]) for k in kinds] for n, r in res.items()]
     L = ["## Headline", "", table(header, rows), ""]
     L += [f"### {name} / other method (95 % interval)", ""]
     L += [table(header, [[n] + [_ratio(r["kinds"][k]["vs"].get(name)) for k in kinds]
@@ -646,9 +703,10 @@ def _headline(doc: dict, name: str) -> list[str]:
     L += ["", f"Coverage of {name} (share of hidden keypoints it completes): " +
           ", ".join(f"{labels[k]} {_pct(ours[k]['coverage'])}" for k in kinds) + ".", ""]
     L += ["### Per part (mean error; head = nose, eyes, ears)", ""]
-    L += [table(["method"] + [f"{labels[k]} {p}" for k in ("occluded", "real") for p in ("head", "body")],
+    part_kinds = [k for k in ("occluded", "occluded_box", "real") if k in labels]
+    L += [table(["method"] + [f"{labels[k]} {p}" for k in part_kinds for p in ("head", "body")],
                 [[n] + [_f(r["kinds"][k]["parts"][p]["mean_err"])
-                        for k in ("occluded", "real") for p in ("head", "body")]
+                        for k in part_kinds for p in ("head", "body")]
                  for n, r in res.items()]), ""]
     L += ["### PCK@0.1", "", table(header, [[n] + [_pct(r["kinds"][k]["pck@0.1"]) for k in kinds]
                                              for n, r in res.items()]), ""]
@@ -674,8 +732,14 @@ def _baselines(doc: dict) -> list[str]:
     L = ["## Baselines", "",
          f"- k-NN chosen on validation persons: k {kc['k']}, {kc['weights']} weights, mirrored donors "
          f"{'yes' if kc['mirrored'] else 'no'} (lowest mean error over the five benchmarks). Validation scores:", ""]
-    L += [table(["variant"] + [labels[k] for k in labels],
-                [[n] + [_f(v["kinds"][k]) for k in labels] for n, v in doc["knn_validation"].items()]), ""]
+    plain = [k for k in labels if k not in BM.BOX_KINDS]
+    L += [table(["variant"] + [labels[k] for k in plain],
+                [[n] + [_f(v["kinds"].get(k)) for k in plain] for n, v in doc["knn_validation"].items()]), ""]
+    if "box_weight" in kc:
+        L += [f"- The k-NN given the person's box (real occlusions with the box): the same k-NN, its squared "
+              f"distance plus the box weight times that of the two box corners (each box normalized in its "
+              f"pose's frame); weight {kc['box_weight']:g} chosen on the validation persons from " +
+              ", ".join(f"{w} ({_f(v)})" for w, v in kc["box_weight_validation"].items()) + ".", ""]
     L += ["- Training budgets (optimisation steps where there are any; fit time: wall seconds of one "
           "single-threaded process while the run's three processes share the machine's cores, so up to ~1.5× "
           "the same fit alone):", ""]

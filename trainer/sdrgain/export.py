@@ -19,6 +19,7 @@ from .model import MLP, ColumnScale, Folded, Served
 
 OPSET = 17
 INPUTS = ("values", "mask")
+BOX = "box"  # optional third input: the person box row (CONTRACT.md section 5, transforms.box_rows)
 OUTPUT = "imputed"
 RADIUS = "radius"  # optional second output: uncertainty radii per level (CONTRACT.md section 5)
 SCHEMA_VERSION = 2
@@ -44,14 +45,19 @@ def export_onnx(served: Served, d: int, path: Path) -> None:
 
 
 def export_whole(module, d: int, path: Path) -> None:
-    """A whole-pose model (wholepose.Exported): outputs imputed [N, d] and radius [N, L·n]."""
+    """A whole-pose model (wholepose.Exported): outputs imputed [N, d] and radius [N, L·n];
+    inputs values and mask, and box when the module takes one."""
     example = (torch.rand(4, d), (torch.rand(4, d) > 0.3).float())
+    inputs = list(INPUTS)
+    if module.takes_box:
+        example += (torch.rand(4, T.BOX_WIDTH),)
+        inputs.append(BOX)
     path.parent.mkdir(parents=True, exist_ok=True)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         torch.onnx.export(
-            module.eval(), example, str(path), input_names=list(INPUTS), output_names=[OUTPUT, RADIUS],
-            dynamic_axes={n: {0: "N"} for n in (*INPUTS, OUTPUT, RADIUS)}, opset_version=OPSET, dynamo=False,
+            module.eval(), example, str(path), input_names=inputs, output_names=[OUTPUT, RADIUS],
+            dynamic_axes={n: {0: "N"} for n in (*inputs, OUTPUT, RADIUS)}, opset_version=OPSET, dynamo=False,
         )
     model = onnx.load(str(path))
     onnx.checker.check_model(model)
@@ -66,9 +72,17 @@ def parity_whole(module, path: Path, d: int, n: int = 2048, seed: int = 0) -> fl
     mask = (rng.random((n, d)) > 0.3).astype(np.float32)
     half = d // 2
     mask[:, half:] = mask[:, :half]  # x and y of a keypoint together, as the pipeline sends them
+    feed = {"values": values, "mask": mask}
+    args = [torch.from_numpy(values), torch.from_numpy(mask)]
+    if module.takes_box:
+        box = rng.random((n, T.BOX_WIDTH)).astype(np.float32)
+        box[:, 4] = 1.0
+        box[::3] = 0.0  # no box
+        feed[BOX] = box
+        args.append(torch.from_numpy(box))
     with torch.no_grad():
-        want = [t.numpy() for t in module(torch.from_numpy(values), torch.from_numpy(mask))]
-    got = session(path).run([OUTPUT, RADIUS], {"values": values, "mask": mask})
+        want = [t.numpy() for t in module(*args)]
+    got = session(path).run([OUTPUT, RADIUS], feed)
     return float(max(np.abs(g - w).max() for g, w in zip(got, want)))
 
 
@@ -84,11 +98,16 @@ def ort_runner(path: Path):
     graph has the radius output."""
     sess = session(path)
     names = [o.name for o in sess.get_outputs()]
+    takes_box = BOX in [i.name for i in sess.get_inputs()]
     if RADIUS in names:
-        def run_both(values: np.ndarray, mask: np.ndarray):
-            imputed, radius = sess.run([OUTPUT, RADIUS], {"values": values, "mask": mask})
+        def run_both(values: np.ndarray, mask: np.ndarray, box: np.ndarray | None = None):
+            feed = {"values": values, "mask": mask}
+            if takes_box:
+                feed[BOX] = np.zeros((len(values), T.BOX_WIDTH), np.float32) if box is None else box
+            imputed, radius = sess.run([OUTPUT, RADIUS], feed)
             return imputed, radius
 
+        run_both.takes_box = takes_box
         return run_both
 
     def run(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -147,14 +166,15 @@ def reexport(model_dir: Path) -> dict[str, float]:
     return diffs
 
 
-def tensor_spec(d: int, radius_levels: int = 0) -> dict:
+def tensor_spec(d: int, radius_levels: int = 0, box: bool = False) -> dict:
     spec = lambda name, w: {"name": name, "dtype": "float32", "shape": [None, w]}  # noqa: E731
     outputs = [spec(OUTPUT, d)] + ([spec(RADIUS, radius_levels * (d // 2))] if radius_levels else [])
-    return {"inputs": [spec(n, d) for n in INPUTS], "outputs": outputs}
+    inputs = [spec(n, d) for n in INPUTS] + ([spec(BOX, T.BOX_WIDTH)] if box else [])
+    return {"inputs": inputs, "outputs": outputs}
 
 
 def part_entry(p: T.PartParams, file: Path, network: dict, extra: dict | None = None,
-               radius_levels: tuple[float, ...] = ()) -> dict:
+               radius_levels: tuple[float, ...] = (), box: bool = False) -> dict:
     """A manifest part (CONTRACT.md section 7): the contract constants, the file and its
     tensors; `radius_levels` when the graph has the radius output."""
     entry = {
@@ -167,7 +187,7 @@ def part_entry(p: T.PartParams, file: Path, network: dict, extra: dict | None = 
         "min_extent_px": p.min_extent_px,
         "file": file.name,
         "sha256": sha256(file),
-        **tensor_spec(p.d, len(radius_levels)),
+        **tensor_spec(p.d, len(radius_levels), box),
         "network": network,
     }
     if radius_levels:

@@ -23,8 +23,9 @@ def _floats(a) -> list:
 
 
 def build_cases(xy: np.ndarray, labelled: np.ndarray, patterns: np.ndarray, n: int, seed: int = 0):
-    """(xy, observed) for n cases: complete and incomplete real poses under every mask kind,
-    plus edge cases (missing anchors, too few observed, degenerate extent, nothing missing)."""
+    """(xy, observed, person index) for n cases: complete and incomplete real poses under every
+    mask kind, plus edge cases (missing anchors, too few observed, degenerate extent, nothing
+    missing)."""
     rng = np.random.default_rng(seed)
     pick = rng.choice(len(xy), size=n, replace=len(xy) < n)
     xy, labelled = xy[pick].copy(), labelled[pick].copy()
@@ -72,17 +73,24 @@ def build_cases(xy: np.ndarray, labelled: np.ndarray, patterns: np.ndarray, n: i
              head_alone, head_hidden]
     for i, edge in enumerate(edges[:n]):
         edge(i)
-    return xy, obs
+    return xy, obs, pick
 
 
 def write(model_dir: Path, out: Path, xy: np.ndarray, labelled: np.ndarray, patterns: np.ndarray,
-          n: int = 300, seed: int = 0) -> int:
+          n: int = 300, seed: int = 0, box: np.ndarray | None = None) -> int:
+    """For a model that takes a box (and `box`, the persons' boxes [P, 4]), two cases in three
+    carry their person's box (`bbox`) and every part its `box` input row."""
     manifest_path = model_dir / "manifest.json"
     manifest = json.loads(manifest_path.read_text())
     parts = load_parts(manifest)
     runners = {p["name"]: ort_runner(model_dir / p["file"]) for p in manifest["parts"]}
-    cxy, cobs = build_cases(xy, labelled, patterns, n, seed)
-    result = PL.complete(cxy, cobs, runners, parts)
+    cxy, cobs, pick = build_cases(xy, labelled, patterns, n, seed)
+    takes_box = any(getattr(r, "takes_box", False) for r in runners.values())
+    cbox = None
+    if takes_box and box is not None:
+        cbox = np.asarray(box, np.float64)[pick].copy()
+        cbox[::3] = np.nan  # every third case without a box
+    result = PL.complete(cxy, cobs, runners, parts, box=cbox)
     cases = []
     for i in range(n):
         kps = []
@@ -109,10 +117,14 @@ def write(model_dir: Path, out: Path, xy: np.ndarray, labelled: np.ndarray, patt
             }
             if r.radius is not None:
                 case_parts[name]["model_radius"] = _floats(r.radius[i]) if status == T.OK else None
+            if r.box is not None and status == T.OK:
+                case_parts[name]["box"] = _floats(r.box[i])
         completed = [[float(result.xy[i, j, 0]), float(result.xy[i, j, 1])] if result.observed[i, j] else None
                      for j in range(18)]
         case = {"id": i, "layout": "openpose18", "min_confidence": 0.0, "keypoints": kps,
                 "parts": case_parts, "completed": completed, "imputed": [bool(v) for v in result.imputed[i]]}
+        if cbox is not None and np.isfinite(cbox[i]).all():
+            case["bbox"] = _floats(cbox[i])
         if result.radius is not None:
             case["radius"] = [_floats(result.radius[i, j]) if result.imputed[i, j] else None for j in range(18)]
         cases.append(case)

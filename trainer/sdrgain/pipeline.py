@@ -3,7 +3,8 @@
 A *runner* maps (values float32 [N, d], mask float32 [N, d]) -> float32 [N, d], or to a pair
 (imputed [N, d], radius [N, L·n]) for a model with an uncertainty output (L radius levels, in
 normalized units); it is a PyTorch module in evaluation and an onnxruntime session for the
-fixtures, so both go through the same code.
+fixtures, so both go through the same code. A runner whose `takes_box` attribute is true is
+also given the part's `box` input (float32 [N, 5], transforms.box_rows) as a third argument.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ class PartResult:
     normalized: np.ndarray  # [N, d]
     output: np.ndarray | None  # [N, d] model output (float32), rows where status != OK are NaN
     radius: np.ndarray | None = None  # [N, L·n] model radius output (float32), the same rows
+    box: np.ndarray | None = None  # [N, 5] the `box` input (float64), for a runner that takes it
 
 
 @dataclass
@@ -38,7 +40,9 @@ class Completion:
 
 
 def complete(xy: np.ndarray, obs: np.ndarray, runners: dict[str, Runner],
-             parts: dict[str, T.PartParams], mode: str = "observed") -> Completion:
+             parts: dict[str, T.PartParams], mode: str = "observed", box: np.ndarray | None = None) -> Completion:
+    """box: [N, 4] person boxes [x_min, y_min, x_max, y_max] (a NaN row: none), or None; only
+    runners that take a box see it."""
     xy = np.asarray(xy, dtype=np.float64)
     obs = np.asarray(obs, dtype=bool)
     out_xy = np.where(obs[..., None], xy, 0.0)
@@ -50,9 +54,14 @@ def complete(xy: np.ndarray, obs: np.ndarray, runners: dict[str, Runner],
         pxy, pobs = xy[:, cols], obs[:, cols]
         normalized, mask, frame, rotated = T.forward(pxy, pobs, p, mode)
         rows = np.flatnonzero(frame.status == T.OK)
-        output = part_radius = None
+        output = part_radius = box_in = None
+        run = runners[name]
+        extra = ()
+        if getattr(run, "takes_box", False):
+            box_in = T.box_rows(None if box is None else box, frame)
+            extra = (box_in[rows].astype(np.float32),)
         if len(rows):
-            raw = runners[name](normalized[rows].astype(np.float32), mask[rows].astype(np.float32))
+            raw = run(normalized[rows].astype(np.float32), mask[rows].astype(np.float32), *extra)
             if isinstance(raw, tuple):
                 raw, rad = raw
                 part_radius = np.full((len(xy), rad.shape[1]), np.nan, dtype=np.float32)
@@ -72,5 +81,5 @@ def complete(xy: np.ndarray, obs: np.ndarray, runners: dict[str, Runner],
                     radius = np.full(obs.shape + (levels,), np.nan)
                 px = part_radius[rows].reshape(len(rows), levels, p.n).transpose(0, 2, 1) * sub.scale[:, :1, None]
                 radius[at] = np.where(filled[..., None], px, radius[at])
-        results[name] = PartResult(frame, rotated, mask, normalized, output, part_radius)
+        results[name] = PartResult(frame, rotated, mask, normalized, output, part_radius, box_in)
     return Completion(out_xy, imputed, obs | imputed, results, radius)

@@ -184,6 +184,24 @@ def normalize_with(xy: np.ndarray, frame: Frame) -> np.ndarray:
     return reduce((rxy - frame.origin[:, None, :]) / frame.scale[:, None, :])
 
 
+BOX_WIDTH = 5  # a model's optional `box` input per row (CONTRACT.md section 5)
+
+
+def box_rows(box: np.ndarray | None, frame: Frame) -> np.ndarray:
+    """The `box` input [N, 5] of a part: the person box [x_min, y_min, x_max, y_max] (pixels;
+    a row of NaN, or `box` None: no box) with its two corners through the keypoints' own
+    rotation and normalization (`frame`), as [x_min', y_min', x_max', y_max', 1]; zeros where
+    there is no box."""
+    n = len(frame.theta)
+    if box is None:
+        return np.zeros((n, BOX_WIDTH))
+    box = np.asarray(box, dtype=np.float64)
+    has = np.isfinite(box).all(axis=1)
+    corners = normalize_with(np.nan_to_num(box).reshape(n, 2, 2), frame)  # [x0, x1, y0, y1]
+    rows = np.concatenate([corners[:, [0, 2, 1, 3]], np.ones((n, 1))], axis=1)
+    return np.where(has[:, None], rows, 0.0)
+
+
 def inverse(values: np.ndarray, frame: Frame) -> np.ndarray:
     """Normalized vector [N, d] -> image coordinates [N, n, 2] (every keypoint)."""
     rxy = expand(values) * frame.scale[:, None, :] + frame.origin[:, None, :]

@@ -102,23 +102,23 @@ def main_whole(args) -> int:
 
     t0 = time.time()
     _, _, _, fit, val = fit_split(args)
-    benches = BM.build(val, seed=args.val_seed + 1, repeat=args.repeat)
+    tcfg, scfg = whole_config(args, "teacher_"), whole_config(args)
+    benches = BM.build(val, seed=args.val_seed + 1, repeat=args.repeat, box=scfg.box)
     print(f"validate: {len(fit)} fit persons, {len(val)} validation persons; rows per benchmark: " +
           ", ".join(f"{k} {len(b)}" for k, b in benches.items()), file=sys.stderr)
-    tcfg, scfg = whole_config(args, "teacher_"), whole_config(args)
     student, records = train_whole(fit, tcfg, scfg, args.quiet)
     part = W.part_of(scfg)
     factors, coverage = W.calibration_factors(student, benches, args.mirror_average, part)
     module = W.Exported(student, factors, args.mirror_average)
     rows = {"whole-pose (this configuration)": {}}
     for kind, b in benches.items():
-        c = W.complete_with(module, b.xy, b.observed, part)
+        c = W.complete_with(module, b.xy, b.observed, part, b.box)
         rows["whole-pose (this configuration)"][kind] = BM.summary(BM.errors(c.xy, b), b.scored & c.imputed)["mean_err"]
-    knn = knn_scores(fit, benches) if args.baselines else {}
+    knn = knn_scores(fit, {k: b for k, b in benches.items() if b.box is None}) if args.baselines else {}
     for name, r in knn.items():
         rows[name] = r["kinds"]
-    header = ["method"] + [BM.LABEL[k] for k in BM.KINDS]
-    print(EV.table(header, [[n] + [EV._f(r[k]) for k in BM.KINDS] for n, r in rows.items()]))
+    header = ["method"] + [BM.LABEL[k] for k in benches]
+    print(EV.table(header, [[n] + [EV._f(r.get(k)) for k in benches] for n, r in rows.items()]))
     if knn:
         ours = rows["whole-pose (this configuration)"]
         best = {k: min(r["kinds"][k] for r in knn.values()) for k in BM.KINDS}
@@ -145,13 +145,22 @@ def ablation_table(directory) -> str:
         raise SystemExit(f"no validate --json files in {directory}")
     base = runs.get("base")
     ours = "whole-pose (this configuration)"
-    header = ["run"] + [BM.LABEL[k] for k in BM.KINDS] + ["train s"]
+    # a run with a box input also has the real occlusions given the box: its ratio is to the
+    # base's real occlusions (the base has no box)
+    kinds = BM.KINDS + tuple(k for k in BM.BOX_KINDS if any(k in r["scores"][ours] for r in runs.values()))
+    header = ["run"] + [BM.LABEL[k] for k in kinds] + ["train s"]
     rows = []
     for name, r in sorted(runs.items(), key=lambda t: (t[0] != "base", t[0])):
         sc = r["scores"][ours]
-        rel = [f"{sc[k]:.4f}" + (f" ({sc[k] / base['scores'][ours][k]:.3f})" if base and name != "base" else "")
-               for k in BM.KINDS]
-        rows.append([name] + rel + [f"{sum(r['train_seconds'].values()):.0f}"])
+        ref = base["scores"][ours] if base else {}
+
+        def cell(k):
+            if k not in sc:
+                return "—"
+            against = ref.get(k, ref.get("occluded") if k in BM.BOX_KINDS else None)
+            return f"{sc[k]:.4f}" + (f" ({sc[k] / against:.3f})" if against and name != "base" else "")
+
+        rows.append([name] + [cell(k) for k in kinds] + [f"{sum(r['train_seconds'].values()):.0f}"])
     out = [EV.table(header, rows)]
     if base and base.get("knn"):
         out += ["", EV.table(["k-NN variant (validation)"] + [BM.LABEL[k] for k in BM.KINDS],

@@ -15,7 +15,11 @@ validation split, see MODEL_CARD.md):
 - an uncertainty head: the scale b of the distance error (Gamma(2, b) likelihood, the point
   estimate detached), turned into radii that hold the truth with 50 % and 90 % probability by
   split-conformal factors measured on validation persons (`calibrate`).
-- optionally a wide teacher distilled into a narrow student that fits the serving budget.
+- optionally a wide teacher distilled into a narrow student that fits the serving budget;
+- optionally the person's box (what every detector gives with a pose) as a fifth input row:
+  given with the real-occlusion rows only (COCO draws it around the visible person, as a
+  detector does), so the network learns where hidden keypoints lie against the visible extent;
+  every other row, and some of those, go without it, so the model works without a box too.
 GAIN's discriminator and hint are not used: the ablation (`validate`) measures them.
 """
 
@@ -24,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -70,6 +75,14 @@ class WholeConfig:
     distill: float = 0.0  # > 0: weight of the teacher's targets (every missing keypoint)
     bf16: bool = field(default_factory=native_bf16)  # bfloat16 autocast of the matrix products
     rotate: bool = True  # rotation about the shoulders (the paper's); False: the image's own axes
+    box: bool = False  # the person's box as an input (the ONNX `box` input, CONTRACT section 5)
+    box_share: float = 0.5  # with `box`: share of the real-occlusion rows given their box (the rest: none)
+    # with `box` and box_steps > 0 (the shipped recipe): `steps` without the box rows, then
+    # `box_steps` more with them from that network (its box columns starting at zero), at peak
+    # learning rate box_lr; the network without a box stays as it was (validation persons)
+    box_steps: int = 0
+    box_lr: float = 1e-3
+    init: str = ""  # a model directory whose network starts this one (a fine-tune); "": random weights
     seed: int = 0
     threads: int = 1
 
@@ -95,6 +108,14 @@ def mirror(xy: np.ndarray, flags: list[np.ndarray], rows: np.ndarray):
     return xy, flags
 
 
+def mirror_box(box: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """[N, 4] boxes [x_min, y_min, x_max, y_max] with the selected rows mirrored as `mirror`
+    mirrors their poses (x -> -x, so x_min and x_max trade places)."""
+    box = np.asarray(box, np.float64).copy()
+    box[rows] = box[rows][:, [2, 1, 0, 3]] * np.array([-1.0, 1.0, -1.0, 1.0])
+    return box
+
+
 def diagonal(xy: np.ndarray, labelled: np.ndarray) -> np.ndarray:
     """[N] bbox diagonal of the labelled keypoints (0 with fewer than one labelled)."""
     lo = np.where(labelled[..., None], xy, np.inf).min(axis=1)
@@ -105,21 +126,28 @@ def diagonal(xy: np.ndarray, labelled: np.ndarray) -> np.ndarray:
 
 
 class Sampler:
-    """Endless training rows: (values, mask, truth, target flags, weight) as float32 tensors.
+    """Endless training rows: (values, mask, truth, target flags, weight, box) as float32 tensors.
 
     A row is one labelled person (mirrored with probability `flip`) with an input mask of one
     of TRAIN_KINDS: `occluded` observes exactly its visible (v = 2) keypoints; the others hide
     labelled keypoints at random, the two legs, one arm, or another person's labelled pattern.
     The neck follows the shoulders (masks.neck_rule). Targets are the hidden labelled keypoints;
     the weight k / diagonal turns a normalized distance into the evaluation's pixel metric.
+    With `cfg.box`, a `box_share` of the real-occlusion rows (`occluded` rows of persons with
+    v = 1 keypoints) get their person box ([N, 4] `box`, jittered like the keypoints) as the
+    `box` input; every other row gets the zeros of "no box".
     """
 
-    def __init__(self, xy, labelled, visible, cfg: WholeConfig, part: T.PartParams = WHOLE, chunk: int = 65536):
+    def __init__(self, xy, labelled, visible, cfg: WholeConfig, part: T.PartParams = WHOLE, chunk: int = 65536,
+                 box=None):
         xy, labelled = np.asarray(xy, np.float64), np.asarray(labelled, bool)
         visible = labelled if visible is None else np.asarray(visible, bool)
+        if cfg.box and box is None:
+            raise ValueError("a model with a box input needs the persons' boxes (COCO bbox)")
         diag = diagonal(xy, labelled)
         keep = (labelled.sum(1) >= cfg.min_labelled) & (diag > 1.0)
         self.xy, self.lab, self.vis, self.diag = xy[keep], labelled[keep], visible[keep], diag[keep]
+        self.box = np.asarray(box, np.float64)[keep] if cfg.box else None
         self.has_occluded = (self.lab & ~self.vis).any(1)
         self.patterns = M.real_patterns(self.lab)
         if len(self.patterns) == 0:  # trained on complete persons only: the others' shapes
@@ -149,7 +177,8 @@ class Sampler:
     def refill(self):
         cfg, rng, n = self.cfg, self.rng, self.chunk
         pick = rng.integers(0, len(self.xy), n)
-        xy, (lab, vis) = mirror(self.xy[pick], [self.lab[pick], self.vis[pick]], rng.random(n) < cfg.flip)
+        flip = rng.random(n) < cfg.flip
+        xy, (lab, vis) = mirror(self.xy[pick], [self.lab[pick], self.vis[pick]], flip)
         has = self.has_occluded[pick]
         diag = self.diag[pick]
         kinds = [k for k, w in cfg.mix.items() if w > 0]
@@ -166,6 +195,15 @@ class Sampler:
         if cfg.jitter > 0:
             seen = xy + rng.normal(0.0, 1.0, xy.shape) * (cfg.jitter * diag)[:, None, None]
         values, mask, frame, _ = T.forward(seen, obs, self.part, "observed")
+        if self.box is not None:
+            box = mirror_box(self.box[pick], flip)
+            if cfg.jitter > 0:
+                box = box + rng.normal(0.0, 1.0, box.shape) * (cfg.jitter * diag)[:, None]
+            kind_of = np.array(kinds)[which]
+            given = (kind_of == "occluded") & has & (rng.random(n) < cfg.box_share)
+            box_in = T.box_rows(np.where(given[:, None], box, np.nan), frame)
+        else:
+            box_in = np.zeros((n, T.BOX_WIDTH))
         truth = T.normalize_with(xy, frame)
         keep = (frame.status == T.OK) & target.any(1)
         weight = frame.scale[:, 0] / diag
@@ -173,7 +211,7 @@ class Sampler:
         def f32(a):
             return torch.from_numpy(np.ascontiguousarray(a[keep], dtype=np.float32))
 
-        self.buf = (f32(values), f32(mask), f32(truth), f32(target), f32(weight))
+        self.buf = (f32(values), f32(mask), f32(truth), f32(target), f32(weight), f32(box_in))
         self.pos = 0
 
     def batch(self, size: int):
@@ -185,20 +223,24 @@ class Sampler:
 
 
 class PoseNet(nn.Module):
-    """[values·mask, mask] (2d) -> hidden ReLU layers -> (imputed [N, d], log scale [N, n]).
+    """[values·mask, mask (, box)] (2d, + 5) -> hidden ReLU layers -> (imputed [N, d], log scale [N, n]).
 
     Linear output in the contract's normalized space; the log scale is that of the distance
-    error of each keypoint (the uncertainty head)."""
+    error of each keypoint (the uncertainty head). With `box`, the part's `box` input row
+    (transforms.box_rows; zeros: no box) is part of the input."""
 
-    def __init__(self, hidden: int = 256, layers: int = 3, residual: bool = False, d: int = 36):
+    def __init__(self, hidden: int = 256, layers: int = 3, residual: bool = False, d: int = 36, box: bool = False):
         super().__init__()
-        self.d, self.residual = d, residual
-        self.inp = nn.Linear(2 * d, hidden)
+        self.d, self.residual, self.box = d, residual, box
+        self.inp = nn.Linear(2 * d + (T.BOX_WIDTH if box else 0), hidden)
         self.hid = nn.ModuleList(nn.Linear(hidden, hidden) for _ in range(layers - 1))
         self.out = nn.Linear(hidden, d + d // 2)
 
-    def forward(self, values: torch.Tensor, mask: torch.Tensor):
-        h = torch.relu(self.inp(torch.cat([values * mask, mask], dim=1)))
+    def forward(self, values: torch.Tensor, mask: torch.Tensor, box: torch.Tensor | None = None):
+        x = [values * mask, mask]
+        if self.box:
+            x.append(box if box is not None else torch.zeros(len(values), T.BOX_WIDTH, dtype=values.dtype))
+        h = torch.relu(self.inp(torch.cat(x, dim=1)))
         for lin in self.hid:
             h = h + torch.relu(lin(h)) if self.residual else torch.relu(lin(h))
         o = self.out(h)
@@ -225,6 +267,32 @@ class Discriminator(nn.Module):
         return self.net(torch.cat([x, hint], dim=1))
 
 
+def onnx_state(model_dir: str | Path) -> dict:
+    """The network weights of a whole-pose model directory (its pose.onnx initializers)."""
+    import onnx
+    from onnx import numpy_helper
+
+    graph = onnx.load(str(Path(model_dir) / "pose.onnx")).graph
+    return {i.name[len("net."):]: torch.from_numpy(numpy_helper.to_array(i).copy())
+            for i in graph.initializer if i.name.startswith("net.")}
+
+
+def load_initial(net: PoseNet, state: dict, source: str = "the initial network") -> None:
+    """Starts `net` from another network's weights (`state`). A net with a box input started
+    from one without gets zero weights on the box columns, so it begins as exactly that
+    network, box or not."""
+    state = dict(state)
+    w = state.get("inp.weight")
+    if w is not None and w.shape[1] < net.inp.in_features:
+        state["inp.weight"] = torch.cat([w, torch.zeros(w.shape[0], net.inp.in_features - w.shape[1])], dim=1)
+    try:
+        missing = net.load_state_dict(state, strict=False)
+    except RuntimeError as e:  # a tensor of another shape
+        raise ValueError(f"{source} does not fit this configuration: {e}") from e
+    if missing.missing_keys or missing.unexpected_keys:
+        raise ValueError(f"{source} does not fit this configuration ({missing})")
+
+
 def one_cycle(step: int, steps: int, final_div: float, warm: float = 0.05) -> float:
     """Learning-rate factor: linear warm-up from 1/25 over the first `warm` share of the steps,
     then cosine down to 1/final_div (the one-cycle shape, defined for any number of steps)."""
@@ -236,12 +304,18 @@ def one_cycle(step: int, steps: int, final_div: float, warm: float = 0.05) -> fl
     return end + (1 - end) * 0.5 * (1 + np.cos(np.pi * min(t, 1.0)))
 
 
-def train(sampler: Sampler, cfg: WholeConfig, teacher: PoseNet | None = None, log=None, log_every: int = 1000):
-    """Trains a PoseNet; returns (net in eval mode, record with config, history and seconds)."""
+def train(sampler: Sampler, cfg: WholeConfig, teacher: PoseNet | None = None, log=None, log_every: int = 1000,
+          start: PoseNet | None = None):
+    """Trains a PoseNet (from `start`'s weights, or cfg.init's, when given); returns (net in eval
+    mode, record with config, history and seconds)."""
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     d = 2 * sampler.part.n
-    net = PoseNet(cfg.hidden, cfg.layers, cfg.residual, d)
+    net = PoseNet(cfg.hidden, cfg.layers, cfg.residual, d, cfg.box)
+    if start is not None:
+        load_initial(net, start.state_dict())
+    elif cfg.init:
+        load_initial(net, onnx_state(cfg.init), cfg.init)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: one_cycle(step, cfg.steps, cfg.final_div))
     disc = opt_d = None
@@ -253,9 +327,9 @@ def train(sampler: Sampler, cfg: WholeConfig, teacher: PoseNet | None = None, lo
     history, run, t0 = [], None, time.time()
     bce = nn.functional.binary_cross_entropy_with_logits
     for step in range(cfg.steps):
-        values, mask, truth, target, weight = sampler.batch(cfg.batch_size)
+        values, mask, truth, target, weight, box = sampler.batch(cfg.batch_size)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-            pred, log_b = net(values, mask)
+            pred, log_b = net(values, mask, box)
         pred, log_b = pred.float(), log_b.float()
         dist = distances(pred, truth)
         n_target = target.sum().clamp_min(1.0)
@@ -263,7 +337,7 @@ def train(sampler: Sampler, cfg: WholeConfig, teacher: PoseNet | None = None, lo
         loss = loss_point
         if teacher is not None and cfg.distill > 0:
             with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-                t_pred, _ = teacher(values, mask)
+                t_pred, _ = teacher(values, mask, box)
             missing = 1.0 - mask[:, : d // 2]
             loss = loss + cfg.distill * (distances(pred, t_pred.float()) * missing * weight[:, None]).sum() / \
                 missing.sum().clamp_min(1.0)
@@ -296,13 +370,17 @@ def train(sampler: Sampler, cfg: WholeConfig, teacher: PoseNet | None = None, lo
                  "training_persons": len(sampler)}
 
 
-def predict(net: PoseNet, values: np.ndarray, mask: np.ndarray, batch: int = 8192):
-    """(imputed [N, d], scale b [N, n]) in normalized units, float64, without autocast."""
+def predict(net: PoseNet, values: np.ndarray, mask: np.ndarray, batch: int = 8192, box: np.ndarray | None = None):
+    """(imputed [N, d], scale b [N, n]) in normalized units, float64, without autocast (box:
+    the `box` input rows, None: no box)."""
     outs, scales = [], []
+
+    def t(a, i):
+        return None if a is None else torch.from_numpy(np.ascontiguousarray(a[i:i + batch], np.float32))
+
     with torch.no_grad():
         for i in range(0, len(values), batch):
-            p, lb = net(torch.from_numpy(np.ascontiguousarray(values[i:i + batch], np.float32)),
-                        torch.from_numpy(np.ascontiguousarray(mask[i:i + batch], np.float32)))
+            p, lb = net(t(values, i), t(mask, i), t(box, i))
             outs.append(p.double().numpy())
             scales.append(np.exp(lb.double().numpy()))
     d = 2 * net.d // 2
@@ -316,7 +394,8 @@ class Exported(nn.Module):
     (imputed [N, d], radius [N, len(levels)·n]): the point estimate and, per level, the radius
     (normalized units) that holds the true keypoint with that probability, b times the
     calibrated factor of the keypoint. With `mirror_average` the net also runs on the mirrored
-    pose (x -> 1 - x in normalized space, left/right swapped) and the two answers are averaged."""
+    pose (x -> 1 - x in normalized space, left/right swapped) and the two answers are averaged.
+    A net with a box input takes (values, mask, box)."""
 
     def __init__(self, net: PoseNet, factors: np.ndarray, mirror_average: bool = False):
         super().__init__()
@@ -332,19 +411,30 @@ class Exported(nn.Module):
         flip = torch.cat([-torch.ones(n), torch.ones(n)])
         self.register_buffer("flip_mul", flip)
         self.register_buffer("flip_add", torch.cat([torch.ones(n), torch.zeros(n)]))
+        # the mirrored box row: x_min' = 1 - x_max, x_max' = 1 - x_min where there is a box
+        self.register_buffer("box_mul", torch.tensor([-1.0, 1.0, -1.0, 1.0, 1.0]))
+        self.register_buffer("box_add", torch.tensor([1.0, 0.0, 1.0, 0.0, 0.0]))
 
-    def forward(self, values: torch.Tensor, mask: torch.Tensor):
+    @property
+    def takes_box(self) -> bool:
+        return self.net.box
+
+    def forward(self, values: torch.Tensor, mask: torch.Tensor, box: torch.Tensor | None = None):
         if self.mirror_average:
             mv = values[:, self.perm_d] * self.flip_mul + self.flip_add
             mm = mask[:, self.perm_d]
-            pred2, lb2 = self.net(torch.cat([values, mv], 0), torch.cat([mask, mm], 0))
+            boxes = None
+            if self.net.box:
+                mb = box[:, [2, 1, 0, 3, 4]] * self.box_mul + self.box_add * box[:, 4:5]
+                boxes = torch.cat([box, mb], 0)
+            pred2, lb2 = self.net(torch.cat([values, mv], 0), torch.cat([mask, mm], 0), boxes)
             nrows = values.shape[0]
             p1, p2 = pred2[:nrows], pred2[nrows:]
             p2 = (p2 * self.flip_mul + self.flip_add)[:, self.perm_d]
             pred = 0.5 * (p1 + p2)
             b = 0.5 * (torch.exp(lb2[:nrows]) + torch.exp(lb2[nrows:])[:, self.perm_n])
         else:
-            pred, lb = self.net(values, mask)
+            pred, lb = self.net(values, mask, box)
             b = torch.exp(lb)
         radius = b.repeat(1, self.levels) * self.factors
         return pred, radius
@@ -353,11 +443,13 @@ class Exported(nn.Module):
 def exported_runner(module: Exported):
     """pipeline runner over the exported module in PyTorch: (imputed, radius)."""
 
-    def run(values: np.ndarray, mask: np.ndarray):
+    def run(values: np.ndarray, mask: np.ndarray, box: np.ndarray | None = None):
         with torch.no_grad():
-            p, r = module(torch.from_numpy(values), torch.from_numpy(mask))
+            p, r = module(torch.from_numpy(values), torch.from_numpy(mask),
+                          None if box is None else torch.from_numpy(box))
         return p.numpy(), r.numpy()
 
+    run.takes_box = module.takes_box
     return run
 
 
@@ -377,11 +469,11 @@ def calibrate(errors: np.ndarray, scales: np.ndarray, keypoint: np.ndarray, leve
     return out
 
 
-def complete_with(module: Exported, xy: np.ndarray, obs: np.ndarray, part: T.PartParams = WHOLE):
-    """pipeline.complete over one whole-pose module (PyTorch)."""
+def complete_with(module: Exported, xy: np.ndarray, obs: np.ndarray, part: T.PartParams = WHOLE, box=None):
+    """pipeline.complete over one whole-pose module (PyTorch); box: [N, 4] person boxes or None."""
     from . import pipeline as PL
 
-    return PL.complete(xy, obs, {part.name: exported_runner(module)}, {part.name: part})
+    return PL.complete(xy, obs, {part.name: exported_runner(module)}, {part.name: part}, box=box)
 
 
 def calibration_factors(net: PoseNet, benches: dict, mirror_average: bool, part: T.PartParams = WHOLE):
@@ -392,7 +484,7 @@ def calibration_factors(net: PoseNet, benches: dict, mirror_average: bool, part:
     ones = Exported(net, np.ones((len(LEVELS), 18)), mirror_average)
     errs, scales, kps, per_kind = [], [], [], {}
     for kind, b in benches.items():
-        c = complete_with(ones, b.xy, b.observed, part)
+        c = complete_with(ones, b.xy, b.observed, part, b.box)
         sel = b.scored & c.imputed
         e = BM.errors(c.xy, b) * b.diag[:, None]  # pixels
         rows, cols = np.nonzero(sel)

@@ -241,10 +241,15 @@ def test_evaluate_quick_writes_the_report(subset_file, tmp_path):
         assert ours[k]["n"] > 0 and ours[k]["mean_err"] > 0
         for name, r in res.items():
             assert r["kinds"][k]["n"] <= ours[k]["n"], (name, k)  # never more than the default model's set
-            if name != EV.OURS:
+            if name != EV.OURS and r["kinds"][k]["n"]:  # (a box-only method answers no benchmark without boxes)
                 v = r["kinds"][k]["vs"][EV.OURS]
                 assert v["ci95"][0] <= v["ratio"] <= v["ci95"][1], (name, k)
     assert "radius_coverage" in ours["occluded"]
+    if "occluded_box" in ours:  # a model that reads the box: the k-NN gets it too
+        boxed = [n for n in names if "box weight" in n]
+        assert len(boxed) == 1 and res[boxed[0]]["kinds"]["occluded_box"]["n"] > 0
+        assert res[boxed[0]]["kinds"]["occluded"]["n"] == 0 and "box_weight" in doc["knn_choice"]
+        assert ours["occluded_box"]["n"] == ours["occluded"]["n"]  # the same keypoints
     for rd in P.READINGS:
         rows = doc["paper"]["readings"][rd]
         assert {"Mean", "k-NN", "MissForest", P.PAPER_DEFAULTS, P.WHOLE_ROW} <= set(rows)
@@ -278,17 +283,21 @@ def test_compare_pairs_two_models_on_the_same_keypoints(subset_file, tmp_path, c
                               against=PAPER_MODEL, json=out, quick=True)
     assert EV.compare(args) == 0
     doc = json.loads(out.read_text())
-    assert set(doc["kinds"]) == set(BM.KINDS)
+    assert set(BM.KINDS) <= set(doc["kinds"]) <= set(BM.KINDS) | set(BM.BOX_KINDS) and doc["on"] == "test"
     for k, r in doc["kinds"].items():
         assert r["n"] > 0, k
         assert r["ratio"] == pytest.approx(r["model"] / r["against"]), k  # one set of keypoints for both
         assert r["ci95"][0] <= r["ratio"] <= r["ci95"][1], k
     printed = capsys.readouterr().out
     assert "QUICK" in printed and f"| {BM.LABEL['occluded']} |" in printed
-    # a model against itself: ratio 1 everywhere
+    # a model against itself: ratio 1 everywhere; on the validation persons too
     args.against = MODEL
-    assert EV.compare(args) == 0
-    assert all(r["ratio"] == pytest.approx(1.0) for r in json.loads(out.read_text())["kinds"].values())
+    for on in ("test", "validation"):
+        args.on = on
+        assert EV.compare(args) == 0
+        doc = json.loads(out.read_text())
+        assert doc["on"] == on and all(r["ratio"] == pytest.approx(1.0) for r in doc["kinds"].values())
+    assert "the validation persons" in capsys.readouterr().out
 
 
 def test_knn_grid_choice_is_the_lowest_mean(real_poses):

@@ -210,7 +210,7 @@ def test_train_and_validate_the_whole_pose_model(coco_file, tmp_path, capsys):
     from sdrgain import wholepose as W
 
     out, fixtures = tmp_path / "model", tmp_path / "golden.json"
-    small = ["--steps", "40", "--hidden", "16", "--layers", "2", "--batch-size", "32", "--quiet"]
+    small = ["--steps", "40", "--box-steps", "20", "--hidden", "16", "--layers", "2", "--batch-size", "32", "--quiet"]
     assert cli.main(["train", "--data", str(coco_file), "--out", str(out), "--fixtures", str(fixtures),
                      "--fixture-cases", "12", *small]) == 0
     manifest = json.loads((out / "manifest.json").read_text())
@@ -218,6 +218,7 @@ def test_train_and_validate_the_whole_pose_model(coco_file, tmp_path, capsys):
     assert manifest["schema_version"] == 2 and len(manifest["parts"]) == 1
     assert part["name"] == "pose" and part["indices"] == list(range(18)) and part["radius_levels"] == [0.5, 0.9]
     assert [o["name"] for o in part["outputs"]] == ["imputed", "radius"]
+    assert [i["name"] for i in part["inputs"]] == ["values", "mask", "box"]  # the default takes the box
     assert part["sha256"] == E.sha256(out / "pose.onnx")
     assert manifest["training"]["student"]["config"]["hidden"] == 16
     assert manifest["data"]["split"]["by"] == "image" and manifest["training"]["onnx_parity_max_abs"] <= 1e-5
@@ -228,13 +229,15 @@ def test_train_and_validate_the_whole_pose_model(coco_file, tmp_path, capsys):
     for c in imputed:
         for flag, r in zip(c["imputed"], c["radius"]):
             assert (r is not None) == flag and (r is None or 0 < r[0] < r[1])
+        assert len(c["parts"]["pose"]["box"]) == 5 and c["parts"]["pose"]["box"][4] == (1.0 if "bbox" in c else 0.0)
+    assert any("bbox" in c for c in imputed) and any("bbox" not in c for c in imputed)
     # the same through validate, with a teacher distilled into the student
     js = tmp_path / "val.json"
     assert cli.main(["validate", "--data", str(coco_file), "--val-fraction", "0.3", "--json", str(js),
                      "--teacher-steps", "20", "--teacher-hidden", "16", "--distill", "1.0", *small]) == 0
     doc = json.loads(js.read_text())
-    assert set(doc["train_seconds"]) == {"teacher", "student"}
-    assert set(doc["scores"]["whole-pose (this configuration)"]) == set(W.TRAIN_KINDS)
+    assert set(doc["train_seconds"]) == {"teacher", "student_before_box", "student"}  # the box phase last
+    assert set(doc["scores"]["whole-pose (this configuration)"]) == set(W.TRAIN_KINDS) | {"occluded_box"}
 
 
 def test_served_settings_are_defaults_that_explicit_options_override(monkeypatch):

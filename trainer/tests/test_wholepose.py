@@ -24,7 +24,7 @@ def test_sampler_rows_hide_labelled_keypoints_and_target_only_them(real_poses):
     cfg = tiny_cfg(flip=0.0)
     s = W.Sampler(real_poses.xy, real_poses.obs, real_poses.vis, cfg, chunk=2048)
     s.refill()
-    values, mask, truth, target, weight = (t.numpy() for t in s.buf)
+    values, mask, truth, target, weight, box = (t.numpy() for t in s.buf)
     assert len(values) > 500
     obs = mask[:, :18] > 0
     assert np.array_equal(mask[:, :18], mask[:, 18:])  # x and y of a keypoint together
@@ -42,7 +42,7 @@ def test_complete_persons_only_still_get_real_pattern_rows(real_poses):
     cfg = tiny_cfg(min_labelled=18, mix={"real": 1.0})
     s = W.Sampler(real_poses.xy, real_poses.obs, real_poses.vis, cfg, chunk=512)
     assert s.lab.all() and len(s.patterns) > 0
-    values, mask, truth, target, weight = (t.numpy() for t in s.batch(64))
+    values, mask, truth, target, weight, box = (t.numpy() for t in s.batch(64))
     assert (target.sum(1) > 0).all()
 
 
@@ -139,15 +139,21 @@ def test_calibration_factors_are_conformal_quantiles():
     assert np.allclose(few[1], few[1, 0])
 
 
+def exported(net, tmp_path, stem):
+    """(module, its ONNX file, the file's runner) with and without mirror averaging, each file
+    checked against PyTorch."""
+    for mirror_average in (False, True):
+        module = W.Exported(net, np.full((2, 18), 1.5), mirror_average)
+        path = tmp_path / f"{stem}-{mirror_average}.onnx"
+        E.export_whole(module, 36, path)
+        assert E.parity_whole(module, path, 36) <= 1e-5
+        yield module, path, E.ort_runner(path)
+
+
 def test_export_has_both_outputs_and_matches_pytorch(real_poses, tmp_path):
     cfg = tiny_cfg(steps=20)
     net, _ = W.train(W.Sampler(real_poses.xy, real_poses.obs, real_poses.vis, cfg), cfg)
-    for mirror_average in (False, True):
-        module = W.Exported(net, np.full((2, 18), 1.5), mirror_average)
-        path = tmp_path / f"pose-{mirror_average}.onnx"
-        E.export_whole(module, 36, path)
-        assert E.parity_whole(module, path, 36) <= 1e-5
-        run = E.ort_runner(path)
+    for _, path, run in exported(net, tmp_path, "pose"):
         imputed, radius = run(np.zeros((3, 36), np.float32), np.ones((3, 36), np.float32))
         assert imputed.shape == (3, 36) and radius.shape == (3, 36) and (radius > 0).all()
     entry = E.part_entry(W.WHOLE, path, {"hidden": 32}, {"calibration": {}}, radius_levels=W.LEVELS)
@@ -198,3 +204,149 @@ def test_bfloat16_only_where_the_cpu_has_it():
     native = cpu._is_amx_tile_supported() or cpu._is_avx512_bf16_supported()
     assert W.native_bf16() == native
     assert W.WholeConfig().bf16 == native
+
+
+# ----------------------------------------------------------------------------- the person's box
+
+def test_box_rows_are_the_corners_through_the_keypoints_frame(real_poses):
+    xy, obs, box = real_poses.xy[:300], real_poses.obs[:300], real_poses.box[:300]
+    for part in (W.WHOLE, W.part_of(tiny_cfg(rotate=False))):
+        _, _, frame, _ = T.forward(xy, obs, part)
+        rows = T.box_rows(box, frame)
+        corners = T.normalize_with(box.reshape(-1, 2, 2), frame)  # x0, x1, y0, y1
+        np.testing.assert_allclose(rows[:, :4], corners[:, [0, 2, 1, 3]])
+        assert (rows[:, 4] == 1).all()
+        # the corners normalize exactly as keypoints at those places would
+        fake = xy.copy()
+        fake[:, 0], fake[:, 17] = box[:, :2], box[:, 2:]
+        kp = T.normalize_with(fake, frame)
+        np.testing.assert_allclose(rows[:, [0, 1, 2, 3]], kp[:, [0, 18, 17, 35]], atol=1e-12)
+        none = box.copy()
+        none[::2] = np.nan
+        r2 = T.box_rows(none, frame)
+        assert (r2[::2] == 0).all() and np.array_equal(r2[1::2], rows[1::2])
+        assert (T.box_rows(None, frame) == 0).all()
+    # a mirrored box frames the mirrored pose as the box frames the pose
+    mxy, (mobs,) = W.mirror(xy, [obs], np.ones(len(xy), bool))
+    mbox = W.mirror_box(box, np.ones(len(xy), bool))
+    assert (mbox[:, 2] >= mbox[:, 0]).all()
+    inside = (xy[..., 0] >= box[:, None, 0]) & (xy[..., 0] <= box[:, None, 2])
+    minside = (mxy[..., 0] >= mbox[:, None, 0]) & (mxy[..., 0] <= mbox[:, None, 2])
+    assert np.array_equal(inside[:, list(MIRROR)], minside)
+
+
+def test_only_real_occlusion_rows_get_a_box_and_only_some(real_poses):
+    cfg = tiny_cfg(box=True, box_share=0.5, mix={"occluded": 0.5, "keypoint": 0.5}, rotate=False)
+    with pytest.raises(ValueError, match="boxes"):
+        W.Sampler(real_poses.xy, real_poses.obs, real_poses.vis, cfg)
+    s = W.Sampler(real_poses.xy, real_poses.obs, real_poses.vis, cfg, W.part_of(cfg), chunk=4096, box=real_poses.box)
+    s.refill()
+    box = s.buf[5].numpy()
+    has = box[:, 4] == 1
+    # half the occluded rows of persons with v = 1 keypoints: a quarter of the rows at most
+    assert 0.05 < has.mean() < 0.3
+    assert (box[~has] == 0).all()
+    # the box is near the observed keypoints (the same frame, within a few extents; in the
+    # image's axes its corners stay ordered, mirrored rows included)
+    assert np.isfinite(box).all() and (np.abs(box[has, :4]) < 5).all()
+    assert (box[has, 2] > box[has, 0]).all() and (box[has, 3] > box[has, 1]).all()
+    plain = W.Sampler(real_poses.xy, real_poses.obs, real_poses.vis, tiny_cfg(), chunk=1024)
+    plain.refill()
+    assert (plain.buf[5].numpy() == 0).all()
+
+
+def test_a_box_model_trains_exports_and_runs_with_and_without_a_box(real_poses, tmp_path):
+    cfg = tiny_cfg(steps=40, box=True, rotate=False)
+    net, _ = W.train(W.Sampler(real_poses.xy, real_poses.obs, real_poses.vis, cfg, box=real_poses.box), cfg)
+    assert net.box and net.inp.in_features == 2 * 36 + T.BOX_WIDTH
+    for module, path, run in exported(net, tmp_path, "box"):
+        assert run.takes_box
+        b = BM.build(real_poses, seed=0, box=True)["occluded_box"]
+        part = W.part_of(cfg)
+        import sdrgain.pipeline as PL
+
+        with_box = PL.complete(b.xy, b.observed, {"pose": run}, {"pose": part}, box=b.box)
+        without = PL.complete(b.xy, b.observed, {"pose": run}, {"pose": part})
+        torch_box = W.complete_with(module, b.xy, b.observed, part, b.box)
+        np.testing.assert_allclose(with_box.xy, torch_box.xy, atol=1e-3)
+        assert not np.allclose(with_box.xy[with_box.imputed], without.xy[without.imputed])
+        assert (with_box.parts["pose"].box[:, 4] == 1).all() and (without.parts["pose"].box == 0).all()
+    entry = E.part_entry(part, path, {}, radius_levels=W.LEVELS, box=True)
+    assert entry["inputs"][2] == {"name": "box", "dtype": "float32", "shape": [None, 5]}
+    # the mirrored box in the graph is the box of the mirrored pose
+    mod = W.Exported(net, np.ones((2, 18)), mirror_average=True)
+    xy, obs, bx = b.xy[:50], b.observed[:50], b.box[:50]
+    mxy, (mobs,) = W.mirror(xy, [obs], np.ones(len(xy), bool))
+    a = W.complete_with(mod, xy, obs, part, bx)
+    m = W.complete_with(mod, mxy, mobs, part, W.mirror_box(bx, np.ones(len(xy), bool)))
+    back, _ = W.mirror(m.xy, [], np.ones(len(xy), bool))
+    np.testing.assert_allclose(a.xy[a.imputed], back[a.imputed], atol=1e-3)
+
+
+def test_frame_knn_uses_the_box_only_when_given_a_weight_and_a_box(real_poses):
+    from sdrgain import baselines as B
+
+    donors = real_poses.subset(np.arange(250))
+    b = BM.build(real_poses.subset(np.arange(250, len(real_poses))), seed=0, box=True)["occluded_box"]
+    plain = B.FrameKNN(donors.xy, donors.obs, k=5, mirrored=True)
+    boxed = B.FrameKNN(donors.xy, donors.obs, k=5, mirrored=True, boxes=donors.box, box_weight=0.1)
+    p0, d0 = plain.complete(b.xy, b.observed)
+    p1, d1 = boxed.complete(b.xy, b.observed)  # no box given: the plain k-NN
+    np.testing.assert_allclose(np.nan_to_num(p0), np.nan_to_num(p1))
+    p2, d2 = boxed.complete(b.xy, b.observed, b.box)
+    assert np.array_equal(d0, d2) and not np.allclose(np.nan_to_num(p0), np.nan_to_num(p2))
+    # a query whose box is its donor's own finds that donor first (distance 0 on keypoints and box)
+    q = donors.subset(np.flatnonzero(donors.complete())[:5])
+    obs = q.obs.copy()
+    obs[:, [9, 10, 12, 13]] = False
+    one = B.FrameKNN(donors.xy, donors.obs, k=1, boxes=donors.box, box_weight=1.0)
+    got, done = one.complete(q.xy, obs, q.box)
+    np.testing.assert_allclose(got[done], q.xy[done], atol=1e-6)
+    with pytest.raises(ValueError, match="boxes"):
+        B.FrameKNN(donors.xy, donors.obs, box_weight=0.1)
+
+
+def test_box_benchmark_shares_the_real_occlusion_rows(real_poses):
+    benches = BM.build(real_poses, seed=0, box=True)
+    a, b = benches["occluded"], benches["occluded_box"]
+    assert b.xy is a.xy and b.observed is a.observed and a.box is None and b.box.shape == (len(a), 4)
+    assert "occluded_box" not in BM.build(real_poses, seed=0)
+    from sdrgain import evaluate as EV
+
+    capped = EV._cap(benches, 20, 0)
+    assert capped["occluded_box"].xy is capped["occluded"].xy and len(capped["occluded_box"].box) == 20
+
+
+def test_a_box_net_started_from_one_without_begins_as_that_network(real_poses, tmp_path):
+    torch.manual_seed(0)
+    plain = W.PoseNet(16, 2).eval()
+    boxed = W.PoseNet(16, 2, box=True)
+    W.load_initial(boxed, plain.state_dict())
+    boxed.eval()
+    rng = np.random.default_rng(0)
+    values, mask = torch.rand(5, 36), (torch.rand(5, 36) > 0.3).float()
+    box = torch.from_numpy(rng.random((5, 5)).astype(np.float32))
+    with torch.no_grad():
+        want = plain(values, mask)
+        for got in (boxed(values, mask), boxed(values, mask, box)):  # the box has no weight yet
+            for g, w in zip(got, want):
+                torch.testing.assert_close(g, w)
+    # the same from an exported model directory (its pose.onnx weights)
+    (tmp_path / "m").mkdir()
+    E.export_whole(W.Exported(plain, np.ones((2, 18))), 36, tmp_path / "m" / "pose.onnx")
+    again = W.PoseNet(16, 2, box=True)
+    W.load_initial(again, W.onnx_state(tmp_path / "m"))
+    with torch.no_grad():
+        torch.testing.assert_close(again.eval()(values, mask, box)[0], want[0])
+    with pytest.raises(ValueError, match="does not fit"):
+        W.load_initial(W.PoseNet(32, 2), plain.state_dict())
+
+
+def test_the_box_phase_follows_the_steps_without_it(real_poses):
+    from sdrgain import cli
+
+    cfg = tiny_cfg(steps=30, box=True, box_steps=20, box_lr=1e-3, rotate=False)
+    net, records = cli.train_whole(real_poses, tiny_cfg(steps=0), cfg, quiet=True)
+    first, second = records["student_before_box"]["config"], records["student"]["config"]
+    assert (first["box"], first["steps"], second["box"], second["steps"], second["lr"]) == (False, 30, True, 20, 1e-3)
+    assert net.box and cli.total_steps({k: {"config": r["config"]} for k, r in records.items()}) == 50

@@ -38,7 +38,7 @@ def test_health_and_metadata(server: Server, transport: str) -> None:
     assert model["versions"] == [server.version]
     if transport == "http":  # Triton's own gRPC proto has no `properties` (field 6)
         assert model["properties"]["parts"] == "pose"
-    assert [t["name"] for t in model["inputs"]] == ["KEYPOINTS"]
+    assert [t["name"] for t in model["inputs"]] == ["KEYPOINTS", "BBOX"]
     assert [t["name"] for t in model["outputs"]] == OUTPUTS
 
 

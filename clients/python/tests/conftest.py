@@ -174,6 +174,7 @@ class Golden:
     statuses: list[dict[str, str]]  # per case: part → status
     model: str
     tolerance_px: float
+    boxes: NDArray[np.float64]  # (N, 4) the person box sent with each case, NaN rows for none
 
 
 def _rows(values: list[Any], width: int) -> list[list[float]]:
@@ -196,6 +197,7 @@ def load_golden(path: Path) -> Golden:
         statuses=[{name: p["status"] for name, p in c["parts"].items()} for c in cases],
         model=doc["model"],
         tolerance_px=doc["tolerance"]["pixels"],
+        boxes=np.array(_rows([c.get("bbox") for c in cases], 4)),
     )
 
 

@@ -21,6 +21,7 @@ from stand_ins import (
 )
 
 from sdrgain_client import Client, InputError, to_frame
+from sdrgain_client.codec import http_body, pb_request
 
 
 def _poses(n: int = 2, k: int = 17) -> np.ndarray:
@@ -210,3 +211,40 @@ def test_an_infinite_value_names_its_keypoint() -> None:
     assert e.value.field == "poses[1].keypoints[6][2]"
     poses[1, 6] = [np.nan, np.nan, np.inf]  # missing: its confidence is not looked at
     assert to_frame(poses).missing[1, 6]
+
+
+def test_boxes_go_with_their_poses_over_both_wires() -> None:
+    poses = _poses(n=3)
+    boxes = [[10.0, 20.0, 110.0, 220.0], [np.nan] * 4, [5.5, 6.0, 50.0, 60.25]]
+    frame = to_frame(poses, boxes=boxes)
+    assert frame.boxes is not None and frame.boxes.shape == (3, 4)
+    body = http_body(frame)
+    assert [p.get("bbox") for p in body["poses"]] == [boxes[0], None, boxes[2]]
+    assert "bbox" not in body["poses"][1]
+    req = pb_request(frame)
+    assert [p.HasField("bbox") for p in req.poses] == [True, False, True]
+    b = req.poses[2].bbox
+    assert (b.x_min, b.y_min, b.x_max, b.y_max) == (5.5, 6.0, 50.0, 60.25)
+    # without boxes nothing is sent for them
+    plain = to_frame(poses)
+    assert plain.boxes is None
+    assert all("bbox" not in p for p in http_body(plain)["poses"])
+    assert not any(p.HasField("bbox") for p in pb_request(plain).poses)
+
+
+@pytest.mark.parametrize(
+    ("boxes", "field", "says"),
+    [
+        (np.zeros((2, 4)), "boxes", "needs shape (N, 4) = (3, 4)"),
+        (np.zeros((3, 5)), "boxes", "needs shape (N, 4) = (3, 4)"),
+        ([[1, 2, 3, 4], [1, np.nan, 3, 4], [1, 2, 3, 4]], "boxes[1]", "all NaN for none"),
+        ([[1, 2, 3, 4], [1, 2, 3, 4], [1, 2, np.inf, 4]], "boxes[2][2]", "finite"),
+        ("wide", "boxes", "not an array of numbers"),
+    ],
+    ids=["too few rows", "five numbers", "partly NaN", "infinite", "not numbers"],
+)
+def test_boxes_that_cannot_be_sent_name_the_argument(boxes: Any, field: str, says: str) -> None:
+    with pytest.raises(InputError) as e:
+        to_frame(_poses(n=3), boxes=boxes)
+    assert e.value.field == field, e.value
+    assert says in str(e.value), e.value

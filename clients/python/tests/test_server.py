@@ -26,6 +26,7 @@ import httpx
 import numpy as np
 import pytest
 from conftest import HELD_S, LIMIT_POSES, Golden, Server
+from numpy.typing import NDArray
 from stand_ins import (
     MmposeDataSampleStandIn,
     SupervisionKeyPointsStandIn,
@@ -102,7 +103,7 @@ def check_golden(done: Completion, golden: Golden) -> None:
 
 
 def test_golden_cases_complete_as_the_trainer_says(complete: Complete, golden: Golden) -> None:
-    done = complete(golden.keypoints)
+    done = complete(golden.keypoints, boxes=golden.boxes)  # two cases in three carry their box
     check_golden(done, golden)
     stayed = done.missing
     assert stayed.any() and (~np.isnan(golden.keypoints[..., 0]) & stayed).any()  # both kinds
@@ -194,12 +195,13 @@ def test_detector_outputs_complete_like_the_same_numpy_array(complete: Complete)
 
 
 def test_openpose_document_completes(complete: Complete, golden: Golden) -> None:
-    rows = np.nan_to_num(golden.keypoints[:3], nan=0.0)  # OpenPose writes missing as 0, 0, 0
+    g = _golden_rows(golden, _without_box(golden)[:3])  # an OpenPose document has no boxes
+    rows = np.nan_to_num(g.keypoints, nan=0.0)  # OpenPose writes missing as 0, 0, 0
     doc = {"version": 1.3, "people": [{"pose_keypoints_2d": r.ravel().tolist()} for r in rows]}
     done = complete(doc)
     assert done.layout == "openpose18"
-    np.testing.assert_array_equal(done.imputed, golden.imputed[:3])
-    np.testing.assert_allclose(done.xy[done.imputed], golden.completed[:3][golden.imputed[:3]],
+    np.testing.assert_array_equal(done.imputed, g.imputed)
+    np.testing.assert_allclose(done.xy[done.imputed], g.completed[g.imputed],
                                atol=golden.tolerance_px)  # fmt: skip
 
 
@@ -246,6 +248,28 @@ def test_the_servers_rule_comes_back_naming_the_field(
     assert e.value.code == "invalid_argument"
     assert rule in (e.value.rule or ""), e.value
     assert e.value.request_id
+
+
+def test_boxes_are_sent_checked_and_read_by_the_default_model(complete: Complete) -> None:
+    poses = _two_people()
+    poses[:, HIDDEN, :2] = np.nan
+    boxes = np.array([[50.0, 20.0, 260.0, 520.0], [np.nan] * 4])
+    # the default model reads the box: the first person's completion moves, the second's (a
+    # NaN row: no box) is the same as without
+    with_box = complete(poses, boxes=boxes)
+    without = complete(poses)
+    np.testing.assert_array_equal(with_box.imputed, without.imputed)
+    assert not np.allclose(with_box.xy[0][with_box.imputed[0]], without.xy[0][without.imputed[0]])
+    np.testing.assert_allclose(with_box.xy[1], without.xy[1], atol=0, rtol=0)
+    observed = ~with_box.imputed[0] & np.isfinite(poses[0, :, 0])
+    np.testing.assert_array_equal(with_box.xy[0][observed], without.xy[0][observed])
+    # the server checks them all the same, naming the field
+    bad = boxes.copy()
+    bad[1] = [300.0, 30.0, 250.0, 540.0]
+    with pytest.raises(InvalidArgumentError) as e:
+        complete(poses, boxes=bad)
+    assert e.value.field == "poses[1].bbox", e.value
+    assert "x_max must be greater than x_min" in (e.value.rule or ""), e.value
 
 
 def test_wrong_keypoint_count_for_an_explicit_layout(complete: Complete) -> None:
@@ -421,7 +445,8 @@ def test_a_stream_answers_every_frame_in_order(
 ) -> None:
     bad = _two_people()
     bad[1, 3, 0] = 2e6
-    frames: list[Any] = [golden.keypoints[i : i + 7] for i in range(0, 70, 7)]
+    g = _golden_rows(golden, _without_box(golden)[:70])  # a stream's frames carry no boxes
+    frames: list[Any] = [g.keypoints[i : i + 7] for i in range(0, 70, 7)]
     frames[2:2] = [np.zeros((0, 17, 3)), bad, np.zeros((2, 19, 3)), _two_people()]
     answers = streamer(server.url(transport), mode)(frames)
     assert len(answers) == len(frames)
@@ -437,7 +462,7 @@ def test_a_stream_answers_every_frame_in_order(
     assert answers[3].field == "poses[1].keypoints[3][0]"
     assert isinstance(answers[4], InputError) and answers[4].field == "keypoints"
     golden_frames = [a for a in done if a.layout == "openpose18"]
-    check_golden(_concat(golden_frames), _golden_rows(golden, 70))
+    check_golden(_concat(golden_frames), g)
     assert all(a.request_id for a in done)
 
 
@@ -455,17 +480,23 @@ def _concat(parts: list[Completion]) -> Completion:
     )
 
 
-def _golden_rows(golden: Golden, n: int) -> Golden:
-    """The first n cases of `golden`."""
+def _without_box(golden: Golden) -> NDArray[np.intp]:
+    """The cases sent without a person box."""
+    return np.flatnonzero(np.isnan(golden.boxes[:, 0]))
+
+
+def _golden_rows(golden: Golden, rows: NDArray[np.intp]) -> Golden:
+    """The cases `rows` of `golden`."""
     return Golden(
-        keypoints=golden.keypoints[:n],
-        completed=golden.completed[:n],
-        imputed=golden.imputed[:n],
-        radius=golden.radius[:n],
+        keypoints=golden.keypoints[rows],
+        completed=golden.completed[rows],
+        imputed=golden.imputed[rows],
+        radius=golden.radius[rows],
         radius_levels=golden.radius_levels,
-        statuses=golden.statuses[:n],
+        statuses=[golden.statuses[i] for i in rows],
         model=golden.model,
         tolerance_px=golden.tolerance_px,
+        boxes=golden.boxes[rows],
     )
 
 

@@ -40,11 +40,17 @@ class _Settings:
         self.min_confidence = min_confidence
 
     def frame(
-        self, poses: Any, confidences: Any, layout: str | None, min_confidence: float | None
+        self,
+        poses: Any,
+        confidences: Any,
+        layout: str | None,
+        min_confidence: float | None,
+        boxes: Any = None,
     ) -> Frame:
         return to_frame(
             poses,
             confidences=confidences,
+            boxes=boxes,
             layout=layout if layout is not None else self.layout,
             min_confidence=self.min_confidence if min_confidence is None else min_confidence,
         )
@@ -105,16 +111,19 @@ class Client:
         poses: Any,
         *,
         confidences: Any = None,
+        boxes: Any = None,
         layout: str | None = None,
         min_confidence: float | None = None,
         timeout: float | None = None,
         request_id: str | None = None,
     ) -> Completion:
-        """Completes one frame of poses (any input of `sdrgain_client.inputs`).
+        """Completes one frame of poses (any input of `sdrgain_client.inputs`), each with its
+        person box when `boxes` (N, 4) are given (x_min, y_min, x_max, y_max; a row of NaN:
+        none), for a model that reads them.
 
         Raises InputError (nothing sent) or the server's error as its typed exception.
         """
-        frame = self._settings.frame(poses, confidences, layout, min_confidence)
+        frame = self._settings.frame(poses, confidences, layout, min_confidence, boxes)
         rid = request_id or uuid.uuid4().hex
         if (none := _no_poses(frame, rid)) is not None:
             return none
@@ -201,13 +210,14 @@ class AsyncClient:
         poses: Any,
         *,
         confidences: Any = None,
+        boxes: Any = None,
         layout: str | None = None,
         min_confidence: float | None = None,
         timeout: float | None = None,
         request_id: str | None = None,
     ) -> Completion:
         """Completes one frame of poses; see `Client.complete`."""
-        frame = self._settings.frame(poses, confidences, layout, min_confidence)
+        frame = self._settings.frame(poses, confidences, layout, min_confidence, boxes)
         rid = request_id or uuid.uuid4().hex
         if (none := _no_poses(frame, rid)) is not None:
             return none

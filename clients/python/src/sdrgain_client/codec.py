@@ -28,25 +28,43 @@ _PB_STATUS: dict[int, PartStatus] = {
 }
 
 
+def _boxes(frame: Frame) -> list[list[float] | None]:
+    """Each pose's box [x_min, y_min, x_max, y_max], or None (no boxes, or a row of NaN)."""
+    n = frame.keypoints.shape[0]
+    if frame.boxes is None:
+        return [None] * n
+    return [None if np.isnan(b).any() else [float(v) for v in b] for b in frame.boxes]
+
+
 def http_body(frame: Frame) -> dict[str, Any]:
-    """The JSON body of POST /v1/complete (a keypoint marked missing is null)."""
+    """The JSON body of POST /v1/complete (a keypoint marked missing is null; a pose with a
+    box carries it as `bbox`)."""
     rows = frame.keypoints.tolist()
-    poses = [
-        {"keypoints": [None if m else kp for kp, m in zip(pose, miss, strict=True)]}
-        for pose, miss in zip(rows, frame.missing.tolist(), strict=True)
-    ]
+    poses: list[dict[str, Any]] = []
+    for pose, miss, box in zip(rows, frame.missing.tolist(), _boxes(frame), strict=True):
+        body: dict[str, Any] = {
+            "keypoints": [None if m else kp for kp, m in zip(pose, miss, strict=True)]
+        }
+        if box is not None:
+            body["bbox"] = box
+        poses.append(body)
     return {"layout": frame.layout, "min_confidence": frame.min_confidence, "poses": poses}
 
 
 def pb_request(frame: Frame) -> pb.CompleteRequest:
-    """The protobuf request (a keypoint marked missing is sent as 0, 0, 0)."""
+    """The protobuf request (a keypoint marked missing is sent as 0, 0, 0; a pose with a box
+    carries it as `bbox`)."""
+    poses = []
+    for pose, box in zip(frame.keypoints.tolist(), _boxes(frame), strict=True):
+        keypoints = [pb.Keypoint(x=x, y=y, c=c) for x, y, c in pose]
+        if box is None:
+            poses.append(pb.Pose(keypoints=keypoints))
+        else:
+            x_min, y_min, x_max, y_max = box
+            bbox = pb.BoundingBox(x_min=x_min, y_min=y_min, x_max=x_max, y_max=y_max)
+            poses.append(pb.Pose(keypoints=keypoints, bbox=bbox))
     return pb.CompleteRequest(
-        layout=_PB_LAYOUT[frame.layout],
-        min_confidence=frame.min_confidence,
-        poses=[
-            pb.Pose(keypoints=[pb.Keypoint(x=x, y=y, c=c) for x, y, c in pose])
-            for pose in frame.keypoints.tolist()
-        ],
+        layout=_PB_LAYOUT[frame.layout], min_confidence=frame.min_confidence, poses=poses
     )
 
 

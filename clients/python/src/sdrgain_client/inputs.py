@@ -23,6 +23,13 @@ Accepted, by shape (duck-typed: none of these packages is imported or needed):
 
 The layout is the one with K keypoints (openpose18 18, coco17 17, body25 25) unless given
 (a frame without poses whose K says nothing: the given layout, else openpose18).
+
+``boxes`` (optional, any of the inputs above) are the persons' boxes, shape (N, 4): x_min,
+y_min, x_max, y_max in pixels (the keypoints' coordinates), such as ultralytics'
+``results.boxes.xyxy`` or MMPose's ``pred_instances.bboxes``; a row of NaN: that person has
+none. Each pose is sent with its box; a model that reads boxes (``uses_bbox`` in the server's
+``GET /v1/models``) is given them, any other ignores them (the server checks them either way:
+x_max > x_min, y_max > y_min, within [0, 1e6]).
 A keypoint is missing when marked so above, or when its confidence is at most the request's
 ``min_confidence`` (the server's rule).
 """
@@ -50,6 +57,8 @@ class Frame:
     """(N, K): keypoints the input marks as missing (NaN, (0, 0) of ultralytics/supervision)."""
     layout: Layout
     min_confidence: float
+    boxes: NDArray[np.float64] | None = None
+    """(N, 4) or None: x_min, y_min, x_max, y_max per pose; a row of NaN: that pose has none."""
 
     @property
     def sent_missing(self) -> NDArray[np.bool_]:
@@ -61,6 +70,7 @@ def to_frame(
     poses: Any,
     *,
     confidences: Any = None,
+    boxes: Any = None,
     layout: str | None = None,
     min_confidence: float = 0.0,
 ) -> Frame:
@@ -83,7 +93,29 @@ def to_frame(
         chosen = chosen or "openpose18"
         k = len(KEYPOINT_NAMES[chosen])
         keypoints, missing = np.zeros((0, k, 3)), np.zeros((0, k), dtype=bool)
-    return Frame(keypoints, missing, chosen or _layout_of(keypoints), float(min_confidence))
+    layout_of = chosen or _layout_of(keypoints)
+    box_rows = None if boxes is None else _boxes(boxes, keypoints.shape[0])
+    return Frame(keypoints, missing, layout_of, float(min_confidence), box_rows)
+
+
+def _boxes(boxes: Any, n: int) -> NDArray[np.float64]:
+    """The (N, 4) person boxes of `boxes`, a row of NaN where a person has none."""
+    rows = _numpy(boxes, "boxes")
+    if rows.shape != (n, 4):
+        raise InputError(
+            f"boxes: needs shape (N, 4) = {(n, 4)} (x_min, y_min, x_max, y_max per pose), "
+            f"got {rows.shape}"
+        )
+    nan = np.isnan(rows)
+    partial = np.argwhere(nan.any(axis=1) & ~nan.all(axis=1))
+    if partial.size:
+        i = int(partial[0][0])
+        raise InputError(f"boxes[{i}]: a box is four numbers, or all NaN for none; got {rows[i]}")
+    bad = np.argwhere(np.isinf(rows))
+    if bad.size:
+        i, k = (int(v) for v in bad[0])
+        raise InputError(f"boxes[{i}][{k}]: must be a finite number, got {rows[i, k]}")
+    return rows
 
 
 def check_layout_arg(layout: str) -> Layout:

@@ -24,37 +24,39 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n+sdrgain_client/_pb/sdrgain/v1/sdrgain.proto\x12\nsdrgain.v1\"+\n\x08Keypoint\x12\t\n\x01x\x18\x01 \x01(\x01\x12\t\n\x01y\x18\x02 \x01(\x01\x12\t\n\x01\x63\x18\x03 \x01(\x01\"/\n\x04Pose\x12\'\n\tkeypoints\x18\x01 \x03(\x0b\x32\x14.sdrgain.v1.Keypoint\"n\n\x0f\x43ompleteRequest\x12\"\n\x06layout\x18\x01 \x01(\x0e\x32\x12.sdrgain.v1.Layout\x12\x16\n\x0emin_confidence\x18\x02 \x01(\x01\x12\x1f\n\x05poses\x18\x03 \x03(\x0b\x32\x10.sdrgain.v1.Pose\"B\n\nPartResult\x12\x0c\n\x04name\x18\x01 \x01(\t\x12&\n\x06status\x18\x02 \x01(\x0e\x32\x16.sdrgain.v1.PartStatus\"\x94\x01\n\rCompletedPose\x12\'\n\tkeypoints\x18\x01 \x03(\x0b\x32\x14.sdrgain.v1.Keypoint\x12\x0f\n\x07imputed\x18\x02 \x03(\x08\x12%\n\x05parts\x18\x03 \x03(\x0b\x32\x16.sdrgain.v1.PartResult\x12\"\n\x06radius\x18\x04 \x03(\x0b\x32\x12.sdrgain.v1.Radius\"\x18\n\x06Radius\x12\x0e\n\x06pixels\x18\x01 \x03(\x01\"\x86\x01\n\x10\x43ompleteResponse\x12\r\n\x05model\x18\x01 \x01(\t\x12\"\n\x06layout\x18\x02 \x01(\x0e\x32\x12.sdrgain.v1.Layout\x12(\n\x05poses\x18\x03 \x03(\x0b\x32\x19.sdrgain.v1.CompletedPose\x12\x15\n\rradius_levels\x18\x04 \x03(\x01\"W\n\x15\x43ompleteStreamRequest\x12\x10\n\x08\x66rame_id\x18\x01 \x01(\x04\x12,\n\x07request\x18\x02 \x01(\x0b\x32\x1b.sdrgain.v1.CompleteRequest\"\x8a\x01\n\x16\x43ompleteStreamResponse\x12\x10\n\x08\x66rame_id\x18\x01 \x01(\x04\x12\x30\n\x08response\x18\x02 \x01(\x0b\x32\x1c.sdrgain.v1.CompleteResponseH\x00\x12\"\n\x05\x65rror\x18\x03 \x01(\x0b\x32\x11.sdrgain.v1.ErrorH\x00\x42\x08\n\x06result\"6\n\x05\x45rror\x12\x0c\n\x04\x63ode\x18\x01 \x01(\x05\x12\x0e\n\x06reason\x18\x02 \x01(\t\x12\x0f\n\x07message\x18\x03 \x01(\t*]\n\x06Layout\x12\x16\n\x12LAYOUT_UNSPECIFIED\x10\x00\x12\x15\n\x11LAYOUT_OPENPOSE18\x10\x01\x12\x11\n\rLAYOUT_COCO17\x10\x02\x12\x11\n\rLAYOUT_BODY25\x10\x03*\xa1\x01\n\nPartStatus\x12\x1b\n\x17PART_STATUS_UNSPECIFIED\x10\x00\x12\x17\n\x13PART_STATUS_IMPUTED\x10\x01\x12\x18\n\x14PART_STATUS_COMPLETE\x10\x02\x12 \n\x1cPART_STATUS_TOO_FEW_OBSERVED\x10\x03\x12!\n\x1dPART_STATUS_DEGENERATE_EXTENT\x10\x04\x32\xb4\x01\n\x0ePoseCompletion\x12\x45\n\x08\x43omplete\x12\x1b.sdrgain.v1.CompleteRequest\x1a\x1c.sdrgain.v1.CompleteResponse\x12[\n\x0e\x43ompleteStream\x12!.sdrgain.v1.CompleteStreamRequest\x1a\".sdrgain.v1.CompleteStreamResponse(\x01\x30\x01\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n+sdrgain_client/_pb/sdrgain/v1/sdrgain.proto\x12\nsdrgain.v1\"+\n\x08Keypoint\x12\t\n\x01x\x18\x01 \x01(\x01\x12\t\n\x01y\x18\x02 \x01(\x01\x12\t\n\x01\x63\x18\x03 \x01(\x01\"I\n\x0b\x42oundingBox\x12\r\n\x05x_min\x18\x01 \x01(\x01\x12\r\n\x05y_min\x18\x02 \x01(\x01\x12\r\n\x05x_max\x18\x03 \x01(\x01\x12\r\n\x05y_max\x18\x04 \x01(\x01\"V\n\x04Pose\x12\'\n\tkeypoints\x18\x01 \x03(\x0b\x32\x14.sdrgain.v1.Keypoint\x12%\n\x04\x62\x62ox\x18\x02 \x01(\x0b\x32\x17.sdrgain.v1.BoundingBox\"n\n\x0f\x43ompleteRequest\x12\"\n\x06layout\x18\x01 \x01(\x0e\x32\x12.sdrgain.v1.Layout\x12\x16\n\x0emin_confidence\x18\x02 \x01(\x01\x12\x1f\n\x05poses\x18\x03 \x03(\x0b\x32\x10.sdrgain.v1.Pose\"B\n\nPartResult\x12\x0c\n\x04name\x18\x01 \x01(\t\x12&\n\x06status\x18\x02 \x01(\x0e\x32\x16.sdrgain.v1.PartStatus\"\x94\x01\n\rCompletedPose\x12\'\n\tkeypoints\x18\x01 \x03(\x0b\x32\x14.sdrgain.v1.Keypoint\x12\x0f\n\x07imputed\x18\x02 \x03(\x08\x12%\n\x05parts\x18\x03 \x03(\x0b\x32\x16.sdrgain.v1.PartResult\x12\"\n\x06radius\x18\x04 \x03(\x0b\x32\x12.sdrgain.v1.Radius\"\x18\n\x06Radius\x12\x0e\n\x06pixels\x18\x01 \x03(\x01\"\x86\x01\n\x10\x43ompleteResponse\x12\r\n\x05model\x18\x01 \x01(\t\x12\"\n\x06layout\x18\x02 \x01(\x0e\x32\x12.sdrgain.v1.Layout\x12(\n\x05poses\x18\x03 \x03(\x0b\x32\x19.sdrgain.v1.CompletedPose\x12\x15\n\rradius_levels\x18\x04 \x03(\x01\"W\n\x15\x43ompleteStreamRequest\x12\x10\n\x08\x66rame_id\x18\x01 \x01(\x04\x12,\n\x07request\x18\x02 \x01(\x0b\x32\x1b.sdrgain.v1.CompleteRequest\"\x8a\x01\n\x16\x43ompleteStreamResponse\x12\x10\n\x08\x66rame_id\x18\x01 \x01(\x04\x12\x30\n\x08response\x18\x02 \x01(\x0b\x32\x1c.sdrgain.v1.CompleteResponseH\x00\x12\"\n\x05\x65rror\x18\x03 \x01(\x0b\x32\x11.sdrgain.v1.ErrorH\x00\x42\x08\n\x06result\"6\n\x05\x45rror\x12\x0c\n\x04\x63ode\x18\x01 \x01(\x05\x12\x0e\n\x06reason\x18\x02 \x01(\t\x12\x0f\n\x07message\x18\x03 \x01(\t*]\n\x06Layout\x12\x16\n\x12LAYOUT_UNSPECIFIED\x10\x00\x12\x15\n\x11LAYOUT_OPENPOSE18\x10\x01\x12\x11\n\rLAYOUT_COCO17\x10\x02\x12\x11\n\rLAYOUT_BODY25\x10\x03*\xa1\x01\n\nPartStatus\x12\x1b\n\x17PART_STATUS_UNSPECIFIED\x10\x00\x12\x17\n\x13PART_STATUS_IMPUTED\x10\x01\x12\x18\n\x14PART_STATUS_COMPLETE\x10\x02\x12 \n\x1cPART_STATUS_TOO_FEW_OBSERVED\x10\x03\x12!\n\x1dPART_STATUS_DEGENERATE_EXTENT\x10\x04\x32\xb4\x01\n\x0ePoseCompletion\x12\x45\n\x08\x43omplete\x12\x1b.sdrgain.v1.CompleteRequest\x1a\x1c.sdrgain.v1.CompleteResponse\x12[\n\x0e\x43ompleteStream\x12!.sdrgain.v1.CompleteStreamRequest\x1a\".sdrgain.v1.CompleteStreamResponse(\x01\x30\x01\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'sdrgain_client._pb.sdrgain.v1.sdrgain_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_LAYOUT']._serialized_start=933
-  _globals['_LAYOUT']._serialized_end=1026
-  _globals['_PARTSTATUS']._serialized_start=1029
-  _globals['_PARTSTATUS']._serialized_end=1190
+  _globals['_LAYOUT']._serialized_start=1047
+  _globals['_LAYOUT']._serialized_end=1140
+  _globals['_PARTSTATUS']._serialized_start=1143
+  _globals['_PARTSTATUS']._serialized_end=1304
   _globals['_KEYPOINT']._serialized_start=59
   _globals['_KEYPOINT']._serialized_end=102
-  _globals['_POSE']._serialized_start=104
-  _globals['_POSE']._serialized_end=151
-  _globals['_COMPLETEREQUEST']._serialized_start=153
-  _globals['_COMPLETEREQUEST']._serialized_end=263
-  _globals['_PARTRESULT']._serialized_start=265
-  _globals['_PARTRESULT']._serialized_end=331
-  _globals['_COMPLETEDPOSE']._serialized_start=334
-  _globals['_COMPLETEDPOSE']._serialized_end=482
-  _globals['_RADIUS']._serialized_start=484
-  _globals['_RADIUS']._serialized_end=508
-  _globals['_COMPLETERESPONSE']._serialized_start=511
-  _globals['_COMPLETERESPONSE']._serialized_end=645
-  _globals['_COMPLETESTREAMREQUEST']._serialized_start=647
-  _globals['_COMPLETESTREAMREQUEST']._serialized_end=734
-  _globals['_COMPLETESTREAMRESPONSE']._serialized_start=737
-  _globals['_COMPLETESTREAMRESPONSE']._serialized_end=875
-  _globals['_ERROR']._serialized_start=877
-  _globals['_ERROR']._serialized_end=931
-  _globals['_POSECOMPLETION']._serialized_start=1193
-  _globals['_POSECOMPLETION']._serialized_end=1373
+  _globals['_BOUNDINGBOX']._serialized_start=104
+  _globals['_BOUNDINGBOX']._serialized_end=177
+  _globals['_POSE']._serialized_start=179
+  _globals['_POSE']._serialized_end=265
+  _globals['_COMPLETEREQUEST']._serialized_start=267
+  _globals['_COMPLETEREQUEST']._serialized_end=377
+  _globals['_PARTRESULT']._serialized_start=379
+  _globals['_PARTRESULT']._serialized_end=445
+  _globals['_COMPLETEDPOSE']._serialized_start=448
+  _globals['_COMPLETEDPOSE']._serialized_end=596
+  _globals['_RADIUS']._serialized_start=598
+  _globals['_RADIUS']._serialized_end=622
+  _globals['_COMPLETERESPONSE']._serialized_start=625
+  _globals['_COMPLETERESPONSE']._serialized_end=759
+  _globals['_COMPLETESTREAMREQUEST']._serialized_start=761
+  _globals['_COMPLETESTREAMREQUEST']._serialized_end=848
+  _globals['_COMPLETESTREAMRESPONSE']._serialized_start=851
+  _globals['_COMPLETESTREAMRESPONSE']._serialized_end=989
+  _globals['_ERROR']._serialized_start=991
+  _globals['_ERROR']._serialized_end=1045
+  _globals['_POSECOMPLETION']._serialized_start=1307
+  _globals['_POSECOMPLETION']._serialized_end=1487
 # @@protoc_insertion_point(module_scope)

@@ -41,11 +41,25 @@ class Keypoint(_message.Message):
     c: float
     def __init__(self, x: _Optional[float] = ..., y: _Optional[float] = ..., c: _Optional[float] = ...) -> None: ...
 
+class BoundingBox(_message.Message):
+    __slots__ = ("x_min", "y_min", "x_max", "y_max")
+    X_MIN_FIELD_NUMBER: _ClassVar[int]
+    Y_MIN_FIELD_NUMBER: _ClassVar[int]
+    X_MAX_FIELD_NUMBER: _ClassVar[int]
+    Y_MAX_FIELD_NUMBER: _ClassVar[int]
+    x_min: float
+    y_min: float
+    x_max: float
+    y_max: float
+    def __init__(self, x_min: _Optional[float] = ..., y_min: _Optional[float] = ..., x_max: _Optional[float] = ..., y_max: _Optional[float] = ...) -> None: ...
+
 class Pose(_message.Message):
-    __slots__ = ("keypoints",)
+    __slots__ = ("keypoints", "bbox")
     KEYPOINTS_FIELD_NUMBER: _ClassVar[int]
+    BBOX_FIELD_NUMBER: _ClassVar[int]
     keypoints: _containers.RepeatedCompositeFieldContainer[Keypoint]
-    def __init__(self, keypoints: _Optional[_Iterable[_Union[Keypoint, _Mapping]]] = ...) -> None: ...
+    bbox: BoundingBox
+    def __init__(self, keypoints: _Optional[_Iterable[_Union[Keypoint, _Mapping]]] = ..., bbox: _Optional[_Union[BoundingBox, _Mapping]] = ...) -> None: ...
 
 class CompleteRequest(_message.Message):
     __slots__ = ("layout", "min_confidence", "poses")

@@ -1,0 +1,266 @@
+//! Small ONNX models written by the tests themselves (the protobuf messages of `onnx.proto`
+//! that a graph needs, encoded with prost), in a model directory with its manifest: a
+//! whole-pose part whose model reads the person box (CONTRACT section 5's `box` input), and
+//! the forms a server must refuse.
+//!
+//! The box model's `imputed` is `values · mask + box · W`, W [5, 36] with 1 from `x_min'` to
+//! every x entry and from `y_min'` to every y entry: every missing keypoint comes out at the
+//! box's first corner (x_min, y_min), in pixels, after the inverse transform; without a box
+//! (a row of zeros) at the part's origin.
+
+use std::path::{Path, PathBuf};
+
+use sha2::{Digest, Sha256};
+
+#[derive(Clone, PartialEq, prost::Message)]
+struct ModelProto {
+    #[prost(int64, tag = "1")]
+    ir_version: i64,
+    #[prost(string, tag = "2")]
+    producer_name: String,
+    #[prost(message, optional, tag = "7")]
+    graph: Option<GraphProto>,
+    #[prost(message, repeated, tag = "8")]
+    opset_import: Vec<OperatorSetIdProto>,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+struct OperatorSetIdProto {
+    #[prost(string, tag = "1")]
+    domain: String,
+    #[prost(int64, tag = "2")]
+    version: i64,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+struct GraphProto {
+    #[prost(message, repeated, tag = "1")]
+    node: Vec<NodeProto>,
+    #[prost(string, tag = "2")]
+    name: String,
+    #[prost(message, repeated, tag = "5")]
+    initializer: Vec<TensorProto>,
+    #[prost(message, repeated, tag = "11")]
+    input: Vec<ValueInfoProto>,
+    #[prost(message, repeated, tag = "12")]
+    output: Vec<ValueInfoProto>,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+struct NodeProto {
+    #[prost(string, repeated, tag = "1")]
+    input: Vec<String>,
+    #[prost(string, repeated, tag = "2")]
+    output: Vec<String>,
+    #[prost(string, tag = "3")]
+    name: String,
+    #[prost(string, tag = "4")]
+    op_type: String,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+struct TensorProto {
+    #[prost(int64, repeated, tag = "1")]
+    dims: Vec<i64>,
+    #[prost(int32, tag = "2")]
+    data_type: i32,
+    #[prost(float, repeated, tag = "4")]
+    float_data: Vec<f32>,
+    #[prost(string, tag = "8")]
+    name: String,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+struct ValueInfoProto {
+    #[prost(string, tag = "1")]
+    name: String,
+    #[prost(message, optional, tag = "2")]
+    r#type: Option<TypeProto>,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+struct TypeProto {
+    #[prost(message, optional, tag = "1")]
+    tensor_type: Option<TensorTypeProto>,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+struct TensorTypeProto {
+    #[prost(int32, tag = "1")]
+    elem_type: i32,
+    #[prost(message, optional, tag = "2")]
+    shape: Option<TensorShapeProto>,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+struct TensorShapeProto {
+    #[prost(message, repeated, tag = "1")]
+    dim: Vec<Dimension>,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+struct Dimension {
+    #[prost(int64, optional, tag = "1")]
+    dim_value: Option<i64>,
+    #[prost(string, optional, tag = "2")]
+    dim_param: Option<String>,
+}
+
+/// ONNX's FLOAT element type.
+const FLOAT: i32 = 1;
+
+/// A float32 [N, width] tensor declaration.
+fn batch_of(name: &str, width: i64) -> ValueInfoProto {
+    ValueInfoProto {
+        name: name.into(),
+        r#type: Some(TypeProto {
+            tensor_type: Some(TensorTypeProto {
+                elem_type: FLOAT,
+                shape: Some(TensorShapeProto {
+                    dim: vec![
+                        Dimension {
+                            dim_value: None,
+                            dim_param: Some("N".into()),
+                        },
+                        Dimension {
+                            dim_value: Some(width),
+                            dim_param: None,
+                        },
+                    ],
+                }),
+            }),
+        }),
+    }
+}
+
+fn node(op: &str, inputs: &[&str], output: &str) -> NodeProto {
+    NodeProto {
+        input: inputs.iter().map(|s| s.to_string()).collect(),
+        output: vec![output.into()],
+        name: format!("{op}_{output}"),
+        op_type: op.into(),
+    }
+}
+
+/// What the test model's file and manifest hold.
+#[derive(Clone, Debug)]
+pub struct BoxModel {
+    /// The file's inputs, in its order, among `values`, `mask` and `box`.
+    pub file_inputs: Vec<&'static str>,
+    /// Width of the file's `box` input (the contract's is 5).
+    pub file_box_width: i64,
+    /// Whether the manifest declares the `box` input.
+    pub manifest_box: bool,
+    /// Whether the part is rotated about the shoulders (else the image's axes).
+    pub rotate: bool,
+}
+
+impl Default for BoxModel {
+    /// The contract's box model: inputs box, values, mask (the file's order need not be the
+    /// manifest's), rotated.
+    fn default() -> Self {
+        BoxModel {
+            file_inputs: vec!["box", "values", "mask"],
+            file_box_width: 5,
+            manifest_box: true,
+            rotate: true,
+        }
+    }
+}
+
+/// Vector length of the whole-pose part.
+const D: usize = 36;
+
+/// The ONNX file of `m`.
+fn onnx_bytes(m: &BoxModel) -> Vec<u8> {
+    use prost::Message;
+    let has_box = m.file_inputs.contains(&"box");
+    let input = m
+        .file_inputs
+        .iter()
+        .map(|&name| match name {
+            "box" => batch_of(name, m.file_box_width),
+            _ => batch_of(name, D as i64),
+        })
+        .collect();
+    let (node, initializer) = if has_box {
+        let width = m.file_box_width as usize;
+        let mut w = vec![0.0f32; width * D];
+        for j in 0..D {
+            // x_min' (row 0) to the x entries, y_min' (row 1) to the y entries
+            w[usize::from(j >= D / 2) * D + j] = 1.0;
+        }
+        (
+            vec![
+                node("Mul", &["values", "mask"], "masked"),
+                node("MatMul", &["box", "W"], "shift"),
+                node("Add", &["masked", "shift"], "imputed"),
+            ],
+            vec![TensorProto {
+                dims: vec![width as i64, D as i64],
+                data_type: FLOAT,
+                float_data: w,
+                name: "W".into(),
+            }],
+        )
+    } else {
+        (
+            vec![node("Mul", &["values", "mask"], "imputed")],
+            Vec::new(),
+        )
+    };
+    ModelProto {
+        ir_version: 8,
+        producer_name: "sdr-gain tests".into(),
+        graph: Some(GraphProto {
+            node,
+            name: "box-test".into(),
+            initializer,
+            input,
+            output: vec![batch_of("imputed", D as i64)],
+        }),
+        opset_import: vec![OperatorSetIdProto {
+            domain: String::new(),
+            version: 17,
+        }],
+    }
+    .encode_to_vec()
+}
+
+/// Writes the model directory of `m` (manifest.json, pose.onnx) under the temporary
+/// directory as `name` and returns it.
+pub fn write_box_model(name: &str, m: &BoxModel) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("sdr-gain-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("model dir");
+    write_box_model_in(&dir, m);
+    dir
+}
+
+/// Writes the model of `m` into `dir`.
+pub fn write_box_model_in(dir: &Path, m: &BoxModel) {
+    let bytes = onnx_bytes(m);
+    std::fs::write(dir.join("pose.onnx"), &bytes).expect("write pose.onnx");
+    let tensor = |name: &str, width: usize| serde_json::json!({"name": name, "dtype": "float32", "shape": [null, width]});
+    let mut inputs = vec![tensor("values", D), tensor("mask", D)];
+    if m.manifest_box {
+        inputs.push(tensor("box", 5));
+    }
+    let manifest = serde_json::json!({
+        "schema_version": 2,
+        "model": {"name": "box-test", "version": "0.0.1", "created": "test"},
+        "layout": "openpose18",
+        "normalization": {"mode": "observed"},
+        "parts": [{
+            "name": "pose", "indices": (0..18).collect::<Vec<_>>(), "anchors": [2, 5],
+            "rotate": m.rotate, "span": 1.0, "min_observed": 3, "min_extent_px": 1.0,
+            "file": "pose.onnx", "sha256": hex::encode(Sha256::digest(&bytes)),
+            "inputs": inputs,
+            "outputs": [tensor("imputed", D)]
+        }]
+    });
+    std::fs::write(
+        dir.join("manifest.json"),
+        serde_json::to_vec_pretty(&manifest).unwrap(),
+    )
+    .expect("write manifest.json");
+}
