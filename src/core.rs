@@ -1031,20 +1031,11 @@ pub fn validate(req: &CompleteRequest, max_poses: usize) -> Result<(), Error> {
         }
         for (j, kp) in pose.keypoints.iter().enumerate() {
             let Some(v) = kp else { continue };
-            for (axis, (value, what)) in v.iter().zip(["x", "y", "c"]).enumerate() {
-                if !value.is_finite() {
-                    return Err(Error::invalid(
-                        format!("poses[{i}].keypoints[{j}][{axis}]"),
-                        format!("{what} must be a finite number, got {value}"),
-                    ));
-                }
-                if !(0.0..=MAX_COORDINATE).contains(value) {
-                    let unit = if axis < 2 { " pixels" } else { "" };
-                    return Err(Error::invalid(
-                        format!("poses[{i}].keypoints[{j}][{axis}]"),
-                        format!("{what} must be in [0, 1e6]{unit}, got {value}"),
-                    ));
-                }
+            for (axis, (&value, what)) in v.iter().zip(["x", "y", "c"]).enumerate() {
+                let unit = if axis < 2 { " pixels" } else { "" };
+                check_number(value, what, unit, || {
+                    format!("poses[{i}].keypoints[{j}][{axis}]")
+                })?;
             }
         }
         if let Some(b) = &pose.bbox {
@@ -1054,23 +1045,35 @@ pub fn validate(req: &CompleteRequest, max_poses: usize) -> Result<(), Error> {
     Ok(())
 }
 
+/// One number of a request (a keypoint's x, y or c; a box corner): finite and in [0, 1e6];
+/// the field's name is only formatted for an error.
+fn check_number(
+    value: f64,
+    what: &str,
+    unit: &str,
+    field: impl FnOnce() -> String,
+) -> Result<(), Error> {
+    if !value.is_finite() {
+        return Err(Error::invalid(
+            field(),
+            format!("{what} must be a finite number, got {value}"),
+        ));
+    }
+    if !(0.0..=MAX_COORDINATE).contains(&value) {
+        return Err(Error::invalid(
+            field(),
+            format!("{what} must be in [0, 1e6]{unit}, got {value}"),
+        ));
+    }
+    Ok(())
+}
+
 /// A person box's rules: four finite numbers in [0, 1e6] pixels, the max corner beyond the
 /// min one on both axes.
 fn validate_bbox(b: &[f64; 4], i: usize) -> Result<(), Error> {
     let names = ["x_min", "y_min", "x_max", "y_max"];
-    for (k, (value, what)) in b.iter().zip(names).enumerate() {
-        if !value.is_finite() {
-            return Err(Error::invalid(
-                format!("poses[{i}].bbox[{k}]"),
-                format!("{what} must be a finite number, got {value}"),
-            ));
-        }
-        if !(0.0..=MAX_COORDINATE).contains(value) {
-            return Err(Error::invalid(
-                format!("poses[{i}].bbox[{k}]"),
-                format!("{what} must be in [0, 1e6] pixels, got {value}"),
-            ));
-        }
+    for (k, (&value, what)) in b.iter().zip(names).enumerate() {
+        check_number(value, what, " pixels", || format!("poses[{i}].bbox[{k}]"))?;
     }
     for axis in 0..2 {
         let (lo, hi) = (b[axis], b[axis + 2]);

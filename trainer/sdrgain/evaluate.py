@@ -573,12 +573,12 @@ def compare(args) -> int:
     poses, tr, te, _, val = fit_split(args)
     a, b = (model_method(str(d), Path(d)) for d in (args.model, args.against))
     box = a.uses_box or b.uses_box
-    if getattr(args, "on", "test") == "validation":
+    on = getattr(args, "on", "test")
+    if on == "validation":
         benches = _cap(BM.build(val, seed=args.val_seed + 1, box=box), S.test_max, S.seed)
     else:
         benches = benches_of_test_split(poses.subset(te), S, box)
     rows = paired(a, b, benches, S)
-    on = getattr(args, "on", "test")
     doc = {"model": a.info, "against": b.info, "quick": bool(args.quick), "on": on, "kinds": rows}
     head = f"{a.info['manifest']} ({a.info['version']}) / {b.info['manifest']} ({b.info['version']}), " + \
         ("the validation persons" if on == "validation" else "the test split")

@@ -58,7 +58,7 @@ def complete(xy: np.ndarray, obs: np.ndarray, runners: dict[str, Runner],
         run = runners[name]
         extra = ()
         if getattr(run, "takes_box", False):
-            box_in = T.box_rows(None if box is None else box, frame)
+            box_in = T.box_rows(box, frame)
             extra = (box_in[rows].astype(np.float32),)
         if len(rows):
             raw = run(normalized[rows].astype(np.float32), mask[rows].astype(np.float32), *extra)
