@@ -22,10 +22,12 @@ use sdr_gain::{
 use sdr_gain_fuzz::{SHIPPED_MANIFEST, encode};
 use serde_json::{Value, json};
 
-/// One golden case: the sent OpenPose-18 keypoints and the model's outputs per part.
+/// One golden case: the sent OpenPose-18 keypoints (and person box, when the case has one)
+/// and the model's outputs per part.
 struct Case {
     id: i64,
     keypoints: Vec<Keypoint>,
+    bbox: Option<[f64; 4]>,
     outputs: Vec<Vec<f64>>,
     statuses: Vec<String>,
 }
@@ -72,6 +74,8 @@ fn load_cases() -> Vec<Case> {
             Case {
                 id: c["id"].as_i64().expect("id"),
                 keypoints,
+                bbox: serde_json::from_value(c["bbox"].clone())
+                    .expect("bbox: four numbers or null"),
                 outputs,
                 statuses,
             }
@@ -142,8 +146,17 @@ fn fresh_dir(target: &str) -> PathBuf {
     dir
 }
 
-fn request_json(layout: Layout, min_confidence: f64, poses: &[Vec<Keypoint>]) -> Vec<u8> {
-    let poses: Vec<Value> = poses.iter().map(|k| json!({ "keypoints": k })).collect();
+/// One pose of a request: its keypoints in a layout and its person box, if any.
+type Pose = (Vec<Keypoint>, Option<[f64; 4]>);
+
+fn request_json(layout: Layout, min_confidence: f64, poses: &[Pose]) -> Vec<u8> {
+    let poses: Vec<Value> = poses
+        .iter()
+        .map(|(k, bbox)| match bbox {
+            Some(b) => json!({ "keypoints": k, "bbox": b }),
+            None => json!({ "keypoints": k }),
+        })
+        .collect();
     let body = json!({"layout": layout.as_str(), "min_confidence": min_confidence, "poses": poses});
     serde_json::to_vec(&body).expect("encode")
 }
@@ -170,7 +183,7 @@ fn openpose_doc(poses: &[Vec<Keypoint>]) -> Vec<u8> {
     serde_json::to_vec(&json!({"version": 1.3, "people": people})).expect("encode")
 }
 
-fn pb_request(layout: Layout, min_confidence: f64, poses: &[Vec<Keypoint>]) -> pb::CompleteRequest {
+fn pb_request(layout: Layout, min_confidence: f64, poses: &[Pose]) -> pb::CompleteRequest {
     pb::CompleteRequest {
         layout: match layout {
             Layout::Openpose18 => pb::Layout::Openpose18,
@@ -180,7 +193,7 @@ fn pb_request(layout: Layout, min_confidence: f64, poses: &[Vec<Keypoint>]) -> p
         min_confidence,
         poses: poses
             .iter()
-            .map(|k| pb::Pose {
+            .map(|(k, bbox)| pb::Pose {
                 keypoints: k
                     .iter()
                     .map(|p| {
@@ -189,7 +202,12 @@ fn pb_request(layout: Layout, min_confidence: f64, poses: &[Vec<Keypoint>]) -> p
                         pb::Keypoint { x, y, c }
                     })
                     .collect(),
-                bbox: None,
+                bbox: bbox.map(|[x_min, y_min, x_max, y_max]| pb::BoundingBox {
+                    x_min,
+                    y_min,
+                    x_max,
+                    y_max,
+                }),
             })
             .collect(),
     }
@@ -201,6 +219,7 @@ fn transforms_input(
     min_confidence: f64,
     custom: bool,
     keypoints: &[Keypoint],
+    bbox: Option<[f64; 4]>,
     outputs: &[Vec<f64>],
 ) -> Vec<u8> {
     let layout_index = Layout::ALL
@@ -227,6 +246,15 @@ fn transforms_input(
             }
         }
     }
+    match bbox {
+        None => out.push(0),
+        Some(b) => {
+            out.push(1);
+            for v in b {
+                encode::value(&mut out, v);
+            }
+        }
+    }
     for part in outputs {
         for v in part {
             out.extend_from_slice(&((v.clamp(0.0, 1.0) * 65535.0).round() as u16).to_le_bytes());
@@ -248,14 +276,14 @@ fn main() {
         write(
             &dir,
             &format!("case{:03}-{layout}.json", c.id),
-            &request_json(layout, mc, &[kps]),
+            &request_json(layout, mc, &[(kps, c.bbox)]),
         );
     }
     for layout in layouts {
-        let poses: Vec<Vec<Keypoint>> = picked
+        let poses: Vec<Pose> = picked
             .iter()
             .take(4)
-            .map(|c| convert(&c.keypoints, layout))
+            .map(|c| (convert(&c.keypoints, layout), c.bbox))
             .collect();
         write(
             &dir,
@@ -284,7 +312,8 @@ fn main() {
     let dir = fresh_dir("grpc_proto");
     for (i, c) in picked.iter().enumerate() {
         let layout = layouts[i % 3];
-        let req = pb_request(layout, [0.0, 0.1][i % 2], &[convert(&c.keypoints, layout)]);
+        let pose = (convert(&c.keypoints, layout), c.bbox);
+        let req = pb_request(layout, [0.0, 0.1][i % 2], &[pose]);
         write(
             &dir,
             &format!("complete-case{:03}-{layout}.pb", c.id),
@@ -300,7 +329,11 @@ fn main() {
             &frame.encode_to_vec(),
         );
     }
-    let poses: Vec<Vec<Keypoint>> = picked.iter().take(4).map(|c| c.keypoints.clone()).collect();
+    let poses: Vec<Pose> = picked
+        .iter()
+        .take(4)
+        .map(|c| (c.keypoints.clone(), c.bbox))
+        .collect();
     write(
         &dir,
         "complete-frame4-openpose18.pb",
@@ -320,7 +353,7 @@ fn main() {
         write(
             &dir,
             &name,
-            &transforms_input(layout, [0.0, 0.1][i % 2], custom, &kps, &c.outputs),
+            &transforms_input(layout, [0.0, 0.1][i % 2], custom, &kps, c.bbox, &c.outputs),
         );
     }
 

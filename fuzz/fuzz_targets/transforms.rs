@@ -10,7 +10,8 @@
 //! 3. with bit 2, per part of the shipped manifest: `span` value, `min_observed` byte, `min_extent_px`
 //!    value; used only if the service's manifest validation accepts them (else the shipped ones);
 //! 4. per keypoint of the layout: a byte (`% 4 == 0`: null), else x, y, c values;
-//! 5. model outputs as u16 / 65535 (with bit 3, 0xFFF0.. give NaN, +inf, -inf).
+//! 5. a byte: odd: the person box follows, x_min, y_min, x_max, y_max values (else none);
+//! 6. model outputs as u16 / 65535 (with bit 3, 0xFFF0.. give NaN, +inf, -inf).
 //!
 //! Checks (`sdr_gain_fuzz::check_pipeline`): no panic for any input; observed keypoints are
 //! never altered and only missing ones of imputed parts are written; and for requests that
@@ -56,13 +57,11 @@ fuzz_target!(|data: &[u8]| {
             }
         })
         .collect();
+    let bbox = (r.u8() % 2 == 1).then(|| [r.value(), r.value(), r.value(), r.value()]);
     let req = CompleteRequest {
         layout,
         min_confidence,
-        poses: vec![Pose {
-            keypoints,
-            bbox: None,
-        }],
+        poses: vec![Pose { keypoints, bbox }],
     };
     let valid = core::validate(&req, MAX_POSES).is_ok();
     let mut model = |_: usize, _: usize| {

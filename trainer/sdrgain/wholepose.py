@@ -25,7 +25,11 @@ GAIN's discriminator and hint are not used: the ablation (`validate`) measures t
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import os
+import queue
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -155,6 +159,7 @@ class Sampler:
         self.cfg, self.part, self.chunk = cfg, part, chunk
         self.rng = np.random.default_rng(cfg.seed)
         self.buf, self.pos = None, 0
+        self.ahead = None  # inside `prefetching`: the queue the background thread fills
 
     def __len__(self) -> int:
         return len(self.xy)
@@ -175,6 +180,11 @@ class Sampler:
         raise ValueError(f"unknown training row kind {kind!r} (one of {TRAIN_KINDS})")
 
     def refill(self):
+        """Draws the next chunk of rows into `buf` (synchronously)."""
+        self.buf, self.pos = self.draw(), 0
+
+    def draw(self) -> tuple:
+        """A new chunk of `chunk` rows (fewer: those without a target or a frame are dropped)."""
         cfg, rng, n = self.cfg, self.rng, self.chunk
         pick = rng.integers(0, len(self.xy), n)
         flip = rng.random(n) < cfg.flip
@@ -211,15 +221,50 @@ class Sampler:
         def f32(a):
             return torch.from_numpy(np.ascontiguousarray(a[keep], dtype=np.float32))
 
-        self.buf = (f32(values), f32(mask), f32(truth), f32(target), f32(weight), f32(box_in))
-        self.pos = 0
+        return f32(values), f32(mask), f32(truth), f32(target), f32(weight), f32(box_in)
 
     def batch(self, size: int):
         if self.buf is None or self.pos + size > len(self.buf[0]):
-            self.refill()
+            self.buf, self.pos = (self.draw() if self.ahead is None else self.ahead.get()), 0
+            if isinstance(self.buf, BaseException):
+                raise RuntimeError("the background sampler failed") from self.buf
         sl = slice(self.pos, self.pos + size)
         self.pos += size
         return [b[sl] for b in self.buf]
+
+    @contextlib.contextmanager
+    def prefetching(self):
+        """Within it, `batch` takes chunks a background thread draws one ahead. Drawing a chunk
+        is about a quarter of a training step and numpy releases the GIL, so on a spare core it
+        overlaps the network's step (`train` uses it where there is one: `spare_core`). The
+        draws are the same, in the same order, so training gives the same network; after it the
+        generator has drawn one chunk more than was used."""
+        ahead, stop = queue.Queue(maxsize=1), threading.Event()
+
+        def offer(item) -> None:
+            while not stop.is_set():
+                try:
+                    ahead.put(item, timeout=0.05)
+                    return
+                except queue.Full:
+                    pass
+
+        def work() -> None:
+            try:
+                while not stop.is_set():
+                    offer(self.draw())
+            except BaseException as e:  # handed to the consumer, which raises it
+                offer(e)
+
+        worker = threading.Thread(target=work, name="sampler", daemon=True)
+        self.ahead = ahead
+        worker.start()
+        try:
+            yield self
+        finally:
+            stop.set()
+            worker.join()
+            self.ahead = None
 
 
 class PoseNet(nn.Module):
@@ -293,6 +338,14 @@ def load_initial(net: PoseNet, state: dict, source: str = "the initial network")
         raise ValueError(f"{source} does not fit this configuration ({missing})")
 
 
+def spare_core(threads: int) -> bool:
+    """Whether a core is left beside `threads` PyTorch threads for the sampler's background
+    thread. Where there is none, the two contend and a step is slower than drawing in line
+    (2-vCPU VM, 1,500 steps each: 2 threads in line 11.3-13.8 ms a step, 2 threads with the
+    background sampler 13.0-15.7, 1 thread with it 13.2-14.5, 1 thread in line 16.2-17.4)."""
+    return len(os.sched_getaffinity(0)) > threads
+
+
 def one_cycle(step: int, steps: int, final_div: float, warm: float = 0.05) -> float:
     """Learning-rate factor: linear warm-up from 1/25 over the first `warm` share of the steps,
     then cosine down to 1/final_div (the one-cycle shape, defined for any number of steps)."""
@@ -326,45 +379,46 @@ def train(sampler: Sampler, cfg: WholeConfig, teacher: PoseNet | None = None, lo
         teacher.eval()
     history, run, t0 = [], None, time.time()
     bce = nn.functional.binary_cross_entropy_with_logits
-    for step in range(cfg.steps):
-        values, mask, truth, target, weight, box = sampler.batch(cfg.batch_size)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-            pred, log_b = net(values, mask, box)
-        pred, log_b = pred.float(), log_b.float()
-        dist = distances(pred, truth)
-        n_target = target.sum().clamp_min(1.0)
-        loss_point = (dist * target * weight[:, None]).sum() / n_target
-        loss = loss_point
-        if teacher is not None and cfg.distill > 0:
-            with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-                t_pred, _ = teacher(values, mask, box)
-            missing = 1.0 - mask[:, : d // 2]
-            loss = loss + cfg.distill * (distances(pred, t_pred.float()) * missing * weight[:, None]).sum() / \
-                missing.sum().clamp_min(1.0)
-        # uncertainty: distance r ~ Gamma(2, b) over the hidden targets; the point estimate is detached
-        r = dist.detach()
-        nll = ((2.0 * log_b + r * torch.exp(-log_b)) * target).sum() / n_target
-        loss = loss + cfg.unc_weight * nll
-        if disc is not None:
-            obs = mask[:, : d // 2]
-            hint = obs * (torch.rand_like(obs) < cfg.p_h).float()
-            x_hat = mask * values + (1 - mask) * pred
-            loss_d = bce(disc(x_hat.detach(), hint), obs)
-            opt_d.zero_grad()
-            loss_d.backward()
-            opt_d.step()
-            fool = bce(disc(x_hat, hint), torch.ones_like(obs), reduction="none")
-            loss = loss + cfg.adversarial_weight * (fool * (1 - obs)).sum() / (1 - obs).sum().clamp_min(1.0)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-        lp = loss_point.item()
-        run = lp if run is None else 0.98 * run + 0.02 * lp
-        if step % log_every == 0 or step == cfg.steps - 1:
-            history.append({"step": step, "loss_point": run, "nll": nll.item(), "seconds": time.time() - t0})
-            if log:
-                log(f"step {step}: loss {run:.5f}, nll {nll.item():.3f}, {time.time() - t0:.0f} s")
+    with sampler.prefetching() if spare_core(cfg.threads) else contextlib.nullcontext():
+        for step in range(cfg.steps):
+            values, mask, truth, target, weight, box = sampler.batch(cfg.batch_size)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+                pred, log_b = net(values, mask, box)
+            pred, log_b = pred.float(), log_b.float()
+            dist = distances(pred, truth)
+            n_target = target.sum().clamp_min(1.0)
+            loss_point = (dist * target * weight[:, None]).sum() / n_target
+            loss = loss_point
+            if teacher is not None and cfg.distill > 0:
+                with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+                    t_pred, _ = teacher(values, mask, box)
+                missing = 1.0 - mask[:, : d // 2]
+                loss = loss + cfg.distill * (distances(pred, t_pred.float()) * missing * weight[:, None]).sum() / \
+                    missing.sum().clamp_min(1.0)
+            # uncertainty: distance r ~ Gamma(2, b) over the hidden targets; the point estimate is detached
+            r = dist.detach()
+            nll = ((2.0 * log_b + r * torch.exp(-log_b)) * target).sum() / n_target
+            loss = loss + cfg.unc_weight * nll
+            if disc is not None:
+                obs = mask[:, : d // 2]
+                hint = obs * (torch.rand_like(obs) < cfg.p_h).float()
+                x_hat = mask * values + (1 - mask) * pred
+                loss_d = bce(disc(x_hat.detach(), hint), obs)
+                opt_d.zero_grad()
+                loss_d.backward()
+                opt_d.step()
+                fool = bce(disc(x_hat, hint), torch.ones_like(obs), reduction="none")
+                loss = loss + cfg.adversarial_weight * (fool * (1 - obs)).sum() / (1 - obs).sum().clamp_min(1.0)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+            lp = loss_point.item()
+            run = lp if run is None else 0.98 * run + 0.02 * lp
+            if step % log_every == 0 or step == cfg.steps - 1:
+                history.append({"step": step, "loss_point": run, "nll": nll.item(), "seconds": time.time() - t0})
+                if log:
+                    log(f"step {step}: loss {run:.5f}, nll {nll.item():.3f}, {time.time() - t0:.0f} s")
     net.eval()
     return net, {"config": cfg.to_dict(), "history": history, "seconds": time.time() - t0,
                  "training_persons": len(sampler)}

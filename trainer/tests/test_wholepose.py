@@ -36,6 +36,23 @@ def test_sampler_rows_hide_labelled_keypoints_and_target_only_them(real_poses):
     assert np.allclose(values * mask, values)  # missing entries are 0
 
 
+def test_prefetching_draws_the_same_rows_and_raises_the_samplers_failure(real_poses):
+    cfg = tiny_cfg()
+    plain = W.Sampler(real_poses.xy, real_poses.obs, real_poses.vis, cfg, chunk=256)
+    ahead = W.Sampler(real_poses.xy, real_poses.obs, real_poses.vis, cfg, chunk=256)
+    with ahead.prefetching():  # several chunks: the thread draws them one ahead
+        for _ in range(12):
+            for a, b in zip(plain.batch(64), ahead.batch(64)):
+                assert torch.equal(a, b)
+    assert ahead.ahead is None  # the thread is gone, the sampler synchronous again
+    broken = W.Sampler(real_poses.xy, real_poses.obs, real_poses.vis, cfg, chunk=256)
+    broken.cfg = tiny_cfg(mix={"nonsense": 1.0})
+    with pytest.raises(RuntimeError, match="background sampler") as e:
+        with broken.prefetching():
+            broken.batch(64)
+    assert "nonsense" in str(e.value.__cause__)
+
+
 def test_complete_persons_only_still_get_real_pattern_rows(real_poses):
     # the `complete-persons-only` ablation: no incomplete person is kept, so the "real COCO
     # patterns" rows take the shapes of the persons given (not their data)

@@ -5,11 +5,12 @@ types those packages give (numpy arrays here; ultralytics gives torch tensors, w
 client converts the same way through .cpu().numpy()).
 
 - ultralytics ``Results``: ``.keypoints`` a ``Keypoints`` with ``.xy`` (N, K, 2), ``.conf``
-  (N, K) or None, ``.data`` (N, K, 3); keypoints under its threshold written as (0, 0).
+  (N, K) or None, ``.data`` (N, K, 3); keypoints under its threshold written as (0, 0);
+  ``.boxes`` a ``Boxes`` with ``.xyxy`` (N, 4) (None here unless boxes are given).
 - supervision ``KeyPoints``: ``.xy`` (N, K, 2) float32, ``.confidence`` (N, K) or None,
   ``.class_id``.
 - MMPose ``PoseDataSample``: ``.pred_instances`` an ``InstanceData`` with ``.keypoints``
-  (N, K, 2) and ``.keypoint_scores`` (N, K).
+  (N, K, 2), ``.keypoint_scores`` (N, K) and, given boxes, ``.bboxes`` (N, 4).
 """
 
 from __future__ import annotations
@@ -53,12 +54,19 @@ class UltralyticsKeypointsStandIn:
         self.data = FakeTensorStandIn(xyc)
 
 
+class UltralyticsBoxesStandIn:
+    """Like ``ultralytics.engine.results.Boxes``: ``.xyxy`` (N, 4) in pixels."""
+
+    def __init__(self, xyxy: Any) -> None:
+        self.xyxy = FakeTensorStandIn(xyxy)
+
+
 class UltralyticsResultsStandIn:
     """Like ``ultralytics.engine.results.Results`` of a pose model (one image)."""
 
-    def __init__(self, xy: Any, conf: Any | None) -> None:
+    def __init__(self, xy: Any, conf: Any | None, boxes: Any | None = None) -> None:
         self.keypoints: UltralyticsKeypointsStandIn | None = UltralyticsKeypointsStandIn(xy, conf)
-        self.boxes = None
+        self.boxes = None if boxes is None else UltralyticsBoxesStandIn(boxes)
         self.names = {0: "person"}
 
 
@@ -74,13 +82,15 @@ class SupervisionKeyPointsStandIn:
 class MmposeInstanceDataStandIn:
     """Like ``mmengine.structures.InstanceData`` as MMPose fills ``pred_instances``."""
 
-    def __init__(self, keypoints: Any, keypoint_scores: Any) -> None:
+    def __init__(self, keypoints: Any, keypoint_scores: Any, bboxes: Any | None = None) -> None:
         self.keypoints = np.asarray(keypoints, dtype=np.float32)
         self.keypoint_scores = np.asarray(keypoint_scores, dtype=np.float32)
+        if bboxes is not None:  # MMPose's top-down results carry the boxes they were given
+            self.bboxes = np.asarray(bboxes, dtype=np.float32)
 
 
 class MmposeDataSampleStandIn:
     """Like ``mmpose.structures.PoseDataSample`` (``inference_topdown`` gives one per box)."""
 
-    def __init__(self, keypoints: Any, keypoint_scores: Any) -> None:
-        self.pred_instances = MmposeInstanceDataStandIn(keypoints, keypoint_scores)
+    def __init__(self, keypoints: Any, keypoint_scores: Any, bboxes: Any | None = None) -> None:
+        self.pred_instances = MmposeInstanceDataStandIn(keypoints, keypoint_scores, bboxes)

@@ -232,6 +232,45 @@ def test_boxes_go_with_their_poses_over_both_wires() -> None:
     assert not any(p.HasField("bbox") for p in pb_request(plain).poses)
 
 
+def test_a_detectors_result_brings_its_own_boxes() -> None:
+    poses = _poses(n=2)
+    xyxy = np.array([[40.0, 45.0, 410.0, 420.0], [30.0, 35.0, 300.0, 330.0]], np.float32)
+    xy, conf = poses[..., :2], poses[..., 2]
+    person = {"keypoints": xy[0].tolist(), "keypoint_scores": conf[0].tolist()}
+    results = [
+        UltralyticsResultsStandIn(xy, conf, xyxy),
+        [UltralyticsResultsStandIn(xy, conf, xyxy)],
+        MmposeDataSampleStandIn(xy, conf, xyxy),
+        [
+            MmposeDataSampleStandIn(xy[i : i + 1], conf[i : i + 1], xyxy[i : i + 1])
+            for i in range(2)
+        ],
+        MmposeInstanceDataStandIn(xy, conf, xyxy),
+        [{**person, "bbox": [xyxy[0].tolist()]}, {**person, "bbox": [xyxy[1].tolist()]}],
+    ]
+    for result in results:
+        frame = to_frame(result)
+        assert frame.boxes is not None, result
+        np.testing.assert_array_equal(frame.boxes, xyxy.astype(np.float64))
+    # boxes given win over the detector's; without any, none are sent
+    mine = np.array([[1.0, 2.0, 3.0, 4.0], [5.0, 6.0, 7.0, 8.0]])
+    np.testing.assert_array_equal(to_frame(results[0], boxes=mine).boxes, mine)
+    assert to_frame(UltralyticsResultsStandIn(xy, conf)).boxes is None
+    assert to_frame(MmposeDataSampleStandIn(xy, conf)).boxes is None
+    assert to_frame([person, {**person, "bbox": [xyxy[1].tolist()]}]).boxes is None  # not every one
+    with pytest.raises(InputError) as e:
+        to_frame([{**person, "bbox": [1.0, 2.0, 3.0]}])
+    assert e.value.field == "poses[0].bbox", e.value
+
+
+def test_a_frame_is_taken_as_it_is() -> None:
+    frame = to_frame(_poses(n=2), boxes=[[1.0, 2.0, 3.0, 4.0], [np.nan] * 4], min_confidence=0.5)
+    assert to_frame(frame) is frame
+    assert to_frame(frame, layout="coco17", min_confidence=0.0) is frame
+    with pytest.raises(InputError, match="carries its own"):
+        to_frame(frame, boxes=[[1.0, 2.0, 3.0, 4.0]] * 2)
+
+
 @pytest.mark.parametrize(
     ("boxes", "field", "says"),
     [

@@ -44,6 +44,7 @@ from sdrgain_client import (
     PayloadTooLargeError,
     SdrGainError,
     UnavailableError,
+    to_frame,
 )
 
 TRANSPORTS = ["http", "grpc"]
@@ -160,38 +161,48 @@ def test_detector_outputs_complete_like_the_same_numpy_array(complete: Complete)
     assert want.layout == "coco17"  # from K = 17
     assert want.imputed[:, HIDDEN].all() and want.imputed.sum() == 4
     assert want.parts == ({"pose": "imputed"}, {"pose": "imputed"})
+    # the detectors that give person boxes send them: the default model reads them
+    xyxy = np.concatenate([poses[..., :2].min(1) - 15, poses[..., :2].max(1) + 15], axis=1)
+    want_box = complete(reference, boxes=xyxy, min_confidence=0.3)
+    assert not np.allclose(want_box.xy, want.xy)
 
     # what ultralytics gives: points under its threshold written as (0, 0), conf kept
     zeroed = poses.copy()
     zeroed[:, HIDDEN, :2] = 0
     low = poses[..., 2].copy()
     low[:, HIDDEN] = 0.1
-    inputs: dict[str, tuple[Any, dict[str, Any]]] = {
-        "ultralytics": (UltralyticsResultsStandIn(zeroed[..., :2], zeroed[..., 2]), {}),
-        "supervision": (SupervisionKeyPointsStandIn(zeroed[..., :2], zeroed[..., 2]), {}),
+    z_xy, z_c = zeroed[..., :2], zeroed[..., 2]
+    inputs: dict[str, tuple[Any, dict[str, Any], Completion]] = {
+        "ultralytics": (UltralyticsResultsStandIn(z_xy, z_c, xyxy), {}, want_box),
+        "ultralytics without boxes": (UltralyticsResultsStandIn(z_xy, z_c), {}, want),
+        "supervision": (SupervisionKeyPointsStandIn(z_xy, z_c), {}, want),
         # MMPose predicts every keypoint; the hidden ones come with low scores
         "mmpose": (
-            [MmposeDataSampleStandIn(poses[i : i + 1, :, :2], low[i : i + 1]) for i in range(2)],
+            [MmposeDataSampleStandIn(poses[i : i + 1, :, :2], low[i : i + 1], xyxy[i : i + 1])
+             for i in range(2)],
             {},
+            want_box,
         ),
         # what MMPoseInferencer yields for one image
         "mmpose inferencer": (
             {"predictions": [[
                 {"keypoints": poses[i, :, :2].tolist(), "keypoint_scores": low[i].tolist(),
-                 "bbox": [[0, 0, 1, 1]], "bbox_score": 0.9}
+                 "bbox": [xyxy[i].tolist()], "bbox_score": 0.9}
                 for i in range(2)
             ]], "visualization": []},
             {},
+            want_box,
         ),
-        "ultralytics list": ([UltralyticsResultsStandIn(zeroed[..., :2], zeroed[..., 2])], {}),
-        "xy + confidences": (reference[..., :2], {"confidences": poses[..., 2]}),
+        "ultralytics list": ([UltralyticsResultsStandIn(z_xy, z_c)], {}, want),
+        "xy + confidences": (reference[..., :2], {"confidences": poses[..., 2]}, want),
     }  # fmt: skip
-    for name, (given, kw) in inputs.items():
+    for name, (given, kw, expected) in inputs.items():
         got = complete(given, min_confidence=0.3, **kw)
-        np.testing.assert_array_equal(got.imputed, want.imputed, err_msg=name)
-        np.testing.assert_array_equal(got.xy[~got.imputed], want.xy[~want.imputed], err_msg=name)
-        np.testing.assert_allclose(got.xy, want.xy, atol=1e-9, err_msg=name)
-        np.testing.assert_allclose(got.radius, want.radius, atol=1e-9, err_msg=name)
+        np.testing.assert_array_equal(got.imputed, expected.imputed, err_msg=name)
+        observed = ~got.imputed
+        np.testing.assert_array_equal(got.xy[observed], expected.xy[observed], err_msg=name)
+        np.testing.assert_allclose(got.xy, expected.xy, atol=1e-9, err_msg=name)
+        np.testing.assert_allclose(got.radius, expected.radius, atol=1e-9, err_msg=name)
 
 
 def test_openpose_document_completes(complete: Complete, golden: Golden) -> None:
@@ -445,8 +456,19 @@ def test_a_stream_answers_every_frame_in_order(
 ) -> None:
     bad = _two_people()
     bad[1, 3, 0] = 2e6
-    g = _golden_rows(golden, _without_box(golden)[:70])  # a stream's frames carry no boxes
-    frames: list[Any] = [g.keypoints[i : i + 7] for i in range(0, 70, 7)]
+    g = _golden_rows(golden, np.arange(70))
+    # half the frames as arrays (their cases without a box), half as Frames with their boxes
+    frames: list[Any] = [
+        to_frame(g.keypoints[i : i + 7], boxes=g.boxes[i : i + 7])
+        if i % 14
+        else g.keypoints[i : i + 7][np.isnan(g.boxes[i : i + 7, 0])]
+        for i in range(0, 70, 7)
+    ]
+    sent = np.concatenate([
+        np.arange(i, i + 7) if i % 14 else i + np.flatnonzero(np.isnan(g.boxes[i : i + 7, 0]))
+        for i in range(0, 70, 7)
+    ])  # fmt: skip
+    g = _golden_rows(g, sent)
     frames[2:2] = [np.zeros((0, 17, 3)), bad, np.zeros((2, 19, 3)), _two_people()]
     answers = streamer(server.url(transport), mode)(frames)
     assert len(answers) == len(frames)

@@ -142,7 +142,9 @@ class Client:
         order, as they come — its Completion, or the error of that frame (an InputError, the
         server's InvalidArgumentError, OverloadedError, …), after which the stream goes on.
 
-        Each frame is any input of `complete` (without ``confidences``). Over gRPC it is one
+        Each frame is any input of `complete` (without ``confidences``); a detector's result
+        brings its person boxes, and a `Frame` (``to_frame(poses, boxes=...)``) is sent as it
+        is, with its boxes. Over gRPC it is one
         pipelined ``CompleteStream`` call; over HTTP one POST per frame. `timeout` bounds the
         whole stream (default: none). A failure of the stream itself (the server shutting
         down, unreachable, a missing or refused token) is raised, as is what `frames` raises.

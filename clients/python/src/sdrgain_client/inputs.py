@@ -25,9 +25,12 @@ The layout is the one with K keypoints (openpose18 18, coco17 17, body25 25) unl
 (a frame without poses whose K says nothing: the given layout, else openpose18).
 
 ``boxes`` (optional, any of the inputs above) are the persons' boxes, shape (N, 4): x_min,
-y_min, x_max, y_max in pixels (the keypoints' coordinates), such as ultralytics'
-``results.boxes.xyxy`` or MMPose's ``pred_instances.bboxes``; a row of NaN: that person has
-none. Each pose is sent with its box; a model that reads boxes (``uses_bbox`` in the server's
+y_min, x_max, y_max in pixels (the keypoints' coordinates); a row of NaN: that person has
+none. Without them, a detector's result gives its own: ultralytics' ``results.boxes.xyxy``,
+MMPose's ``pred_instances.bboxes`` (and each MMPoseInferencer person's ``bbox``).
+A `Frame` (what `to_frame` returns) is accepted as it is, with its own layout, confidence
+threshold and boxes: the way to give each frame of a stream its boxes.
+Each pose is sent with its box; a model that reads boxes (``uses_bbox`` in the server's
 ``GET /v1/models``) is given them, any other ignores them (the server checks them either way:
 x_max > x_min, y_max > y_min, within [0, 1e6]).
 A keypoint is missing when marked so above, or when its confidence is at most the request's
@@ -81,8 +84,12 @@ def to_frame(
         or not np.isfinite(min_confidence)
     ):
         raise InputError(f"min_confidence: must be a finite number, got {min_confidence!r}")
+    if isinstance(poses, Frame):
+        if confidences is not None or boxes is not None:
+            raise InputError("poses: a Frame carries its own confidences and boxes; leave them out")
+        return poses
     chosen = check_layout_arg(layout) if layout is not None else None
-    xy, conf, zero_missing = _arrays(poses, confidences)
+    xy, conf, zero_missing, detected = _arrays(poses, confidences)
     keypoints, missing = _combine(xy, conf, zero_missing)
     if keypoints.size == 0:
         # No poses (ultralytics gives (1, 0, 2) for an image without people): the layout is
@@ -94,6 +101,8 @@ def to_frame(
         k = len(KEYPOINT_NAMES[chosen])
         keypoints, missing = np.zeros((0, k, 3)), np.zeros((0, k), dtype=bool)
     layout_of = chosen or _layout_of(keypoints)
+    if boxes is None and detected is not None and keypoints.shape[0] > 0:
+        boxes = detected
     box_rows = None if boxes is None else _boxes(boxes, keypoints.shape[0])
     return Frame(keypoints, missing, layout_of, float(min_confidence), box_rows)
 
@@ -133,8 +142,9 @@ def _layout_of(keypoints: NDArray[np.float64]) -> Layout:
         raise InputError(f"{e}; or pass layout=") from None
 
 
-def _arrays(poses: Any, confidences: Any) -> tuple[Any, Any, bool]:
-    """(xy or xyc, confidences or None, whether (0, 0) means missing) of any accepted input."""
+def _arrays(poses: Any, confidences: Any) -> tuple[Any, Any, bool, Any]:
+    """(xy or xyc, confidences or None, whether (0, 0) means missing, the detector's person
+    boxes or None) of any accepted input."""
     if isinstance(poses, Mapping):
         return _mapping(poses, confidences)
     if _is_list_of(poses, lambda p: hasattr(p, "keypoints") and not isinstance(p, Mapping)):
@@ -148,19 +158,20 @@ def _arrays(poses: Any, confidences: Any) -> tuple[Any, Any, bool]:
     kps = getattr(poses, "keypoints", None)
     if kps is not None and hasattr(kps, "xy"):  # ultralytics Results
         _no_confidences(confidences, "an ultralytics Results")
-        return kps.xy, getattr(kps, "conf", None), True
+        boxes = getattr(getattr(poses, "boxes", None), "xyxy", None)
+        return kps.xy, getattr(kps, "conf", None), True, boxes
     if hasattr(poses, "xy") and hasattr(poses, "conf"):  # ultralytics Keypoints
         _no_confidences(confidences, "an ultralytics Keypoints")
-        return poses.xy, poses.conf, True
+        return poses.xy, poses.conf, True, None
     if hasattr(poses, "xy") and hasattr(poses, "confidence"):  # supervision KeyPoints
         _no_confidences(confidences, "a supervision KeyPoints")
-        return poses.xy, poses.confidence, True
+        return poses.xy, poses.confidence, True, None
     if hasattr(poses, "pred_instances"):  # MMPose PoseDataSample
         _no_confidences(confidences, "an MMPose data sample")
         return _mmpose([poses])
     if kps is not None and hasattr(poses, "keypoint_scores"):  # MMPose InstanceData
         _no_confidences(confidences, "MMPose pred_instances")
-        return kps, poses.keypoint_scores, False
+        return kps, poses.keypoint_scores, False, getattr(poses, "bboxes", None)
     if _is_list_of(poses, lambda p: hasattr(p, "pred_instances")):
         _no_confidences(confidences, "MMPose data samples")
         return _mmpose(poses)
@@ -171,7 +182,7 @@ def _arrays(poses: Any, confidences: Any) -> tuple[Any, Any, bool]:
         raise InputError(
             "poses: its .keypoints is None (an ultralytics result of a model without poses?)"
         )
-    return poses, confidences, False
+    return poses, confidences, False, None
 
 
 def _is_list_of(value: Any, test: Callable[[Any], bool]) -> bool:
@@ -179,11 +190,11 @@ def _is_list_of(value: Any, test: Callable[[Any], bool]) -> bool:
     return isinstance(value, (list, tuple)) and len(value) > 0 and all(test(v) for v in value)
 
 
-def _mapping(doc: Mapping[str, Any], confidences: Any) -> tuple[Any, Any, bool]:
+def _mapping(doc: Mapping[str, Any], confidences: Any) -> tuple[Any, Any, bool, Any]:
     """An OpenPose document, an MMPoseInferencer result or one of its per-person dicts."""
     if "people" in doc:
         _no_confidences(confidences, "an OpenPose document")
-        return _openpose(doc), None, False
+        return _openpose(doc), None, False, None
     _no_confidences(confidences, "an MMPose prediction")
     if "predictions" in doc:  # MMPoseInferencer: {"predictions": [[person, ...]], ...}
         images = doc["predictions"]
@@ -202,9 +213,10 @@ def _mapping(doc: Mapping[str, Any], confidences: Any) -> tuple[Any, Any, bool]:
     )
 
 
-def _mmpose_dicts(people: Sequence[Any], where: str) -> tuple[Any, Any, bool]:
-    """The per-person dicts of MMPoseInferencer as (N, K, 2) and (N, K) arrays."""
-    xys, scores = [], []
+def _mmpose_dicts(people: Sequence[Any], where: str) -> tuple[Any, Any, bool, Any]:
+    """The per-person dicts of MMPoseInferencer as (N, K, 2) and (N, K) arrays, and their
+    boxes when every person has one (MMPose writes ``bbox`` as one box in a list)."""
+    xys, scores, boxes = [], [], []
     for i, person in enumerate(people):
         name = f"{where}[{i}]"
         if not isinstance(person, Mapping) or "keypoints" not in person:
@@ -214,11 +226,23 @@ def _mmpose_dicts(people: Sequence[Any], where: str) -> tuple[Any, Any, bool]:
             scores.append(_numpy(person["keypoint_scores"], f"{name}.keypoint_scores"))
         else:
             scores.append(np.ones(xys[-1].shape[:-1]))
+        if "bbox" in person:
+            box = _numpy(person["bbox"], f"{name}.bbox")
+            if box.size != 4:
+                raise InputError(
+                    f"{name}.bbox: needs x_min, y_min, x_max, y_max, got {box.size} numbers"
+                )
+            boxes.append(box.reshape(4))
     if not people:
-        return np.zeros((0, 0, 2)), None, False
+        return np.zeros((0, 0, 2)), None, False, None
     if len({x.shape for x in xys}) > 1 or len({s.shape for s in scores}) > 1:
         raise InputError(f"{where}: every person needs the same number of keypoints")
-    return np.stack(xys), np.stack(scores), False
+    return (
+        np.stack(xys),
+        np.stack(scores),
+        False,
+        np.stack(boxes) if len(boxes) == len(people) else None,
+    )
 
 
 def _no_confidences(confidences: Any, what: str) -> None:
@@ -226,9 +250,10 @@ def _no_confidences(confidences: Any, what: str) -> None:
         raise InputError(f"confidences: {what} carries its own confidences; leave it out")
 
 
-def _mmpose(samples: Sequence[Any]) -> tuple[Any, Any, bool]:
-    """Concatenates the pred_instances of MMPose data samples (one frame)."""
-    xys, scores = [], []
+def _mmpose(samples: Sequence[Any]) -> tuple[Any, Any, bool, Any]:
+    """Concatenates the pred_instances of MMPose data samples (one frame), with their
+    ``bboxes`` when every sample has them."""
+    xys, scores, boxes = [], [], []
     for i, sample in enumerate(samples):
         inst = sample.pred_instances
         where = f"poses[{i}].pred_instances" if len(samples) > 1 else "pred_instances"
@@ -236,9 +261,12 @@ def _mmpose(samples: Sequence[Any]) -> tuple[Any, Any, bool]:
             raise InputError(f"{where}: needs .keypoints and .keypoint_scores")
         xys.append(_numpy(inst.keypoints, f"{where}.keypoints"))
         scores.append(_numpy(inst.keypoint_scores, f"{where}.keypoint_scores"))
+        if getattr(inst, "bboxes", None) is not None:
+            boxes.append(_numpy(inst.bboxes, f"{where}.bboxes").reshape(-1, 4))
     if len({x.shape[1:] for x in xys if x.ndim == 3}) > 1:
         raise InputError("poses: the data samples have different keypoint counts")
-    return np.concatenate(xys), np.concatenate(scores), False
+    detected = np.concatenate(boxes) if len(boxes) == len(samples) else None
+    return np.concatenate(xys), np.concatenate(scores), False, detected
 
 
 def _openpose(doc: Mapping[str, Any]) -> NDArray[np.float64]:
