@@ -343,7 +343,9 @@ def spare_core(threads: int) -> bool:
     thread. Where there is none, the two contend and a step is slower than drawing in line
     (2-vCPU VM, 1,500 steps each: 2 threads in line 11.3-13.8 ms a step, 2 threads with the
     background sampler 13.0-15.7, 1 thread with it 13.2-14.5, 1 thread in line 16.2-17.4)."""
-    return len(os.sched_getaffinity(0)) > threads
+    affinity = getattr(os, "sched_getaffinity", None)  # Linux; elsewhere every core counts
+    cores = len(affinity(0)) if affinity else (os.cpu_count() or 1)
+    return cores > threads
 
 
 def one_cycle(step: int, steps: int, final_div: float, warm: float = 0.05) -> float:

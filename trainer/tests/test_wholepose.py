@@ -51,6 +51,7 @@ def test_prefetching_draws_the_same_rows_and_raises_the_samplers_failure(real_po
         with broken.prefetching():
             broken.batch(64)
     assert "nonsense" in str(e.value.__cause__)
+    assert W.spare_core(0) and not W.spare_core(10**6)  # train prefetches only beside a free core
 
 
 def test_complete_persons_only_still_get_real_pattern_rows(real_poses):

@@ -261,6 +261,9 @@ def test_a_detectors_result_brings_its_own_boxes() -> None:
     with pytest.raises(InputError) as e:
         to_frame([{**person, "bbox": [1.0, 2.0, 3.0]}])
     assert e.value.field == "poses[0].bbox", e.value
+    with pytest.raises(InputError) as e:
+        to_frame(MmposeDataSampleStandIn(xy, conf, np.zeros((2, 5))))
+    assert e.value.field == "pred_instances.bboxes", e.value
 
 
 def test_a_frame_is_taken_as_it_is() -> None:

@@ -262,7 +262,10 @@ def _mmpose(samples: Sequence[Any]) -> tuple[Any, Any, bool, Any]:
         xys.append(_numpy(inst.keypoints, f"{where}.keypoints"))
         scores.append(_numpy(inst.keypoint_scores, f"{where}.keypoint_scores"))
         if getattr(inst, "bboxes", None) is not None:
-            boxes.append(_numpy(inst.bboxes, f"{where}.bboxes").reshape(-1, 4))
+            rows = _numpy(inst.bboxes, f"{where}.bboxes")
+            if rows.ndim != 2 or rows.shape[1] != 4:
+                raise InputError(f"{where}.bboxes: needs shape (N, 4), got {rows.shape}")
+            boxes.append(rows)
     if len({x.shape[1:] for x in xys if x.ndim == 3}) > 1:
         raise InputError("poses: the data samples have different keypoint counts")
     detected = np.concatenate(boxes) if len(boxes) == len(samples) else None
