@@ -427,26 +427,20 @@ impl PartSession {
             }
         };
         let inputs: Vec<&str> = session.inputs().iter().map(|o| o.name()).collect();
-        let file_has_box = inputs.contains(&"box");
         let Some(order) = input_order(&inputs, if spec.box_input { 3 } else { 2 }) else {
-            return Err(match (spec.box_input, file_has_box) {
-                (false, true) => format!(
-                    "the file has a `box` input but the manifest declares none (its inputs must \
-                     be `values` and `mask`, CONTRACT section 5); the file has {inputs:?}"
-                ),
-                (true, false) => format!(
-                    "the manifest declares a `box` input but the file has none (its inputs must \
-                     be `values`, `mask` and `box`, CONTRACT section 5); the file has {inputs:?}"
-                ),
-                (false, false) => format!(
-                    "inputs must be `values` and `mask` (CONTRACT section 5), the file has \
-                     {inputs:?}"
-                ),
-                (true, true) => format!(
-                    "inputs must be `values`, `mask` and `box` (CONTRACT section 5), the file \
-                     has {inputs:?}"
-                ),
-            });
+            let expected = if spec.box_input {
+                "`values`, `mask` and `box`"
+            } else {
+                "`values` and `mask`"
+            };
+            let why = match (spec.box_input, inputs.contains(&"box")) {
+                (false, true) => "the file has a `box` input but the manifest declares none; ",
+                (true, false) => "the manifest declares a `box` input but the file has none; ",
+                _ => "",
+            };
+            return Err(format!(
+                "{why}inputs must be {expected} (CONTRACT section 5), the file has {inputs:?}"
+            ));
         };
         for (o, &at) in session.inputs().iter().zip(&order) {
             let width = if at == 2 { BOX_WIDTH } else { d };
@@ -539,26 +533,25 @@ impl PartSession {
         let shape = [rows, self.d];
         let v = TensorRef::from_array_view((shape, values)).map_err(|e| e.to_string())?;
         let m = TensorRef::from_array_view((shape, mask)).map_err(|e| e.to_string())?;
-        let order = self.input_order;
-        let outputs = if self.box_input {
-            let b = TensorRef::from_array_view(([rows, BOX_WIDTH], boxes))
-                .map_err(|e| e.to_string())?;
-            let mut by_name: [Option<SessionInputValue<'_>>; 3] =
-                [Some(v.into()), Some(m.into()), Some(b.into())];
-            let mut take = |i: usize| {
-                by_name[order[i]]
-                    .take()
-                    .ok_or_else(|| "an input given twice (this is a bug)".to_string())
-            };
-            let inputs = [take(0)?, take(1)?, take(2)?];
-            self.session.run(inputs)
+        let b = if self.box_input {
+            let shape = [rows, BOX_WIDTH];
+            Some(TensorRef::from_array_view((shape, boxes)).map_err(|e| e.to_string())?)
         } else {
-            let inputs = if order[0] == 0 {
-                ort::inputs![v, m]
-            } else {
-                ort::inputs![m, v]
-            };
-            self.session.run(inputs)
+            None
+        };
+        // the tensors in the session's input order (CONTRACT section 5 names them)
+        let mut by_name: [Option<SessionInputValue<'_>>; 3] =
+            [Some(v.into()), Some(m.into()), b.map(Into::into)];
+        let order = self.input_order;
+        let mut take = |i: usize| {
+            by_name[order[i]]
+                .take()
+                .ok_or_else(|| "an input missing or given twice (this is a bug)".to_string())
+        };
+        let outputs = if self.box_input {
+            self.session.run([take(0)?, take(1)?, take(2)?])
+        } else {
+            self.session.run([take(0)?, take(1)?])
         }
         .map_err(|e| e.to_string())?;
         let extract = |at: usize, width: usize| -> Result<&[f32], String> {
