@@ -351,7 +351,7 @@ def benches_of_test_split(test_set: D.Poses, S: Settings, box: bool = False) -> 
     return _cap(BM.build(test_set, seed=S.seed + 1, box=box), S.test_max, S.seed)
 
 
-BOX_WEIGHTS = (0.02, 0.05, 0.1, 0.2)  # the k-NN box weights validation chooses from
+BOX_WEIGHTS = (0.005, 0.01, 0.02, 0.05, 0.1, 0.2)  # the k-NN box weights validation chooses from
 
 
 def choose_box_weight(fit: D.Poses, val_benches: dict, knn_choice: dict) -> tuple[float, dict]:

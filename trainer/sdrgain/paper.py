@@ -82,7 +82,7 @@ class Settings:
     whole_steps: int = 20000  # the whole-pose recipe in the paper's space
     whole_hidden: int = 256
     whole_layers: int = 3
-    whole_mirror: bool = False  # also train on the mirrored training persons
+    whole_mirror: bool = True  # also train on the mirrored training persons (validation: 4.4 % lower RMSE)
     chunk: int = 32768
     knn_k: int = 10
     mf_rows: int = 4000
@@ -123,14 +123,27 @@ PARTS = T.default_parts()
 COLUMNS = {"head": slice(0, 10), "body": slice(10, 36)}
 
 
-def rotated_columns(xy: np.ndarray) -> np.ndarray:
-    """[N, 36]: each part rotated about its true anchors (the complete pose), reduced, head then body."""
+def rotated_columns(xy: np.ndarray, labelled: np.ndarray | None = None) -> np.ndarray:
+    """[N, 36]: each part rotated about its true anchors (the complete pose; with `labelled`
+    [N, 18], the labelled ones, which must include the anchors), reduced, head then body."""
+    lab = np.ones(xy.shape[:2], bool) if labelled is None else labelled
     cols = []
     for p in PARTS.values():
-        pxy = xy[:, list(p.indices)]
-        theta, centre = T.rotation(pxy, np.ones(pxy.shape[:2], bool), p.anchors)
-        cols.append(T.reduce(T.rotate(pxy, theta, centre)))
+        idx = list(p.indices)
+        theta, centre = T.rotation(xy[:, idx], lab[:, idx], p.anchors)
+        cols.append(T.reduce(T.rotate(xy[:, idx], theta, centre)))
     return np.concatenate(cols, axis=1)
+
+
+def anchored(labelled: np.ndarray) -> np.ndarray:
+    """[N] persons whose every part has both its anchors labelled (rotated_columns' need)."""
+    return np.all([labelled[:, p.indices[p.anchors[0]]] & labelled[:, p.indices[p.anchors[1]]]
+                   for p in PARTS.values()], axis=0)
+
+
+def column_labels(labelled: np.ndarray) -> np.ndarray:
+    """[N, 36] which columns of rotated_columns are known (x and y of a labelled keypoint)."""
+    return np.concatenate([np.tile(labelled[:, list(p.indices)], 2) for p in PARTS.values()], axis=1)
 
 
 def per_pose_columns(xy: np.ndarray) -> np.ndarray:
@@ -150,8 +163,11 @@ class DatasetSpace:
         r = rotated_columns(train_xy)
         self.lo, self.hi = r.min(axis=0), r.max(axis=0)
 
-    def __call__(self, xy: np.ndarray) -> np.ndarray:
-        return (rotated_columns(xy) - self.lo) / np.maximum(self.hi - self.lo, 1e-6)
+    def __call__(self, xy: np.ndarray, labelled: np.ndarray | None = None) -> np.ndarray:
+        """[N, 36] in this space (the statistics stay the training rows'); with `labelled`,
+        the unlabelled entries are 0."""
+        cols = (rotated_columns(xy, labelled) - self.lo) / np.maximum(self.hi - self.lo, 1e-6)
+        return cols if labelled is None else np.where(column_labels(labelled), cols, 0.0)
 
 
 def coordinate_mask(rng: np.random.Generator, n: int, p_m: float = P_M) -> np.ndarray:
@@ -220,10 +236,12 @@ def mirror_poses(xy: np.ndarray) -> np.ndarray:
     return mirror(xy, [], np.ones(len(xy), dtype=bool))[0]
 
 
-def whole_network(rows: np.ndarray, S: Settings):
+def whole_network(rows: np.ndarray, S: Settings, labelled: np.ndarray | None = None):
     """The default model's recipe in this space: one wholepose.PoseNet over the 36 columns,
     trained on per-coordinate masks with the squared error of the hidden entries (RMSE is
-    the metric here), one-cycle Adam, bf16 products where the CPU has them."""
+    the metric here), one-cycle Adam, bf16 products where the CPU has them. `labelled`
+    ([N, 36], 1 = known; None: every entry) admits incomplete rows: an unlabelled entry is
+    never an input and never a target."""
     from .wholepose import PoseNet, native_bf16, one_cycle
 
     torch.manual_seed(S.seed)
@@ -233,14 +251,19 @@ def whole_network(rows: np.ndarray, S: Settings):
     opt = torch.optim.Adam(net.parameters(), lr=2e-3)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: one_cycle(step, S.whole_steps, 100.0))
     data = torch.from_numpy(rows.astype(np.float32))
+    known = None if labelled is None else torch.from_numpy(labelled.astype(np.float32))
     bf16 = native_bf16()
     t0 = time.time()
     for _ in range(S.whole_steps):
-        x = data[torch.from_numpy(rng.integers(0, len(rows), 512))]
+        pick = torch.from_numpy(rng.integers(0, len(rows), 512))
+        x = data[pick]
         m = torch.from_numpy(coordinate_mask(rng, len(x)))
+        if known is not None:
+            m = m * known[pick]
+            x = x * known[pick]
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             pred, _ = net(x, m)
-        hid = 1 - m
+        hid = 1 - m if known is None else (1 - m) * known[pick]
         loss = (((pred.float() - x) ** 2) * hid).sum() / hid.sum().clamp_min(1)
         opt.zero_grad()
         loss.backward()

@@ -340,3 +340,28 @@ def test_ablation_table_reads_validate_runs(tmp_path):
     assert "| k-NN (k 20) | 0.1100 |" in md
     with pytest.raises(SystemExit):
         V.ablation_table(tmp_path / "empty")
+
+
+def test_dataset_columns_of_incomplete_persons_and_a_network_that_ignores_what_is_unlabelled(complete_poses):
+    xy = complete_poses.xy
+    space = P.DatasetSpace(xy)
+    lab = np.ones(xy.shape[:2], bool)
+    lab[0, 4] = lab[1, 13] = False  # a wrist and an ankle unlabelled; the anchors stay
+    lab[2, 2] = False  # a shoulder: no anchor
+    assert P.anchored(lab).tolist() == [True, True, False] + [True] * (len(xy) - 3)
+    known = P.column_labels(lab)
+    cols = space(xy, lab)
+    ok = P.anchored(lab)[:, None] & known  # where the anchors are labelled: the complete pose's frame
+    np.testing.assert_array_equal(cols[ok], space(xy)[ok])
+    assert (cols[~known] == 0).all() and (~known).sum() == 6
+    S = P.QUICK
+    a, _, _ = P.whole_network(space(xy), S)
+    b, _, _ = P.whole_network(space(xy), S, np.ones((len(xy), 36), np.float32))
+    mask = P.coordinate_mask(np.random.default_rng(1), 8)
+    v = (space(xy)[:8] * mask).astype(np.float32)
+    np.testing.assert_array_equal(a(v, mask), b(v, mask))  # every entry labelled: the same network
+    # garbage where nothing is labelled neither reaches the inputs nor the loss
+    noisy = np.where(known, cols, 1e6)
+    c, _, _ = P.whole_network(np.where(known, cols, 0.0), S, known.astype(np.float32))
+    d, _, _ = P.whole_network(noisy, S, known.astype(np.float32))
+    np.testing.assert_array_equal(c(v, mask), d(v, mask))
