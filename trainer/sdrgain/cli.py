@@ -95,6 +95,14 @@ def add_whole_options(ap: argparse.ArgumentParser, prefix: str = "", defaults: d
             ap.add_argument(flag, dest=dest, type=type(default), default=default, help=f"default {default!r}")
 
 
+def share(text: str) -> float:
+    """A share in (0, 1] (argparse type)."""
+    v = float(text)
+    if not 0 < v <= 1:
+        raise argparse.ArgumentTypeError(f"a share must be in (0, 1], not {text}")
+    return v
+
+
 def whole_config(args, prefix: str = ""):
     from .wholepose import WholeConfig
 
@@ -400,6 +408,8 @@ def main(argv=None) -> int:
     v.add_argument("--json", type=Path, help="write the scores here")
     v.add_argument("--quiet", action="store_true", help="no progress lines")
     v.add_argument("--mirror-average", type=lambda x: x.lower() in ("1", "true", "yes"), default=False)
+    v.add_argument("--fit-share", type=share, default=1.0,
+                   help="train on this share of the fit persons' images (seeded; a data-size ablation)")
     add_whole_options(v, "", STUDENT)
     add_whole_options(v, "teacher-", TEACHER)
     v.set_defaults(func=cmd_validate)

@@ -102,6 +102,8 @@ def main_whole(args) -> int:
 
     t0 = time.time()
     _, _, _, fit, val = fit_split(args)
+    if args.fit_share < 1:  # the same validation persons, fewer to train on (by image, seeded)
+        fit = fit.subset(D.split(fit, args.val_seed + 2, 1 - args.fit_share)[0])
     tcfg, scfg = whole_config(args, "teacher_"), whole_config(args)
     benches = BM.build(val, seed=args.val_seed + 1, repeat=args.repeat, box=scfg.box)
     print(f"validate: {len(fit)} fit persons, {len(val)} validation persons; rows per benchmark: " +
@@ -125,6 +127,7 @@ def main_whole(args) -> int:
         print("ratio to the best k-NN: " + ", ".join(f"{k} {ours[k] / best[k]:.3f}" for k in BM.KINDS))
     print("calibration coverage (pooled factors, per kind): " + json.dumps(coverage))
     doc = {"teacher": vars(tcfg), "student": vars(scfg), "mirror_average": args.mirror_average,
+           "fit_share": args.fit_share, "fit_persons": len(fit),
            "val_fraction": args.val_fraction, "val_seed": args.val_seed, "repeat": args.repeat, "scores": rows,
            "knn": knn, "coverage": coverage, "seconds": time.time() - t0,
            "train_seconds": {k: r["seconds"] for k, r in records.items()}}

@@ -238,6 +238,16 @@ def test_train_and_validate_the_whole_pose_model(coco_file, tmp_path, capsys):
     doc = json.loads(js.read_text())
     assert set(doc["train_seconds"]) == {"teacher", "student_before_box", "student"}  # the box phase last
     assert set(doc["scores"]["whole-pose (this configuration)"]) == set(W.TRAIN_KINDS) | {"occluded_box"}
+    # a data-size ablation: half the fit persons' images, the same validation persons
+    half = tmp_path / "half.json"
+    assert cli.main(["validate", "--data", str(coco_file), "--val-fraction", "0.3", "--json", str(half),
+                     "--fit-share", "0.5", "--teacher-steps", "0", *small]) == 0
+    fewer = json.loads(half.read_text())
+    assert doc["fit_share"] == 1.0 and fewer["fit_share"] == 0.5
+    assert 0.3 * doc["fit_persons"] < fewer["fit_persons"] < 0.7 * doc["fit_persons"]
+    for bad in ("0", "1.5", "-0.2"):
+        with pytest.raises(SystemExit):
+            cli.main(["validate", "--data", str(coco_file), "--fit-share", bad])
 
 
 def test_served_settings_are_defaults_that_explicit_options_override(monkeypatch):
