@@ -35,9 +35,8 @@ split the first row's recipe gave 0.0271 and the --mirror one 0.0263, so these p
 Mirroring is worth 4.4 % (mean of three seeds: 0.0241 against 0.0252; the seeds of one recipe
 differ by up to 0.0006), so the evaluation now trains its whole-pose row with it. The rest
 does not reach the target: 3x the steps is worse (each of these 12,274 rows is seen ~830 times
-in 20,000 steps), 4x
-the persons with incomplete labels is no better, and twice the width with a fourth layer buys
-2 % for 4.4x the time (outside the evaluation's 45 min). 0.0225 on the test split would be
+in 20,000 steps), 4x the persons with incomplete labels is no better, and twice the width with
+a fourth layer buys 2 % for 4.4x the time (outside the evaluation's 45 min). 0.0225 on the test split would be
 ~0.0207 here: 12 % below the best row.
 """
 
@@ -76,10 +75,9 @@ def main() -> int:
     args = ap.parse_args()
     _, _, _, fit, val = cli.fit_split(args)
     comp, val = fit.subset(fit.complete()), val.subset(val.complete())
-    S = dataclasses.replace(P.Settings(), whole_hidden=args.hidden, whole_layers=args.layers,
-                            whole_steps=args.steps, whole_mirror=args.mirror, threads=args.threads)
-    mask_seed = S.seed + 11
-    S = dataclasses.replace(S, seed=args.seed)
+    mask_seed = P.Settings().seed + 11  # the evaluation's masks, whatever the network's seed
+    S = dataclasses.replace(P.Settings(), whole_hidden=args.hidden, whole_layers=args.layers, whole_steps=args.steps,
+                            whole_mirror=args.mirror, threads=args.threads, seed=args.seed)
     space = P.DatasetSpace(comp.xy)
     tr, va = space(comp.xy), space(val.xy)
     if args.incomplete:

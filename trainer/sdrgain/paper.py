@@ -258,12 +258,12 @@ def whole_network(rows: np.ndarray, S: Settings, labelled: np.ndarray | None = N
         pick = torch.from_numpy(rng.integers(0, len(rows), 512))
         x = data[pick]
         m = torch.from_numpy(coordinate_mask(rng, len(x)))
+        hid = 1 - m
         if known is not None:
-            m = m * known[pick]
-            x = x * known[pick]
+            k = known[pick]
+            x, m, hid = x * k, m * k, hid * k
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             pred, _ = net(x, m)
-        hid = 1 - m if known is None else (1 - m) * known[pick]
         loss = (((pred.float() - x) ** 2) * hid).sum() / hid.sum().clamp_min(1)
         opt.zero_grad()
         loss.backward()
