@@ -14,7 +14,9 @@ updated), so that the trainer can score it as a model directory.
 
 `accuracy` scores pose-int8 against the shipped pose.onnx on the *validation* persons (the
 training split's held-out share; the test split is not read), paired, with the bootstrap
-interval over images: the same benchmarks and scoring as `python -m sdrgain compare`.
+interval over images: the same benchmarks and scoring as `python -m sdrgain compare`. It also
+says whether a pose's answer depends on the other poses of its batch (the server batches
+callers' poses together): run alone and among 63 others, for both graphs.
 """
 
 import hashlib
@@ -96,7 +98,28 @@ def check_one_graph(out: Path) -> None:
             sys.exit(f"paper-one-graph.onnx: part {name} differs from {name}.onnx")
 
 
+def batch_dependence(out: Path) -> None:
+    """Largest change of one pose's answer between running it alone and in a batch of 64 (the
+    others spanning a wider range), per graph. quantize_dynamic quantizes each layer's input
+    with one scale for the whole tensor, i.e. for the whole batch."""
+    import numpy as np
+    import onnxruntime as ort
+
+    rng = np.random.default_rng(0)
+    values = rng.random((64, 36), dtype=np.float32)
+    values[1:] *= 3.0
+    mask = (rng.random((64, 36)) < 0.7).astype(np.float32)
+    box = np.zeros((64, 5), np.float32)
+    for name, path in (("float32", DEFAULT / "pose.onnx"), ("int8", out / "int8" / "pose.onnx")):
+        sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        alone = sess.run(["imputed"], {"values": values[:1], "mask": mask[:1], "box": box[:1]})[0][0]
+        batched = sess.run(["imputed"], {"values": values, "mask": mask, "box": box})[0][0]
+        print(f"{name}: one pose alone against in a batch of 64, largest difference "
+              f"{float(np.abs(alone - batched).max()):.2e} (normalized units)")
+
+
 def accuracy(out: Path) -> None:
+    batch_dependence(out)
     sys.path.insert(0, str(ROOT / "trainer"))
     from sdrgain import benchmarks as BM
     from sdrgain import cli
