@@ -13,7 +13,7 @@ read on the other, both ways round. The schemes:
 - `kinds-equal`: a factor per keypoint, every kind weighted alike (the real occlusions, with
   four times the rows of the others, no longer decide alone).
 
-    cd trainer && ../.venv/bin/python experiments/calibration.py [--model ../models/sdr-gain-coco]
+    cd trainer && ../.venv/bin/python experiments/calibration.py [--model DIR]
 
 Ten seconds on one core. The test split is not read.
 
@@ -34,18 +34,15 @@ few thousand keypoints of ~1,650 persons; the spread of one such cell), not a bi
 finer calibration removes. The shipped calibration stays.
 """
 
-import argparse
 import json
 import sys
-import types
-from pathlib import Path
 
+import _common  # puts the trainer on the path: first
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from sdrgain import benchmarks as BM  # noqa: E402
-from sdrgain import cli  # noqa: E402
-from sdrgain import evaluate as EV  # noqa: E402
+from sdrgain import benchmarks as BM
+from sdrgain import cli
+from sdrgain import evaluate as EV
 
 EDGES = (2, 4, 7)  # hidden-count buckets: 1-2, 3-4, 5-7, 8+
 
@@ -90,14 +87,11 @@ def apply(f, scheme, li, kp, hb):
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--model", type=Path, default=Path("../models/sdr-gain-coco"))
-    a = ap.parse_args()
-    args = types.SimpleNamespace(data=cli.DEFAULT_DATA, split_seed=0, val_seed=123, val_fraction=0.1)
+    args = _common.parse(__doc__)
     _, _, _, _, val = cli.fit_split(args)
     benches = BM.build(val, seed=args.val_seed + 1, repeat=2, box=True)  # as `train` calibrates
-    method = EV.model_method("model", a.model)
-    manifest = json.loads((a.model / "manifest.json").read_text())
+    method = EV.model_method("model", args.model)
+    manifest = json.loads((args.model / "manifest.json").read_text())
     factors = np.asarray(manifest["parts"][0]["calibration"]["factors"])  # [levels, 18]
     levels = manifest["parts"][0]["calibration"]["levels"]
     rows = {k: [] for k in ("err", "b", "kp", "hidden", "kind", "group")}

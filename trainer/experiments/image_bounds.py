@@ -24,31 +24,21 @@ At most 1 % for either, and the same for both: few completions leave the image, 
 size is not worth a new request field for the accuracy it buys.
 """
 
-import argparse
 import gzip
 import json
 import sys
-from pathlib import Path
 
+import _common  # puts the trainer on the path: first
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from sdrgain import baselines as B  # noqa: E402
-from sdrgain import benchmarks as BM  # noqa: E402
-from sdrgain import cli  # noqa: E402
-from sdrgain import evaluate as EV  # noqa: E402
-
-ROOT = Path(__file__).resolve().parents[2]
+from sdrgain import baselines as B
+from sdrgain import benchmarks as BM
+from sdrgain import cli
+from sdrgain import evaluate as EV
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data", type=Path, default=cli.DEFAULT_DATA)
-    ap.add_argument("--model", type=Path, default=ROOT / "models" / "sdr-gain-coco")
-    ap.add_argument("--split-seed", type=int, default=0)
-    ap.add_argument("--val-seed", type=int, default=123)
-    ap.add_argument("--val-fraction", type=float, default=0.1)
-    args = ap.parse_args()
+    args = _common.parse(__doc__)
     _, _, _, fit, val = cli.fit_split(args)
     with gzip.open(args.data, "rt") as f:
         size = {im["id"]: (im["width"], im["height"]) for im in json.load(f)["images"]}

@@ -28,28 +28,20 @@ the two are wrong in much the same places. Where the truth is ambiguous, a looku
 resolve it either, and a k-NN beside the network is not the way to the target.
 """
 
-import argparse
 import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from sdrgain import baselines as B  # noqa: E402
-from sdrgain import benchmarks as BM  # noqa: E402
-from sdrgain import cli  # noqa: E402
-from sdrgain import evaluate as EV  # noqa: E402
+import _common  # puts the trainer on the path: first
 
-ROOT = Path(__file__).resolve().parents[2]
+from sdrgain import baselines as B
+from sdrgain import benchmarks as BM
+from sdrgain import cli
+from sdrgain import evaluate as EV
+
 WEIGHTS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5)
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data", type=Path, default=cli.DEFAULT_DATA)
-    ap.add_argument("--model", type=Path, default=ROOT / "models" / "sdr-gain-coco")
-    ap.add_argument("--split-seed", type=int, default=0)
-    ap.add_argument("--val-seed", type=int, default=123)
-    ap.add_argument("--val-fraction", type=float, default=0.1)
-    args = ap.parse_args()
+    args = _common.parse(__doc__)
     _, _, _, fit, val = cli.fit_split(args)
     benches = BM.build(val, seed=args.val_seed + 1, repeat=1)
     net = EV.model_method("network", args.model)

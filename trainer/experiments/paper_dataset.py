@@ -58,10 +58,8 @@ from sdrgain import wholepose as W  # noqa: E402
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data", type=Path, default=cli.DEFAULT_DATA)
-    ap.add_argument("--split-seed", type=int, default=0)
-    ap.add_argument("--val-seed", type=int, default=123)
-    ap.add_argument("--val-fraction", type=float, default=0.1)
+    cli.data_options(ap)
+    cli.split_options(ap)
     ap.add_argument("--hidden", type=int, default=256)
     ap.add_argument("--layers", type=int, default=3)
     ap.add_argument("--steps", type=int, default=20000)

@@ -354,23 +354,27 @@ def cmd_compare(args) -> int:
     return EV.compare(args)
 
 
+def data_options(p, split_help="seed of the 8:2 image split"):
+    """--data and --split-seed (the commands, and the scripts in experiments/)."""
+    p.add_argument("--data", type=Path, default=DEFAULT_DATA, help="COCO person_keypoints JSON (.json or .json.gz)")
+    p.add_argument("--split-seed", type=int, default=0, help=split_help)
+
+
+def split_options(p):
+    """--val-fraction and --val-seed: the validation persons `fit_split` holds out."""
+    p.add_argument("--val-fraction", type=float, default=0.1,
+                   help="share of the training split's images held out for validation")
+    p.add_argument("--val-seed", type=int, default=123, help="seed of the validation share")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="sdrgain", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
-
-    def data_options(p, split_help="seed of the 8:2 image split"):
-        p.add_argument("--data", type=Path, default=DEFAULT_DATA, help="COCO person_keypoints JSON (.json or .json.gz)")
-        p.add_argument("--split-seed", type=int, default=0, help=split_help)
 
     def common(p):
         data_options(p)
         p.add_argument("--fixtures", type=Path, default=DEFAULT_FIXTURES, help="golden fixture file to write")
         p.add_argument("--fixture-cases", type=int, default=300)
-
-    def split_options(p):
-        p.add_argument("--val-fraction", type=float, default=0.1,
-                       help="share of the training split's images held out for validation")
-        p.add_argument("--val-seed", type=int, default=123, help="seed of the validation share")
 
     t = sub.add_parser("train", help="the default model: whole-pose network (teacher + student), calibrated "
                                      "uncertainty, ONNX + manifest + fixtures")
