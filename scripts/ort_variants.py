@@ -114,8 +114,10 @@ def batch_dependence(out: Path) -> None:
         sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
         alone = sess.run(["imputed"], {"values": values[:1], "mask": mask[:1], "box": box[:1]})[0][0]
         batched = sess.run(["imputed"], {"values": values, "mask": mask, "box": box})[0][0]
-        print(f"{name}: one pose alone against in a batch of 64, largest difference "
-              f"{float(np.abs(alone - batched).max()):.2e} (normalized units)")
+        print(
+            f"{name}: one pose alone against in a batch of 64, largest difference "
+            f"{float(np.abs(alone - batched).max()):.2e} (normalized units)"
+        )
 
 
 def accuracy(out: Path) -> None:
