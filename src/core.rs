@@ -43,8 +43,10 @@ pub struct CompleteRequest {
     pub poses: Vec<Pose>,
 }
 
-/// One pose of a request.
+/// One pose of a request. An unknown field is an error here as in the request itself: a
+/// misspelt `bbox` would otherwise be dropped without a word.
 #[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Pose {
     /// `[x, y, c]` or null per keypoint of the layout.
     #[serde(deserialize_with = "deserialize_keypoints")]

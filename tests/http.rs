@@ -458,6 +458,13 @@ async fn every_bad_input_gets_a_clear_4xx_and_nothing_else_is_disturbed() {
             "min_confidnce",
         ),
         (
+            "unknown pose field",
+            json!({"poses": [pose_json(&[]), {"keypoints": pose_json(&[])["keypoints"], "box": [1, 2, 3, 4]}]}),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid_argument",
+            "poses[1].box: unknown field `box`, expected `keypoints` or `bbox`",
+        ),
+        (
             "min_confidence",
             json!({"poses": [pose_json(&[])], "min_confidence": -1}),
             StatusCode::UNPROCESSABLE_ENTITY,
