@@ -40,26 +40,22 @@ a fourth layer buys 2 % for 4.4x the time (outside the evaluation's 45 min). 0.0
 ~0.0207 here: 12 % below the best row.
 """
 
-import argparse
 import dataclasses
 import json
 import sys
 import time
 from pathlib import Path
 
+import _common  # puts the trainer on the path: first
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from sdrgain import cli  # noqa: E402
-from sdrgain import paper as P  # noqa: E402
-from sdrgain import wholepose as W  # noqa: E402
+from sdrgain import cli
+from sdrgain import paper as P
+from sdrgain import wholepose as W
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    cli.data_options(ap)
-    cli.split_options(ap)
+def options(ap) -> None:
     ap.add_argument("--hidden", type=int, default=256)
     ap.add_argument("--layers", type=int, default=3)
     ap.add_argument("--steps", type=int, default=20000)
@@ -70,7 +66,10 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0, help="the network's seed (the masks keep theirs)")
     ap.add_argument("--baselines", action="store_true")
     ap.add_argument("--json", type=Path)
-    args = ap.parse_args()
+
+
+def main() -> int:
+    args = _common.parse(__doc__, model=False, extra=options)
     _, _, _, fit, val = cli.fit_split(args)
     comp, val = fit.subset(fit.complete()), val.subset(val.complete())
     mask_seed = P.Settings().seed + 11  # the evaluation's masks, whatever the network's seed
