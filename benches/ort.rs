@@ -7,14 +7,16 @@
 //!   `paper-one-graph.onnx`, the two merged into one graph (`head.*` / `body.*` tensors): what a
 //!   second run costs beyond its nodes;
 //! - the default model's `pose.onnx` against `pose-int8.onnx`, its weights quantized to int8
-//!   (dynamic, per channel): whether its batch-1 time is its weights' memory traffic.
+//!   (dynamic, per channel): whether its batch-1 time is its weights' memory traffic;
+//! - the floor and `pose.onnx` with their inputs and outputs bound once before the calls (ORT's
+//!   I/O binding): what wrapping the buffers and allocating the outputs costs in every run.
 //!
 //! The variant files are written by `scripts/ort_variants.py write DIR` (the trainer's
 //! Python; `scripts/bench-ort` runs both and the int8 variant's accuracy check). Run:
 //! `cargo bench --bench ort -- DIR [--quick]`. Cells are timed in interleaved rounds (each
 //! cell once per round), so that a slow spell of the machine lands on every cell alike; the
 //! table gives the median and p99 of every call, and the spread of the rounds' medians. Inputs
-//! go by name (a small vector a call; the server passes them by position), in every cell alike.
+//! go by position, in the session's order, as the server passes them.
 
 use std::{
     path::{Path, PathBuf},
@@ -22,8 +24,9 @@ use std::{
 };
 
 use ort::{
-    session::{Session, builder::GraphOptimizationLevel},
-    value::TensorRef,
+    memory::Allocator,
+    session::{IoBinding, Session, SessionInputValue, builder::GraphOptimizationLevel},
+    value::{Tensor, TensorRef},
 };
 use sdr_gain::model::{Provider, locate_ort_library, ort_environment, session_builder};
 
@@ -56,6 +59,8 @@ struct Run {
     file: &'static str,
     options: Options,
     inputs: Vec<Input>,
+    /// Inputs and outputs bound once (`IoBinding`) instead of passed with every call.
+    bound: bool,
 }
 
 /// What is timed: one or more session runs, one after the other.
@@ -72,6 +77,7 @@ fn run(file: &'static str, inputs: &[(&'static str, usize, usize)]) -> Run {
             .iter()
             .map(|&(name, width, rows)| Input { name, width, rows })
             .collect(),
+        bound: false,
     }
 }
 
@@ -79,8 +85,19 @@ fn with(options: Options, r: Run) -> Run {
     Run { options, ..r }
 }
 
+fn bound(r: Run) -> Run {
+    Run { bound: true, ..r }
+}
+
 fn plan() -> Vec<Cell> {
     let part = |f, w, rows| run(f, &[("values", w, rows), ("mask", w, rows)]);
+    // the default model takes the person box too (zeros: no box, CONTRACT section 5)
+    let pose = |f, rows| {
+        run(
+            f,
+            &[("values", 36, rows), ("mask", 36, rows), ("box", 5, rows)],
+        )
+    };
     let one_graph = |head, body| {
         run(
             "paper-one-graph.onnx",
@@ -97,6 +114,10 @@ fn plan() -> Vec<Cell> {
         cell(
             "floor: one Mul node, 1 row",
             vec![part("floor.onnx", 10, 1)],
+        ),
+        cell(
+            "floor, inputs and outputs pre-bound",
+            vec![bound(part("floor.onnx", 10, 1))],
         ),
         cell("paper head alone, 1 row", vec![part("head.onnx", 10, 1)]),
         cell(
@@ -118,18 +139,19 @@ fn plan() -> Vec<Cell> {
         ),
         cell("paper one graph, 1 row each part", vec![one_graph(1, 1)]),
         cell("paper one graph, head 1 row, body 0", vec![one_graph(1, 0)]),
-        cell("default pose.onnx, 1 row", vec![part("pose.onnx", 36, 1)]),
+        cell("default pose.onnx, 1 row", vec![pose("pose.onnx", 1)]),
+        cell(
+            "default pose.onnx, pre-bound",
+            vec![bound(pose("pose.onnx", 1))],
+        ),
         cell(
             "default pose-int8.onnx, 1 row",
-            vec![part("pose-int8.onnx", 36, 1)],
+            vec![pose("pose-int8.onnx", 1)],
         ),
-        cell(
-            "default pose.onnx, 512 rows",
-            vec![part("pose.onnx", 36, 512)],
-        ),
+        cell("default pose.onnx, 512 rows", vec![pose("pose.onnx", 512)]),
         cell(
             "default pose-int8.onnx, 512 rows",
-            vec![part("pose-int8.onnx", 36, 512)],
+            vec![pose("pose-int8.onnx", 512)],
         ),
     ]
 }
@@ -137,32 +159,74 @@ fn plan() -> Vec<Cell> {
 /// An input's name, shape and data.
 type Feed = (&'static str, [usize; 2], Vec<f32>);
 
+/// One loaded session run: the session, its inputs, and for a bound run the binding that
+/// holds them and its preallocated outputs.
+struct Prepared {
+    session: Session,
+    inputs: Vec<Feed>,
+    binding: Option<IoBinding>,
+}
+
 /// A loaded cell: its sessions and input buffers.
 struct Loaded {
     label: &'static str,
-    /// Per session run: the session and its inputs.
-    runs: Vec<(Session, Vec<Feed>)>,
+    /// Per session run, in order.
+    runs: Vec<Prepared>,
     /// Rows of the first input (the table's column).
     rows: usize,
 }
 
 impl Loaded {
     fn call(&mut self) {
-        for (session, inputs) in &mut self.runs {
-            let values: Vec<(&str, TensorRef<'_, f32>)> = inputs
-                .iter()
-                .map(|(name, shape, data)| {
-                    let t = TensorRef::from_array_view((*shape, &data[..])).expect("tensor");
-                    (*name, t)
-                })
-                .collect();
-            let outputs = session.run(values).expect("session run");
+        for run in &mut self.runs {
+            let outputs = match &run.binding {
+                Some(binding) => run.session.run_binding(binding).expect("session run"),
+                None => {
+                    let values: Vec<SessionInputValue<'_>> = run
+                        .inputs
+                        .iter()
+                        .map(|(_, shape, data)| {
+                            TensorRef::from_array_view((*shape, &data[..]))
+                                .expect("tensor")
+                                .into()
+                        })
+                        .collect();
+                    run.session.run(&values[..]).expect("session run")
+                }
+            };
             for (_, v) in outputs.iter() {
                 let (_, data) = v.try_extract_tensor::<f32>().expect("float output");
                 std::hint::black_box(data.first());
             }
         }
     }
+}
+
+/// The binding of a bound run: its inputs as owned tensors and its outputs preallocated in the
+/// shapes one ordinary run gives them.
+fn bind(session: &mut Session, inputs: &[Feed]) -> ort::Result<IoBinding> {
+    let shapes: Vec<(String, Vec<i64>)> = {
+        let feeds: Vec<(&str, TensorRef<'_, f32>)> = inputs
+            .iter()
+            .map(|(name, shape, data)| {
+                Ok((*name, TensorRef::from_array_view((*shape, &data[..]))?))
+            })
+            .collect::<ort::Result<_>>()?;
+        let outputs = session.run(feeds)?;
+        outputs
+            .iter()
+            .map(|(name, v)| Ok((name.to_string(), v.try_extract_tensor::<f32>()?.0.to_vec())))
+            .collect::<ort::Result<_>>()?
+    };
+    let mut binding = session.create_binding()?;
+    for (name, shape, data) in inputs {
+        binding.bind_input(*name, &Tensor::from_array((*shape, data.clone()))?)?;
+    }
+    for (name, shape) in shapes {
+        let dims: Vec<usize> = shape.iter().map(|&d| d as usize).collect();
+        binding.bind_output(name, Tensor::<f32>::new(&Allocator::default(), dims)?)?;
+    }
+    Ok(binding)
 }
 
 /// A session with the server's options (`sdr_gain::model::session_builder`, CPU, one intra-op
@@ -189,17 +253,19 @@ fn load(env: &ort::environment::Environment, dir: &Path, cell: Cell) -> Loaded {
         .into_iter()
         .map(|r| {
             let path = dir.join(r.file);
-            let session =
+            let mut session =
                 open(env, &path, r.options).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
             let inputs = r
                 .inputs
                 .into_iter()
                 .map(|i| {
-                    // alternate observed and hidden entries, as real inputs do
+                    // alternate observed and hidden entries, as real inputs do; no box
                     let data = (0..i.rows * i.width)
                         .map(|k| {
                             if i.name.ends_with("mask") {
                                 (k % 3 == 0) as u8 as f32
+                            } else if i.name == "box" {
+                                0.0
                             } else {
                                 0.5
                             }
@@ -207,8 +273,23 @@ fn load(env: &ort::environment::Environment, dir: &Path, cell: Cell) -> Loaded {
                         .collect();
                     (i.name, [i.rows, i.width], data)
                 })
+                .collect::<Vec<Feed>>();
+            // in the session's input order: the plain run passes them by position
+            let mut inputs = inputs;
+            let order: Vec<String> = session
+                .inputs()
+                .iter()
+                .map(|o| o.name().to_string())
                 .collect();
-            (session, inputs)
+            inputs.sort_by_key(|(name, _, _)| order.iter().position(|o| o == name));
+            let binding = r.bound.then(|| {
+                bind(&mut session, &inputs).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+            });
+            Prepared {
+                session,
+                inputs,
+                binding,
+            }
         })
         .collect();
     Loaded {

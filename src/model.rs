@@ -8,8 +8,9 @@ use std::{
 
 use ort::{
     environment::Environment,
-    session::{Session, SessionInputValue, builder::GraphOptimizationLevel},
-    value::{TensorElementType, TensorRef, ValueType},
+    memory::Allocator,
+    session::{IoBinding, Session, SessionInputValue, builder::GraphOptimizationLevel},
+    value::{Tensor, TensorElementType, TensorRef, ValueType},
 };
 
 use crate::{
@@ -282,7 +283,7 @@ impl Model {
                     .map_err(|e| fail(format!("cannot configure ONNX Runtime: {e}")))?
                     .commit_from_memory(bytes)
                     .map_err(|e| fail(format!("ONNX Runtime cannot load it: {e}")))?;
-                PartSession::new(session, &part.spec).map_err(fail)
+                PartSession::new(session, &part.spec, self.provider == Provider::Cpu).map_err(fail)
             })
             .collect::<Result<Vec<_>, _>>()?;
         Ok(Sessions { parts })
@@ -402,13 +403,55 @@ pub struct PartSession {
     input_order: [usize; 3],
     /// Position of `imputed` among the session's outputs (and of `radius`, the other one).
     imputed_at: usize,
+    /// The one-row run's tensors, bound to the session once (CPU sessions only).
+    one_row: Option<OneRow>,
+}
+
+/// A one-row run's inputs and outputs, bound to the session once (ONNX Runtime's I/O
+/// binding), so that a single pose's run neither wraps its buffers nor allocates its outputs:
+/// 3.5–7 µs of a one-pose run of the default model on the AMD EPYC VM (docs/BENCHMARKS.md,
+/// "Inside one session run"). Only on the CPU provider: a CUDA session would copy host tensors
+/// on its own terms, untested here.
+struct OneRow {
+    /// The session's binding of `inputs` and of the two [1, width] outputs.
+    binding: IoBinding,
+    /// `values`, `mask` and (with the box input) `box`, [1, width] each, in [`INPUT_NAMES`]
+    /// order: the bound tensors, rewritten before every run.
+    inputs: Vec<Tensor<f32>>,
+}
+
+impl OneRow {
+    fn new(
+        session: &Session,
+        d: usize,
+        radius_width: usize,
+        box_input: bool,
+    ) -> ort::Result<OneRow> {
+        let widths = [d, d, BOX_WIDTH];
+        let inputs = widths[..if box_input { 3 } else { 2 }]
+            .iter()
+            .map(|&w| Tensor::from_array(([1usize, w], vec![0f32; w])))
+            .collect::<ort::Result<Vec<_>>>()?;
+        let mut binding = session.create_binding()?;
+        for (name, tensor) in INPUT_NAMES.iter().zip(&inputs) {
+            binding.bind_input(*name, tensor)?;
+        }
+        let allocator = Allocator::default();
+        binding.bind_output("imputed", Tensor::<f32>::new(&allocator, [1usize, d])?)?;
+        if radius_width > 0 {
+            let radius = Tensor::<f32>::new(&allocator, [1usize, radius_width])?;
+            binding.bind_output("radius", radius)?;
+        }
+        Ok(OneRow { binding, inputs })
+    }
 }
 
 impl PartSession {
     /// Checks the session's tensors against the contract (names, float32, [N, width] with
     /// dynamic N): inputs values, mask and, when the manifest declares it, box (by name, in
     /// any order); outputs imputed and, when the manifest declares radius levels, radius.
-    fn new(session: Session, spec: &PartSpec) -> Result<PartSession, String> {
+    /// With `bind_one_row`, one-row runs go through tensors bound once ([`OneRow`]).
+    fn new(session: Session, spec: &PartSpec, bind_one_row: bool) -> Result<PartSession, String> {
         let d = spec.d();
         let radius_width = spec.radius_width();
         let describe = |ty: &ValueType| format!("{ty:?}");
@@ -472,6 +515,10 @@ impl PartSession {
                 session.outputs()[1 - imputed_at].dtype(),
             )?;
         }
+        let one_row = bind_one_row
+            .then(|| OneRow::new(&session, d, radius_width, spec.box_input))
+            .transpose()
+            .map_err(|e| format!("cannot bind a one-row run's tensors: {e}"))?;
         Ok(PartSession {
             session,
             d,
@@ -479,6 +526,7 @@ impl PartSession {
             box_input: spec.box_input,
             input_order: order,
             imputed_at,
+            one_row,
         })
     }
 
@@ -505,6 +553,7 @@ impl PartSession {
     /// Runs `rows` rows (`values`, `mask`: `rows × d`, row-major; `boxes`: `rows ×`
     /// [`BOX_WIDTH`] for a model with the `box` input, empty otherwise) and appends the
     /// `rows × out_width` outputs to `out`, each row its `imputed` then its `radius` values.
+    /// One row goes through the bound tensors where the session has them ([`OneRow`]).
     pub fn run(
         &mut self,
         values: &[f32],
@@ -529,6 +578,28 @@ impl PartSession {
                 if self.box_input { "has" } else { "has no" },
                 boxes.len()
             ));
+        }
+        if rows == 1
+            && let Some(one) = &mut self.one_row
+        {
+            for (tensor, data) in one.inputs.iter_mut().zip([values, mask, boxes]) {
+                tensor.extract_tensor_mut().1.copy_from_slice(data);
+            }
+            let outputs = self
+                .session
+                .run_binding(&one.binding)
+                .map_err(|e| e.to_string())?;
+            for (name, width) in [("imputed", d), ("radius", radius_width)] {
+                if width > 0 {
+                    let (_, data) = outputs
+                        .get(name)
+                        .ok_or_else(|| format!("bound output `{name}` missing (this is a bug)"))?
+                        .try_extract_tensor::<f32>()
+                        .map_err(|e| e.to_string())?;
+                    out.extend_from_slice(data);
+                }
+            }
+            return Ok(());
         }
         let shape = [rows, self.d];
         let v = TensorRef::from_array_view((shape, values)).map_err(|e| e.to_string())?;

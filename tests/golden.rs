@@ -311,6 +311,74 @@ fn intermediates_of(name: &str, golden: &Golden, model_dir: &Path) {
     );
 }
 
+/// A one-row run goes through tensors bound to the session once (`model::OneRow`), a larger
+/// batch through the plain run: every fixture case run alone must give what the same case gives
+/// inside one batch of all of them, so the bound tensors see each new input and the two paths
+/// agree (float32 answers do not depend on the batch: docs/BENCHMARKS.md).
+#[test]
+fn one_row_runs_match_one_batched_run() {
+    for f in load_all() {
+        let model = load_model(&f.model_dir);
+        let mut sessions = model.sessions().expect("sessions");
+        for (p, spec) in model.specs().iter().enumerate() {
+            let (mut values, mut mask, mut boxes) = (Vec::new(), Vec::new(), Vec::new());
+            for case in &f.golden.cases {
+                let pose = layout::to_openpose18(case.layout, &case.keypoints, case.min_confidence);
+                let fwd = transforms::forward(&pose, spec);
+                if fwd.frame.status != transforms::Status::Imputed {
+                    continue;
+                }
+                values.extend(fwd.normalized().iter().map(|&v| v as f32));
+                mask.extend(fwd.mask().iter().map(|&v| v as f32));
+                if spec.box_input {
+                    let row = transforms::box_row(case.bbox, &fwd.frame);
+                    boxes.extend(row.iter().map(|&v| v as f32));
+                }
+            }
+            let (d, bw) = (
+                spec.d(),
+                if spec.box_input {
+                    transforms::BOX_WIDTH
+                } else {
+                    0
+                },
+            );
+            let rows = values.len() / d;
+            assert!(rows > 1, "{}: {} rows to run", f.name, rows);
+            let part = &mut sessions.parts[p];
+            let mut batched = Vec::new();
+            part.run(&values, &mask, &boxes, rows, &mut batched)
+                .expect("batched run");
+            let width = batched.len() / rows;
+            for r in 0..rows {
+                let mut alone = Vec::new();
+                part.run(
+                    &values[r * d..(r + 1) * d],
+                    &mask[r * d..(r + 1) * d],
+                    &boxes[r * bw..(r + 1) * bw],
+                    1,
+                    &mut alone,
+                )
+                .expect("one-row run");
+                let want = &batched[r * width..(r + 1) * width];
+                for (i, (a, b)) in alone.iter().zip(want).enumerate() {
+                    assert!(
+                        (a - b).abs() <= 1e-6 * b.abs().max(1.0),
+                        "{} part {} row {r} output {i}: alone {a}, in the batch {b}",
+                        f.name,
+                        spec.name
+                    );
+                }
+                assert_eq!(alone.len(), width, "{} row {r}: output width", f.name);
+            }
+            eprintln!(
+                "{}: part {}, {rows} rows alone and batched agree",
+                f.name, spec.name
+            );
+        }
+    }
+}
+
 #[test]
 fn served_pipeline_matches_the_trainer() {
     for f in load_all() {
