@@ -148,6 +148,11 @@ fn plan() -> Vec<Cell> {
             "default pose-int8.onnx, 1 row",
             vec![pose("pose-int8.onnx", 1)],
         ),
+        cell("default pose.onnx, 8 rows", vec![pose("pose.onnx", 8)]),
+        cell(
+            "default pose.onnx, 8 rows, pre-bound",
+            vec![bound(pose("pose.onnx", 8))],
+        ),
         cell("default pose.onnx, 512 rows", vec![pose("pose.onnx", 512)]),
         cell(
             "default pose-int8.onnx, 512 rows",

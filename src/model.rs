@@ -409,7 +409,7 @@ pub struct PartSession {
 
 /// A one-row run's inputs and outputs, bound to the session once (ONNX Runtime's I/O
 /// binding), so that a single pose's run neither wraps its buffers nor allocates its outputs:
-/// 3.5–7 µs of a one-pose run of the default model on the AMD EPYC VM (docs/BENCHMARKS.md,
+/// 2–7 µs of a one-pose run of the default model on the AMD EPYC VM (docs/BENCHMARKS.md,
 /// "Inside one session run"). Only on the CPU provider: a CUDA session would copy host tensors
 /// on its own terms, untested here.
 struct OneRow {
