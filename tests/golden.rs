@@ -335,17 +335,10 @@ fn one_row_runs_match_one_batched_run() {
                     boxes.extend(row.iter().map(|&v| v as f32));
                 }
             }
-            let (d, bw) = (
-                spec.d(),
-                if spec.box_input {
-                    transforms::BOX_WIDTH
-                } else {
-                    0
-                },
-            );
+            let part = &mut sessions.parts[p];
+            let (d, bw) = (part.d(), part.box_width());
             let rows = values.len() / d;
             assert!(rows > 1, "{}: {} rows to run", f.name, rows);
-            let part = &mut sessions.parts[p];
             let mut batched = Vec::new();
             part.run(&values, &mask, &boxes, rows, &mut batched)
                 .expect("batched run");
@@ -360,6 +353,7 @@ fn one_row_runs_match_one_batched_run() {
                     &mut alone,
                 )
                 .expect("one-row run");
+                assert_eq!(alone.len(), width, "{} row {r}: output width", f.name);
                 let want = &batched[r * width..(r + 1) * width];
                 for (i, (a, b)) in alone.iter().zip(want).enumerate() {
                     assert!(
@@ -369,7 +363,6 @@ fn one_row_runs_match_one_batched_run() {
                         spec.name
                     );
                 }
-                assert_eq!(alone.len(), width, "{} row {r}: output width", f.name);
             }
             eprintln!(
                 "{}: part {}, {rows} rows alone and batched agree",
