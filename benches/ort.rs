@@ -26,7 +26,7 @@ use std::{
 use ort::{
     memory::Allocator,
     session::{IoBinding, Session, SessionInputValue, builder::GraphOptimizationLevel},
-    value::{Tensor, TensorRef},
+    value::{Tensor, TensorRef, ValueType},
 };
 use sdr_gain::model::{Provider, locate_ort_library, ort_environment, session_builder};
 
@@ -209,26 +209,31 @@ impl Loaded {
 
 /// The binding of a bound run: its inputs as owned tensors and its outputs preallocated in the
 /// shapes one ordinary run gives them.
-fn bind(session: &mut Session, inputs: &[Feed]) -> ort::Result<IoBinding> {
-    let shapes: Vec<(String, Vec<i64>)> = {
-        let feeds: Vec<(&str, TensorRef<'_, f32>)> = inputs
-            .iter()
-            .map(|(name, shape, data)| {
-                Ok((*name, TensorRef::from_array_view((*shape, &data[..]))?))
-            })
-            .collect::<ort::Result<_>>()?;
-        let outputs = session.run(feeds)?;
-        outputs
-            .iter()
-            .map(|(name, v)| Ok((name.to_string(), v.try_extract_tensor::<f32>()?.0.to_vec())))
-            .collect::<ort::Result<_>>()?
-    };
+fn bind(session: &Session, inputs: &[Feed]) -> ort::Result<IoBinding> {
+    // the outputs' declared shapes, their batch axis at the inputs' rows
+    let rows = inputs[0].1[0];
+    let shapes: Vec<(String, Vec<usize>)> = session
+        .outputs()
+        .iter()
+        .map(|o| match o.dtype() {
+            ValueType::Tensor { shape, .. } => Ok((
+                o.name().to_string(),
+                shape
+                    .iter()
+                    .map(|&d| if d < 0 { rows } else { d as usize })
+                    .collect(),
+            )),
+            other => Err(ort::Error::new(format!(
+                "output {} is not a tensor: {other:?}",
+                o.name()
+            ))),
+        })
+        .collect::<ort::Result<_>>()?;
     let mut binding = session.create_binding()?;
     for (name, shape, data) in inputs {
         binding.bind_input(*name, &Tensor::from_array((*shape, data.clone()))?)?;
     }
-    for (name, shape) in shapes {
-        let dims: Vec<usize> = shape.iter().map(|&d| d as usize).collect();
+    for (name, dims) in shapes {
         binding.bind_output(name, Tensor::<f32>::new(&Allocator::default(), dims)?)?;
     }
     Ok(binding)
@@ -258,9 +263,9 @@ fn load(env: &ort::environment::Environment, dir: &Path, cell: Cell) -> Loaded {
         .into_iter()
         .map(|r| {
             let path = dir.join(r.file);
-            let mut session =
+            let session =
                 open(env, &path, r.options).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-            let inputs = r
+            let mut inputs = r
                 .inputs
                 .into_iter()
                 .map(|i| {
@@ -280,7 +285,6 @@ fn load(env: &ort::environment::Environment, dir: &Path, cell: Cell) -> Loaded {
                 })
                 .collect::<Vec<Feed>>();
             // in the session's input order: the plain run passes them by position
-            let mut inputs = inputs;
             let order: Vec<String> = session
                 .inputs()
                 .iter()
@@ -288,7 +292,7 @@ fn load(env: &ort::environment::Environment, dir: &Path, cell: Cell) -> Loaded {
                 .collect();
             inputs.sort_by_key(|(name, _, _)| order.iter().position(|o| o == name));
             let binding = r.bound.then(|| {
-                bind(&mut session, &inputs).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+                bind(&session, &inputs).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
             });
             Prepared {
                 session,

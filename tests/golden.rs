@@ -156,6 +156,18 @@ fn load_model(dir: &Path) -> sdr_gain::Model {
     .unwrap_or_else(|e| panic!("model {}: {e}", dir.display()))
 }
 
+/// One pose's model inputs in float32, as the server feeds them: its normalized values, its
+/// mask and, for a model with the box input, its box row (else none).
+fn model_inputs(
+    f: &transforms::Forward,
+    box_row: &[f64],
+    box_input: bool,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let f32s = |xs: &[f64]| xs.iter().map(|&v| v as f32).collect::<Vec<f32>>();
+    let boxes = if box_input { f32s(box_row) } else { Vec::new() };
+    (f32s(f.normalized()), f32s(f.mask()), boxes)
+}
+
 fn close(a: f64, b: f64, tol: f64) -> bool {
     (a - b).abs() <= tol
 }
@@ -262,12 +274,7 @@ fn intermediates_of(name: &str, golden: &Golden, model_dir: &Path) {
                     ctx(spec.name, "model_output")
                 ),
                 Some(expected) => {
-                    let values: Vec<f32> = f.normalized().iter().map(|&v| v as f32).collect();
-                    let mask: Vec<f32> = f.mask().iter().map(|&v| v as f32).collect();
-                    let boxes: Vec<f32> = match spec.box_input {
-                        true => box_row.iter().map(|&v| v as f32).collect(),
-                        false => Vec::new(),
-                    };
+                    let (values, mask, boxes) = model_inputs(&f, &box_row, spec.box_input);
                     let mut out = Vec::new();
                     sessions.parts[p]
                         .run(&values, &mask, &boxes, 1, &mut out)
@@ -328,12 +335,11 @@ fn one_row_runs_match_one_batched_run() {
                 if fwd.frame.status != transforms::Status::Imputed {
                     continue;
                 }
-                values.extend(fwd.normalized().iter().map(|&v| v as f32));
-                mask.extend(fwd.mask().iter().map(|&v| v as f32));
-                if spec.box_input {
-                    let row = transforms::box_row(case.bbox, &fwd.frame);
-                    boxes.extend(row.iter().map(|&v| v as f32));
-                }
+                let box_row = transforms::box_row(case.bbox, &fwd.frame);
+                let (v, m, b) = model_inputs(&fwd, &box_row, spec.box_input);
+                values.extend(v);
+                mask.extend(m);
+                boxes.extend(b);
             }
             let part = &mut sessions.parts[p];
             let (d, bw) = (part.d(), part.box_width());
