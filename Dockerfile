@@ -22,6 +22,8 @@
 #   /opt/sdr-gain/models/sdr-gain-coco              the shipped model (SDR_GAIN_MODEL_DIR);
 #       replace it with a volume: -v /srv/my-model:/opt/sdr-gain/models/sdr-gain-coco:ro
 #       (or mount elsewhere and set SDR_GAIN_MODEL_DIR)
+#   /opt/sdr-gain/models/sdr-gain-coco-wide         its `wide` profile (the same recipe 256 wide: a
+#       little more accurate, 1.6x the CPU a pose): -e SDR_GAIN_MODEL_DIR=/opt/sdr-gain/models/sdr-gain-coco-wide
 # Every flag is an SDR_GAIN_* environment variable (README, "Configuration").
 # Read-only root filesystem: works (tested with and without a tmpfs). The only write is ONNX
 # Runtime's ~/.cache with HOME=/tmp, which it skips when it cannot write; give it a tmpfs at
@@ -94,6 +96,7 @@ RUN apt-get update \
 COPY --from=ort /out/ /usr/local/lib/onnxruntime/
 COPY --from=build /usr/local/bin/sdr-gain /usr/local/bin/sdr-gain
 COPY models/sdr-gain-coco/ /opt/sdr-gain/models/sdr-gain-coco/
+COPY models/sdr-gain-coco-wide/ /opt/sdr-gain/models/sdr-gain-coco-wide/
 ENV HOME=/tmp \
     SDR_GAIN_MODEL_DIR=/opt/sdr-gain/models/sdr-gain-coco \
     SDR_GAIN_ORT_LIBRARY=/usr/local/lib/onnxruntime/libonnxruntime.so.${ORT_VERSION} \

@@ -60,13 +60,10 @@ struct PartCase {
 /// Real test poses (OpenPose-18) for which every part of the model needs to run (the worst
 /// case: one session run per part over every pose).
 fn poses(model_dir: &std::path::Path) -> Vec<Pose> {
-    // the fixture file of that model (tests/golden.rs)
-    let file = if model_dir.ends_with("sdr-gain-paper") {
-        "tests/fixtures/golden-paper.json"
-    } else {
-        "tests/fixtures/golden.json"
-    };
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(file);
+    // the fixture file of that model (tests/golden.rs); a model that is not shipped (such as
+    // scripts/bench_widths.py's) takes the default model's poses
+    let path = common::fixture_of(model_dir)
+        .unwrap_or_else(|| common::repo_root().join("tests/fixtures/golden.json"));
     let text = std::fs::read_to_string(&path)
         .unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
     let golden: Golden = serde_json::from_str(&text).expect("golden fixture file");
@@ -342,8 +339,8 @@ fn main() {
     println!();
     if let Some(d) = find("complete (server default)", 1) {
         let us = d.as_secs_f64() * 1e6;
-        // the paper model (the "today's model") is held to 10 µs, the default model
-        // to its serving budget
+        // the paper model (the "today's model") is held to 10 µs, a whole-pose model
+        // to the default model's serving budget
         let want = if paper { 10.0 } else { 20.0 };
         println!(
             "target: completion of 1 pose ≤ {want} µs median: {us:.1} µs ({})",
@@ -383,8 +380,8 @@ fn main() {
         );
     }
     if let Some(d) = find("inference (1 thread, every part)", 512) {
-        // The serving budgets: the default model (whole pose, 256 × 4) ≥ 250 k poses/s; the
-        // paper model's small generators ≥ 1 M.
+        // The serving budgets: a whole-pose model ≥ 250 k poses/s; the paper model's small
+        // generators ≥ 1 M.
         let want = if paper { 1e6 } else { 2.5e5 };
         let rate = 512.0 / d.as_secs_f64();
         println!(

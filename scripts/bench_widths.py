@@ -6,15 +6,17 @@ on a shared VM).
 
     .venv/bin/python scripts/bench_widths.py [--widths 96,128,...] [--rounds 3] [--quick]
 
-Timing depends on the graph's shape, not on its weights, so every width but the shipped one
+Timing depends on the graph's shape, not on its weights, so every width but the shipped ones
 is a shape-only model: `python -m sdrgain train --hidden W` for a few hundred steps (seconds),
-written to target/bench/widths/wW/ and never shipped. The shipped model's own width reads
-models/sdr-gain-coco. Rounds interleave the widths so that the machine's drift falls on all of
-them alike. Prints, per width: the parameters (about one multiply-add each per pose), the
-1-pose completion's median and one inference thread's poses/s at 512 (each the median
-[min, max] over the rounds), against the issue-12 budget (≤ 20 µs, ≥ 250 k poses/s). What a
-width costs in accuracy is a training question: `scripts/ablations narrow-96 narrow-128
-narrow-192` (validation persons).
+written to target/bench/widths/wW/ and never shipped. A shipped model's width reads that model
+(models/sdr-gain-coco, 160; its `wide` profile models/sdr-gain-coco-wide, 256). Rounds
+interleave the widths so that the machine's drift falls on all of them alike. Prints, per
+width: the parameters (about one multiply-add each per pose), the 1-pose completion's median
+and one inference thread's poses/s at 512 (each the median [min, max] over the rounds),
+against the issue-12 budget (≤ 20 µs, ≥ 250 k poses/s). What a width costs in accuracy is a
+training question: `scripts/ablations narrow-96 narrow-128 narrow-192` (validation persons;
+the ablations' short recipe), or `python -m sdrgain compare --on validation` between two
+models trained with the whole recipe.
 """
 
 import argparse
@@ -26,13 +28,18 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-SHIPPED = ROOT / "models" / "sdr-gain-coco"
+SHIPPED = [ROOT / "models" / "sdr-gain-coco", ROOT / "models" / "sdr-gain-coco-wide"]
 OUT = ROOT / "target" / "bench" / "widths"
 BUDGET_US, BUDGET_POSES_S = 20.0, 250_000.0
 
 
-def shipped_width() -> int:
-    return json.loads((SHIPPED / "train-whole.json").read_text())["student"]["config"]["hidden"]
+def shipped_widths() -> dict[int, Path]:
+    """The width of each shipped whole-pose model, with its directory."""
+    return {
+        json.loads((d / "train-whole.json").read_text())["student"]["config"]["hidden"]: d
+        for d in SHIPPED
+        if (d / "train-whole.json").exists()
+    }
 
 
 def shape_only_model(width: int) -> Path:
@@ -78,8 +85,8 @@ def main() -> None:
     a = p.parse_args()
     widths = [int(w) for w in a.widths.split(",")]
     OUT.mkdir(parents=True, exist_ok=True)
-    own = shipped_width()
-    models = {w: SHIPPED if w == own else shape_only_model(w) for w in widths}
+    own = shipped_widths()
+    models = {w: own.get(w) or shape_only_model(w) for w in widths}
     runs: dict[int, list[dict]] = {w: [] for w in widths}
     for r in range(a.rounds):
         for w in widths:
@@ -95,7 +102,7 @@ def main() -> None:
         ps = [x["poses_per_s_512"] for x in runs[w]]
         n = parameters(w)
         mu, mp = statistics.median(us), statistics.median(ps)
-        name = f"{w} (shipped)" if w == own else str(w)
+        name = f"{w} ({own[w].name})" if w in own else str(w)
         print(
             f"| {name} | {n / 1e3:.0f} k ({4 * n / 1024:.0f} KiB) | {mu:.1f} [{min(us):.1f}, {max(us):.1f}] "
             f"| {'yes' if mu <= BUDGET_US else 'no'} | {mp / 1e3:.0f} k [{min(ps) / 1e3:.0f}, {max(ps) / 1e3:.0f}] "

@@ -1,5 +1,6 @@
 //! Golden parity with the trainer, for each shipped model (`tests/fixtures/golden.json`: the
-//! default model; `golden-paper.json`: the paper-architecture model): every intermediate of
+//! default model; `golden-wide.json`: its `wide` profile; `golden-paper.json`: the
+//! paper-architecture model; the list is `common::SHIPPED`): every intermediate of
 //! the contract (rotation, reduction, normalization) within 1e-5, the real ONNX Runtime
 //! outputs (point estimate and radii) within 1e-5 of the trainer's, and the served pipeline's
 //! final keypoints within 1e-3 px and radii within 1e-3 px.
@@ -65,14 +66,7 @@ struct PartCase {
     box_row: Option<Vec<f64>>,
 }
 
-/// The fixture files, one per shipped model: the default one in the image's axes (`rotate:
-/// false`), the paper's rotated about its anchors.
-const FIXTURES: [&str; 2] = [
-    "tests/fixtures/golden.json",
-    "tests/fixtures/golden-paper.json",
-];
-
-/// Extra fixture files to check besides [`FIXTURES`] (a model not shipped, such as one being
+/// Extra fixture files to check besides the shipped ones ([`common::SHIPPED`]) (a model not shipped, such as one being
 /// trained): `SDR_GAIN_GOLDEN_EXTRA`, paths separated by `:`. The model of each is the
 /// directory of the fixture file when it holds a `manifest.json`, else the fixture's
 /// `manifest` as for the shipped ones.
@@ -111,18 +105,20 @@ struct Fixture {
 }
 
 /// Every fixture file with its name and model; a missing one fails the test (the trainer
-/// writes both shipped ones), as does a missing extra one (`SDR_GAIN_GOLDEN_EXTRA`).
+/// writes every shipped one), as does a missing extra one (`SDR_GAIN_GOLDEN_EXTRA`).
 fn load_all() -> Vec<Fixture> {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     let extra = std::env::var(EXTRA_ENV).unwrap_or_default();
-    let shipped = FIXTURES.iter().map(|rel| (root.join(rel), false));
+    let shipped = common::SHIPPED
+        .iter()
+        .map(|(dir, file)| (root.join(file), Some(*dir)));
     let extra = extra
         .split(':')
         .filter(|p| !p.is_empty())
-        .map(|p| (PathBuf::from(p), true));
+        .map(|p| (PathBuf::from(p), None));
     shipped
         .chain(extra)
-        .map(|(path, is_extra)| {
+        .map(|(path, shipped_dir)| {
             let name = path.display().to_string();
             let text = std::fs::read_to_string(&path).unwrap_or_else(|e| {
                 panic!(
@@ -134,9 +130,18 @@ fn load_all() -> Vec<Fixture> {
                 serde_json::from_str(&text).unwrap_or_else(|e| panic!("{name} parses: {e}"));
             let beside = path.parent().filter(|d| d.join("manifest.json").is_file());
             let model_dir = match beside {
-                Some(dir) if is_extra => dir.to_path_buf(),
+                Some(dir) if shipped_dir.is_none() => dir.to_path_buf(),
                 _ => model_dir_of(&golden.manifest),
             };
+            // a shipped fixture file written for another model directory would check the
+            // wrong model (or the right one twice)
+            if let Some(dir) = shipped_dir {
+                assert!(
+                    model_dir.ends_with(dir),
+                    "{name} was written for {}, not {dir} (python -m sdrgain fixtures --model ../{dir})",
+                    golden.manifest
+                );
+            }
             Fixture {
                 name,
                 golden,

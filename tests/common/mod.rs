@@ -20,6 +20,6 @@ pub use clients::{channel, channel_over, fresh_connection_client, grpc_client, h
 pub use metrics::{metric, metric_of, metric_settles, metrics_until, scrape};
 pub use poses::{PERSON18, pb_copies, pb_pose, pb_request, person18_missing, pose_json};
 pub use server::{
-    TestConfig, TestServer, holding, load_model, load_model_from, model_dir, paper_model_dir,
-    repo_root, start,
+    SHIPPED, TestConfig, TestServer, fixture_of, holding, load_model, load_model_from, model_dir,
+    paper_model_dir, repo_root, start,
 };

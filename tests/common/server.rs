@@ -39,6 +39,28 @@ pub fn paper_model_dir() -> PathBuf {
     repo_root().join("models/sdr-gain-paper")
 }
 
+/// Every shipped model directory with the golden fixture file the trainer wrote for it
+/// (relative to the repository root): the default model, its `wide` profile (the same recipe
+/// 256 wide: a little more accurate, beyond the default's serving budget) and the paper's
+/// architecture.
+pub const SHIPPED: [(&str, &str); 3] = [
+    ("models/sdr-gain-coco", "tests/fixtures/golden.json"),
+    (
+        "models/sdr-gain-coco-wide",
+        "tests/fixtures/golden-wide.json",
+    ),
+    ("models/sdr-gain-paper", "tests/fixtures/golden-paper.json"),
+];
+
+/// The golden fixture file of a shipped model directory (its last path components name it),
+/// or `None` for a model that is not shipped.
+pub fn fixture_of(model_dir: &Path) -> Option<PathBuf> {
+    SHIPPED
+        .iter()
+        .find(|(dir, _)| model_dir.ends_with(dir))
+        .map(|(_, file)| repo_root().join(file))
+}
+
 /// Runs this test process from the repository root, as the server is run: ONNX Runtime is
 /// then found the way the server finds it (`./.venv`, or `ORT_DYLIB_PATH`). A test starts
 /// in its package's folder, which for the load generator's tests is `loadgen/`.

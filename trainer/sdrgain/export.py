@@ -141,21 +141,40 @@ def served_from_onnx(path: Path, entry: dict, fill: float) -> Served:
     return served.eval()
 
 
+def whole_from_dir(model_dir: Path, entry: dict):
+    """The exported module (wholepose.Exported) of a whole-pose model directory, rebuilt from
+    its pose.onnx weights (either graph form) and the manifest's radius factors."""
+    from . import wholepose as W
+
+    net = entry["network"]
+    if net.get("mirror_average"):
+        raise ValueError(f"{model_dir}: a mirror-averaged graph is not rebuilt from its weights")
+    pose = W.PoseNet(net["hidden"], net["layers"], net["residual"], box=any(i["name"] == BOX for i in entry["inputs"]))
+    W.load_initial(pose, W.onnx_state(model_dir), str(model_dir))
+    return W.Exported(pose, np.asarray(entry["calibration"]["factors"])).eval()
+
+
 def reexport(model_dir: Path) -> dict[str, float]:
-    """Rewrites every part's ONNX file in the folded form from the weights of its unfolded
-    file, checks onnxruntime against PyTorch (<= 1e-5) and updates the manifest's digests.
-    Returns the parity per part."""
+    """Rewrites every part's ONNX file in the folded form from the weights of its file (the
+    paper's generators: column scale and fill into the first layer, from an unfolded file; a
+    whole-pose model: its output layer and radius factors, `wholepose.Exported`), checks
+    onnxruntime against PyTorch (<= 1e-5) and updates the manifest's digests. Returns the
+    parity per part."""
     path = model_dir / "manifest.json"
     manifest = json.loads(path.read_text())
-    fill = manifest["normalization"]["fill"]
     diffs = {}
     for entry in manifest["parts"]:
         file = model_dir / entry["file"]
-        served = served_from_onnx(file, entry, fill)
-        d = len(entry["column_scale"]["lo"])
         tmp = file.with_suffix(".folded.onnx")
-        export_onnx(served, d, tmp)
-        diff = parity(served, tmp, d)
+        if entry["network"].get("architecture") == "whole-pose mlp":
+            module, d = whole_from_dir(model_dir, entry), 2 * len(entry["indices"])
+            export_whole(module, d, tmp)
+            diff = parity_whole(module, tmp, d)
+        else:
+            served = served_from_onnx(file, entry, manifest["normalization"]["fill"])
+            d = len(entry["column_scale"]["lo"])
+            export_onnx(served, d, tmp)
+            diff = parity(served, tmp, d)
         if diff > 1e-5:
             tmp.unlink()
             raise RuntimeError(f"{file}: folded export differs by {diff:.2e} (> 1e-5)")

@@ -281,14 +281,18 @@ class PoseNet(nn.Module):
         self.hid = nn.ModuleList(nn.Linear(hidden, hidden) for _ in range(layers - 1))
         self.out = nn.Linear(hidden, d + d // 2)
 
-    def forward(self, values: torch.Tensor, mask: torch.Tensor, box: torch.Tensor | None = None):
+    def features(self, values: torch.Tensor, mask: torch.Tensor, box: torch.Tensor | None = None):
+        """The last hidden layer's output, which the `out` layer reads."""
         x = [values * mask, mask]
         if self.box:
             x.append(box if box is not None else torch.zeros(len(values), T.BOX_WIDTH, dtype=values.dtype))
         h = torch.relu(self.inp(torch.cat(x, dim=1)))
         for lin in self.hid:
             h = h + torch.relu(lin(h)) if self.residual else torch.relu(lin(h))
-        o = self.out(h)
+        return h
+
+    def forward(self, values: torch.Tensor, mask: torch.Tensor, box: torch.Tensor | None = None):
+        o = self.out(self.features(values, mask, box))
         return o[:, : self.d], o[:, self.d:]
 
 
@@ -313,13 +317,25 @@ class Discriminator(nn.Module):
 
 
 def onnx_state(model_dir: str | Path) -> dict:
-    """The network weights of a whole-pose model directory (its pose.onnx initializers)."""
+    """The network weights of a whole-pose model directory (its pose.onnx initializers). A
+    graph whose output layer is folded (`Exported`) gets that layer back from the folded rows
+    and the radius factors of the manifest beside it."""
+    import json
+
     import onnx
     from onnx import numpy_helper
 
     graph = onnx.load(str(Path(model_dir) / "pose.onnx")).graph
-    return {i.name[len("net."):]: torch.from_numpy(numpy_helper.to_array(i).copy())
-            for i in graph.initializer if i.name.startswith("net.")}
+    init = {i.name: torch.from_numpy(numpy_helper.to_array(i).copy()) for i in graph.initializer}
+    state = {k[len("net."):]: v for k, v in init.items() if k.startswith("net.")}
+    if "out.weight" not in state and FOLDED[0] in init:
+        manifest = json.loads((Path(model_dir) / "manifest.json").read_text())
+        first = manifest["parts"][0]["calibration"]["factors"][0]  # its rows hold each log scale once
+        pw, pb, rw, rb = (init[k] for k in FOLDED)
+        n = len(first)
+        state["out.weight"] = torch.cat([pw, rw[:n]])
+        state["out.bias"] = torch.cat([pb, rb[:n] - torch.log(torch.tensor(first, dtype=torch.float32))])
+    return state
 
 
 def load_initial(net: PoseNet, state: dict, source: str = "the initial network") -> None:
@@ -445,6 +461,10 @@ def predict(net: PoseNet, values: np.ndarray, mask: np.ndarray, batch: int = 819
     return np.concatenate(outs), np.concatenate(scales)
 
 
+# initializers of the folded output layer in an exported graph (Exported, onnx_state)
+FOLDED = ("fold_pred_weight", "fold_pred_bias", "fold_radius_weight", "fold_radius_bias")
+
+
 class Exported(nn.Module):
     """What is exported (CONTRACT.md section 5, whole-pose form): (values, mask) ->
     (imputed [N, d], radius [N, len(levels)·n]): the point estimate and, per level, the radius
@@ -461,6 +481,16 @@ class Exported(nn.Module):
         self.register_buffer("factors", f.reshape(1, -1))
         self.levels = f.shape[0]
         self.mirror_average = mirror_average
+        # Without the averaging the output layer is folded in two: the point estimate's rows, and
+        # the log scale's rows once per level with log(factor) in the bias, so that radius =
+        # exp(...) at once: two graph nodes fewer than slice, exp, tile and multiply (a one-pose
+        # run pays ORT's cost per node; about 1 µs), the same answer within float rounding.
+        with torch.no_grad():
+            w, b = net.out.weight.detach(), net.out.bias.detach()
+            folded = (w[: net.d], b[: net.d], w[net.d:].repeat(self.levels, 1),
+                      b[net.d:].repeat(self.levels) + torch.log(f.reshape(-1)))
+        for name, t in zip(FOLDED, folded):
+            self.register_buffer(name, t.clone())
         perm = list(MIRROR)
         self.register_buffer("perm_d", torch.tensor(perm + [n + p for p in perm]))
         self.register_buffer("perm_n", torch.tensor(perm))
@@ -489,11 +519,10 @@ class Exported(nn.Module):
             p2 = (p2 * self.flip_mul + self.flip_add)[:, self.perm_d]
             pred = 0.5 * (p1 + p2)
             b = 0.5 * (torch.exp(lb2[:nrows]) + torch.exp(lb2[nrows:])[:, self.perm_n])
-        else:
-            pred, lb = self.net(values, mask, box)
-            b = torch.exp(lb)
-        radius = b.repeat(1, self.levels) * self.factors
-        return pred, radius
+            return pred, b.repeat(1, self.levels) * self.factors
+        h = self.net.features(values, mask, box)
+        pred = nn.functional.linear(h, self.fold_pred_weight, self.fold_pred_bias)
+        return pred, torch.exp(nn.functional.linear(h, self.fold_radius_weight, self.fold_radius_bias))
 
 
 def exported_runner(module: Exported):

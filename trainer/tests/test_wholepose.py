@@ -168,6 +168,47 @@ def exported(net, tmp_path, stem):
         yield module, path, E.ort_runner(path)
 
 
+def test_the_exported_output_layer_is_folded_and_unfolds_back(tmp_path):
+    """The exported graph computes the radius as exp(one matrix product) with the factors in the
+    bias; it answers as the net's log scale times the factors, and a model directory gives the
+    net's weights back (onnx_state, for `--init` and `reexport`)."""
+    import onnx
+
+    torch.manual_seed(0)
+    net = W.PoseNet(16, 2, residual=True, box=True).eval()
+    rng = np.random.default_rng(0)
+    factors = rng.uniform(0.5, 4.0, (2, 18))
+    module = W.Exported(net, factors).eval()
+    values, mask = torch.rand(6, 36), (torch.rand(6, 36) > 0.3).float()
+    box = torch.from_numpy(rng.random((6, 5)).astype(np.float32))
+    with torch.no_grad():
+        pred, radius = module(values, mask, box)
+        want_pred, lb = net(values, mask, box)
+    torch.testing.assert_close(pred, want_pred)
+    want_radius = torch.exp(lb).repeat(1, 2) * torch.from_numpy(factors.reshape(1, -1).astype(np.float32))
+    torch.testing.assert_close(radius, want_radius, rtol=1e-5, atol=0)
+    d = tmp_path / "m"
+    d.mkdir()
+    E.export_whole(module, 36, d / "pose.onnx")
+    ops = [n.op_type for n in onnx.load(str(d / "pose.onnx")).graph.node]
+    assert ops[-3:] == ["Gemm", "Gemm", "Exp"] and "Tile" not in ops and "Slice" not in ops, ops
+    (d / "manifest.json").write_text(json.dumps({"parts": [{"calibration": {"factors": factors.tolist()}}]}))
+    state = W.onnx_state(d)
+    for k, v in net.state_dict().items():
+        torch.testing.assert_close(state[k], v, rtol=1e-5, atol=1e-6)
+    # `reexport` rebuilds the module from that directory: the same answers, the digest updated
+    network = {"architecture": "whole-pose mlp", "hidden": 16, "layers": 2, "residual": True, "mirror_average": False}
+    entry = E.part_entry(W.WHOLE, d / "pose.onnx", network, {"calibration": {"factors": factors.tolist()}},
+                         radius_levels=W.LEVELS, box=True)
+    (d / "manifest.json").write_text(json.dumps({"normalization": {"mode": "observed"}, "parts": [entry]}))
+    before = E.ort_runner(d / "pose.onnx")(values.numpy(), mask.numpy(), box.numpy())
+    assert E.reexport(d)["pose"] <= 1e-5
+    after = E.ort_runner(d / "pose.onnx")(values.numpy(), mask.numpy(), box.numpy())
+    for a, b in zip(after, before):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    assert json.loads((d / "manifest.json").read_text())["parts"][0]["sha256"] == E.sha256(d / "pose.onnx")
+
+
 def test_export_has_both_outputs_and_matches_pytorch(real_poses, tmp_path):
     cfg = tiny_cfg(steps=20)
     net, _ = W.train(W.Sampler(real_poses.xy, real_poses.obs, real_poses.vis, cfg), cfg)
@@ -349,9 +390,12 @@ def test_a_box_net_started_from_one_without_begins_as_that_network(real_poses, t
         for got in (boxed(values, mask), boxed(values, mask, box)):  # the box has no weight yet
             for g, w in zip(got, want):
                 torch.testing.assert_close(g, w)
-    # the same from an exported model directory (its pose.onnx weights)
+    # the same from an exported model directory (its pose.onnx weights; the manifest's factors
+    # unfold the output layer)
     (tmp_path / "m").mkdir()
     E.export_whole(W.Exported(plain, np.ones((2, 18))), 36, tmp_path / "m" / "pose.onnx")
+    factors = {"parts": [{"calibration": {"factors": [[1.0] * 18] * 2}}]}
+    (tmp_path / "m" / "manifest.json").write_text(json.dumps(factors))
     again = W.PoseNet(16, 2, box=True)
     W.load_initial(again, W.onnx_state(tmp_path / "m"))
     with torch.no_grad():
