@@ -3,12 +3,14 @@
 # memory, and stops it again on exit, failure included.
 #
 # Ports: BENCH_HTTP_PORT (18080) and BENCH_GRPC_PORT (18051) on 127.0.0.1; the run stops if
-# either is taken. Extra `sdr-gain serve` flags: BENCH_SERVER_ARGS (e.g. "--inference-threads 2").
-# Results go to BENCH_OUT (target/bench).
+# either is taken. The model: BENCH_MODEL_DIR (models/sdr-gain-coco; e.g. the wide profile,
+# models/sdr-gain-coco-wide). Extra `sdr-gain serve` flags: BENCH_SERVER_ARGS (e.g.
+# "--inference-threads 2"). Results go to BENCH_OUT (target/bench).
 
 BENCH_HTTP_PORT=${BENCH_HTTP_PORT:-18080}
 BENCH_GRPC_PORT=${BENCH_GRPC_PORT:-18051}
 BENCH_OUT=${BENCH_OUT:-target/bench}
+BENCH_MODEL_DIR=${BENCH_MODEL_DIR:-models/sdr-gain-coco}
 BENCH_SERVER_ARGS=${BENCH_SERVER_ARGS:-}
 SERVER_PID=""
 LOAD=target/release/sdr-gain-load
@@ -75,7 +77,7 @@ bench_start_server() {
   started=$(bench_now_ns)
   # shellcheck disable=SC2086 # BENCH_SERVER_ARGS is a list of flags
   target/release/sdr-gain serve \
-    --model-dir models/sdr-gain-coco \
+    --model-dir "$BENCH_MODEL_DIR" \
     --http-addr "127.0.0.1:$BENCH_HTTP_PORT" \
     --grpc-addr "127.0.0.1:$BENCH_GRPC_PORT" \
     $BENCH_SERVER_ARGS >"$BENCH_OUT/server.log" 2>&1 &

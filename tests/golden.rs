@@ -66,10 +66,10 @@ struct PartCase {
     box_row: Option<Vec<f64>>,
 }
 
-/// Extra fixture files to check besides the shipped ones ([`common::SHIPPED`]) (a model not shipped, such as one being
-/// trained): `SDR_GAIN_GOLDEN_EXTRA`, paths separated by `:`. The model of each is the
-/// directory of the fixture file when it holds a `manifest.json`, else the fixture's
-/// `manifest` as for the shipped ones.
+/// Extra fixture files to check besides the shipped ones (`common::SHIPPED`), for a model
+/// not shipped, such as one being trained: `SDR_GAIN_GOLDEN_EXTRA`, paths separated by `:`.
+/// The model of each is the directory of the fixture file when it holds a `manifest.json`,
+/// else the fixture's `manifest` as for the shipped ones.
 const EXTRA_ENV: &str = "SDR_GAIN_GOLDEN_EXTRA";
 
 /// The model directory the fixtures were written for: the manifest path is taken relative to
