@@ -4,11 +4,14 @@
 //! under a moderate open-loop load: a hot loop keeps caches, branch predictors and the CPU's
 //! clock warm, which one call per millisecond does not. The gap is slept (the thread leaves
 //! the CPU, which may halt: what a server does between requests) and, to tell the two causes
-//! apart, spun (the CPU stays busy with this thread: only the time passes).
+//! apart, spun (the CPU stays busy with this thread: only the time passes); and asleep with
+//! the server's keeper on (`--keep-warm-us`, which runs the model when it has been idle that
+//! long).
 //!
 //! Run: `cargo bench --bench pipeline` (add `-- --quick` for a short pass, `-- --model
-//! models/sdr-gain-paper` for the paper model instead of the default one, `-- --json PATH`
-//! for the result file, default `target/bench/pipeline.json`). Prints the settings and one
+//! models/sdr-gain-paper` for the paper model instead of the default one, `-- --keep-warm-us
+//! N` for the keeper's period, default 200, `-- --json PATH` for the result file, default
+//! `target/bench/pipeline.json`). Prints the settings and one
 //! table: per call and per pose, median and p99, and poses per second at the median.
 
 #[path = "../tests/common/mod.rs"]
@@ -113,7 +116,7 @@ impl Gap {
 
 /// Per-call times of one (stage, batch) cell.
 struct Cell {
-    stage: &'static str,
+    stage: String,
     batch: usize,
     gap: Gap,
     times: Vec<Duration>,
@@ -166,12 +169,9 @@ fn measure_gaps(gap: Gap, iters: usize, mut f: impl FnMut()) -> Vec<Duration> {
         .collect()
 }
 
-fn core(model_dir: &std::path::Path, inline_max_poses: usize) -> Core {
+fn core(model_dir: &std::path::Path, batcher: BatcherConfig) -> Core {
     let config = CoreConfig {
-        batcher: BatcherConfig {
-            inline_max_poses,
-            ..BatcherConfig::default()
-        },
+        batcher,
         max_poses_per_request: 4096,
     };
     Core::new(
@@ -202,10 +202,29 @@ fn main() {
         .map(|d| common::repo_root().join(d))
         .unwrap_or_else(common::model_dir);
 
+    let keep_warm = Duration::from_micros(
+        args.iter()
+            .position(|a| a == "--keep-warm-us")
+            .and_then(|i| args.get(i + 1))
+            .map(|v| v.parse().expect("--keep-warm-us: microseconds"))
+            .unwrap_or(200),
+    );
+
     let poses = poses(&model_dir);
-    let batched = core(&model_dir, BatcherConfig::default().inline_max_poses);
-    let queued = core(&model_dir, 0);
     let defaults = BatcherConfig::default();
+    let batched = core(&model_dir, defaults.clone());
+    let queued = core(
+        &model_dir,
+        BatcherConfig {
+            inline_max_poses: 0,
+            ..defaults.clone()
+        },
+    );
+    let kept_warm_config = BatcherConfig {
+        keep_warm,
+        ..defaults.clone()
+    };
+    let warm_stage = format!("complete, kept warm ({} µs)", keep_warm.as_micros());
     let model = common::load_model_from(model_dir.clone());
     let mut sessions = model.sessions().expect("sessions");
     let cpus = std::thread::available_parallelism().map_or(0, |n| n.get());
@@ -236,13 +255,13 @@ fn main() {
         .chain([(1, Gap::Sleep), (1, Gap::Spin)]);
     for (n, gap) in plan {
         let req = request(&poses, n);
-        let mut cell = |stage: &'static str, f: &mut dyn FnMut()| {
+        let mut cell = |stage: &str, f: &mut dyn FnMut()| {
             let times = match gap {
                 Gap::None => measure(budget, 20, f),
                 _ => measure_gaps(gap, idle_iters, f),
             };
             cells.push(Cell {
-                stage,
+                stage: stage.to_owned(),
                 batch: n,
                 gap,
                 times,
@@ -287,6 +306,14 @@ fn main() {
         cell("complete via inference thread", &mut || {
             queued.complete_blocking(&req).expect("complete");
         });
+        if gap != Gap::None {
+            // a hot loop keeps itself warm: the keeper only acts in the gaps. Its core exists
+            // only for this cell, so that its keeper's runs take no CPU from the others.
+            let kept_warm = core(&model_dir, kept_warm_config.clone());
+            cell(&warm_stage, &mut || {
+                kept_warm.complete_blocking(&req).expect("complete");
+            });
+        }
     }
 
     println!();
@@ -378,6 +405,20 @@ fn main() {
             IDLE_GAP.as_millis(),
             spun50 / hot50
         );
+        if let Some(warm) = cell(&warm_stage, 1, Gap::Sleep) {
+            let (w50, w99) = (
+                warm.quantile(0.5).as_secs_f64() * 1e6,
+                warm.quantile(0.99).as_secs_f64() * 1e6,
+            );
+            println!(
+                "  with --keep-warm-us {}: after {} ms idle p50 {w50:.1} µs = {:.2} ×, p99 \
+                 {w99:.1} µs = {:.2} × the hot loop's p50",
+                keep_warm.as_micros(),
+                IDLE_GAP.as_millis(),
+                w50 / hot50,
+                w99 / hot50
+            );
+        }
     }
     if let Some(d) = find("inference (1 thread, every part)", 512) {
         // The serving budgets: a whole-pose model ≥ 250 k poses/s; the paper model's small
@@ -396,7 +437,8 @@ fn main() {
         "settings": {"intra_op_threads": 1, "inference_threads": defaults.threads,
                      "max_batch": defaults.max_batch, "inline_max_poses": defaults.inline_max_poses,
                      "cpus": cpus, "budget_ms_per_cell": budget.as_millis() as u64,
-                     "idle_gap_ms": IDLE_GAP.as_secs_f64() * 1e3, "idle_iterations": idle_iters},
+                     "idle_gap_ms": IDLE_GAP.as_secs_f64() * 1e3, "idle_iterations": idle_iters,
+                     "keep_warm_us": keep_warm.as_micros() as u64},
         "cells": rows,
     });
     if let Some(dir) = json_path.parent() {

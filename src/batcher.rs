@@ -13,6 +13,13 @@
 //! thread would only add two thread wake-ups, and on a virtual machine with idle vCPUs each
 //! costs tens of microseconds. Whatever arrives meanwhile sees the admitted poses and is
 //! queued, so under load everything is batched as before.
+//!
+//! An inline run after an idle spell costs 2–3 × a back-to-back one: the session's weights,
+//! ONNX Runtime's code and our buffers have left the caches meanwhile (spinning through the gap
+//! does not keep them; running the model does). With `keep_warm` set, a keeper thread runs the
+//! inline sessions on made-up rows whenever they have been idle that long, so a request after a
+//! quiet spell finds them warm. It costs one one-pose run per period of idleness (a few per
+//! cent of a core) and never delays a caller by more than one such run; off by default.
 
 use std::{
     panic::AssertUnwindSafe,
@@ -49,6 +56,9 @@ pub struct BatcherConfig {
     /// Jobs of at most this many poses that find nothing admitted run on the caller's thread
     /// (0: never; never either with a `max_wait` window).
     pub inline_max_poses: usize,
+    /// With inline runs on: the longest the inline sessions stay idle before the keeper runs
+    /// them on made-up rows (zero: no keeper).
+    pub keep_warm: Duration,
 }
 
 impl Default for BatcherConfig {
@@ -59,6 +69,7 @@ impl Default for BatcherConfig {
             queue_capacity: 8192,
             threads: 1,
             inline_max_poses: 32,
+            keep_warm: Duration::ZERO,
         }
     }
 }
@@ -186,8 +197,11 @@ pub struct Batcher {
     /// The inference threads.
     threads: Vec<JoinHandle<()>>,
     /// Sessions for inline jobs (`None`: inline disabled). An inline job starts only when
-    /// nothing is admitted, so at most one runs at a time and the lock is never contended.
-    inline: Option<Mutex<Runner>>,
+    /// nothing is admitted, so at most one runs at a time; the lock is contended only by the
+    /// keeper's runs.
+    inline: Option<Arc<Mutex<Runner>>>,
+    /// Dropped to stop the keep-warm thread (`None`: no keeper).
+    keeper_stop: Option<mpsc::Sender<()>>,
 }
 
 impl std::fmt::Debug for Batcher {
@@ -228,14 +242,38 @@ impl Batcher {
                 max_batch: config.max_batch,
                 metrics: metrics.clone(),
                 names: names.clone(),
+                last_run: Instant::now(),
             })
         };
         // A wait window asks for fuller batches at the cost of latency: no inline runs then.
         let inline = match config.inline_max_poses == 0 || !config.max_wait.is_zero() {
             true => None,
-            false => Some(Mutex::new(runner()?)),
+            false => Some(Arc::new(Mutex::new(runner()?))),
         };
-        let mut threads = Vec::with_capacity(config.threads);
+        let admitted = Arc::new(AtomicUsize::new(0));
+        let mut threads = Vec::with_capacity(config.threads + 1);
+        let mut keeper_stop = None;
+        if let Some(inline) = &inline
+            && !config.keep_warm.is_zero()
+        {
+            let (stop, stopped) = mpsc::channel::<()>();
+            let keeper = Keeper {
+                inline: inline.clone(),
+                admitted: admitted.clone(),
+                rows: Runner::synthetic(&inline.lock().unwrap_or_else(|p| p.into_inner())),
+                period: config.keep_warm,
+                metrics: metrics.clone(),
+            };
+            let handle = std::thread::Builder::new()
+                .name("sdr-gain-keep-warm".into())
+                .spawn(move || keeper.run(&stopped))
+                .map_err(|e| StartupError::Io {
+                    context: "cannot start the keep-warm thread".into(),
+                    source: e,
+                })?;
+            threads.push(handle);
+            keeper_stop = Some(stop);
+        }
         for i in 0..config.threads {
             let worker = Worker {
                 rx: rx.clone(),
@@ -254,11 +292,12 @@ impl Batcher {
         }
         Ok(Batcher {
             tx: Some(tx),
-            admitted: Arc::new(AtomicUsize::new(0)),
+            admitted,
             config,
             metrics,
             threads,
             inline,
+            keeper_stop,
         })
     }
 
@@ -390,8 +429,10 @@ impl Batcher {
 
 impl Drop for Batcher {
     fn drop(&mut self) {
-        // Closing the queue lets each thread finish what is queued and exit.
+        // Closing the queue lets each thread finish what is queued and exit; the keeper
+        // stops when its channel closes.
         self.tx.take();
+        self.keeper_stop.take();
         for t in self.threads.drain(..) {
             let _ = t.join();
         }
@@ -561,11 +602,43 @@ struct Runner {
     metrics: Metrics,
     /// Part names, manifest order (batch size metric).
     names: Vec<&'static str>,
+    /// When the sessions last ran (a job's or the keeper's run).
+    last_run: Instant,
 }
 
 impl Runner {
+    /// One made-up row per part, for the keeper's runs.
+    fn synthetic(&self) -> Vec<PartRows> {
+        let rows = |s: &crate::model::PartSession| {
+            let (values, mask, boxes) = s.synthetic_rows(1);
+            PartRows {
+                values,
+                mask,
+                boxes,
+                rows: 1,
+            }
+        };
+        self.sessions.parts.iter().map(rows).collect()
+    }
+
+    /// Runs `rows` (one row per part) when the sessions have been idle for `period`; the
+    /// answer is dropped and no metric but the keeper's counter sees it. Whether it ran.
+    fn keep_warm(&mut self, rows: &[PartRows], period: Duration) -> Result<bool, String> {
+        if self.last_run.elapsed() < period {
+            return Ok(false);
+        }
+        self.last_run = Instant::now();
+        for (p, r) in rows.iter().enumerate() {
+            let out = &mut self.buffers.outputs[p];
+            out.clear();
+            self.sessions.parts[p].run(&r.values, &r.mask, &r.boxes, 1, out)?;
+        }
+        Ok(true)
+    }
+
     /// Runs one job's rows; the outputs are moved out of the buffers, not copied.
     fn run_one(&mut self, parts: &[PartRows]) -> Result<JobOutput, String> {
+        self.last_run = Instant::now();
         for (p, rows) in parts.iter().enumerate() {
             self.run_part(p, Input::Own(rows))?;
         }
@@ -592,6 +665,7 @@ impl Runner {
             }
             return Ok(());
         }
+        self.last_run = Instant::now();
         for p in 0..self.sessions.parts.len() {
             self.run_part(p, Input::Packed(batch))?;
         }
@@ -644,6 +718,45 @@ impl Runner {
             out,
             |rows| metrics.batch(name, rows),
         )
+    }
+}
+
+/// The keep-warm thread: runs the inline sessions whenever they have been idle for `period`.
+struct Keeper {
+    /// The batcher's inline sessions.
+    inline: Arc<Mutex<Runner>>,
+    /// The batcher's admitted poses: while any are, the server is busy and it does not run.
+    admitted: Arc<AtomicUsize>,
+    /// The made-up rows it runs (one per part).
+    rows: Vec<PartRows>,
+    /// The longest idle spell it lets the sessions have.
+    period: Duration,
+    /// Metrics (its runs' counter).
+    metrics: Metrics,
+}
+
+impl Keeper {
+    /// Until `stop` closes: wakes every `period`, and runs the sessions when nothing is
+    /// admitted and they have not run for a period. A job never waits for the lock longer
+    /// than one such run, and a busy server never sees one.
+    fn run(self, stop: &mpsc::Receiver<()>) {
+        while let Err(mpsc::RecvTimeoutError::Timeout) = stop.recv_timeout(self.period) {
+            if self.admitted.load(Ordering::Acquire) != 0 {
+                continue;
+            }
+            let Ok(mut runner) = self.inline.try_lock() else {
+                continue; // an inline job is running: warm already
+            };
+            match guarded(|| runner.keep_warm(&self.rows, self.period)) {
+                Ok(true) => self.metrics.keep_warm_runs.inc(),
+                Ok(false) => {}
+                Err(reason) => {
+                    // what fails here fails a request too, which reports it; the keeper stops
+                    tracing::error!(error = %reason, "keep-warm run failed; the keeper stops");
+                    return;
+                }
+            }
+        }
     }
 }
 

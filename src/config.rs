@@ -105,6 +105,13 @@ pub struct ModelArgs {
     #[arg(long, env = "SDR_GAIN_INLINE_MAX_POSES", default_value_t = 32, value_parser = clap::value_parser!(u32).range(0..=65536))]
     pub inline_max_poses: u32,
 
+    /// Microseconds the sessions of those receiving-thread runs may stay idle before a
+    /// keeper thread runs them on made-up rows, so that a request after a quiet spell finds
+    /// them in the caches (0: off; at most 1 s). Costs one one-pose run per period while idle
+    /// and delays a request by at most one such run; see docs/BENCHMARKS.md for what it buys.
+    #[arg(long, env = "SDR_GAIN_KEEP_WARM_US", default_value_t = 0, value_parser = clap::value_parser!(u64).range(0..=1_000_000))]
+    pub keep_warm_us: u64,
+
     /// Most poses admitted and not yet answered; beyond it requests get 429 /
     /// RESOURCE_EXHAUSTED at once.
     #[arg(long, env = "SDR_GAIN_QUEUE_CAPACITY", default_value_t = 8192, value_parser = clap::value_parser!(u32).range(1..))]
@@ -144,6 +151,7 @@ impl ModelArgs {
                 queue_capacity: self.queue_capacity as usize,
                 threads: usize::from(self.inference_threads),
                 inline_max_poses: self.inline_max_poses as usize,
+                keep_warm: Duration::from_micros(self.keep_warm_us),
             },
             max_poses_per_request: self.max_poses_per_request as usize,
         }

@@ -296,6 +296,9 @@ pub struct BatchingInfo {
     pub inference_threads: usize,
     /// Requests of at most this many poses may run on the receiving thread when idle.
     pub inline_max_poses: usize,
+    /// Longest idle spell of those runs' sessions before a keeper runs them, in microseconds
+    /// (0: no keeper).
+    pub keep_warm_us: u64,
 }
 
 /// A loaded model: what requests admitted on it complete with. Replaced as a whole by
@@ -369,6 +372,7 @@ impl Loaded {
                 queue_capacity: config.batcher.queue_capacity,
                 inference_threads: config.batcher.threads,
                 inline_max_poses: config.batcher.inline_max_poses,
+                keep_warm_us: config.batcher.keep_warm.as_micros() as u64,
             },
             max_poses_per_request: config.max_poses_per_request,
         };
@@ -388,6 +392,7 @@ impl Loaded {
             queue_capacity = config.batcher.queue_capacity,
             inference_threads = config.batcher.threads,
             inline_max_poses = config.batcher.inline_max_poses,
+            keep_warm_us = config.batcher.keep_warm.as_micros() as u64,
             "model loaded and warmed up"
         );
         Ok(Loaded {

@@ -68,6 +68,8 @@ pub struct Metrics {
     pub cancelled: IntCounter,
     /// Jobs run on the receiving thread (nothing else admitted) instead of an inference thread.
     pub inline_jobs: IntCounter,
+    /// Runs of the inline sessions on made-up rows to keep them warm (`--keep-warm-us`).
+    pub keep_warm_runs: IntCounter,
     /// 1 while ready, 0 while starting or draining.
     pub ready: IntGauge,
     /// Open connections, by transport.
@@ -205,6 +207,14 @@ impl Metrics {
             )
             .unwrap_or_else(|e| panic!("metric inline_jobs_total (this is a bug): {e}")),
         );
+        let keep_warm_runs = reg(
+            &registry,
+            IntCounter::new(
+                "keep_warm_runs_total",
+                "Runs of the inline sessions on made-up rows after an idle spell (--keep-warm-us).",
+            )
+            .unwrap_or_else(|e| panic!("metric keep_warm_runs_total (this is a bug): {e}")),
+        );
         let ready = reg(
             &registry,
             gauge(
@@ -263,6 +273,7 @@ impl Metrics {
             keypoints_imputed,
             cancelled,
             inline_jobs,
+            keep_warm_runs,
             ready,
             connections,
             connections_refused,

@@ -656,6 +656,24 @@ impl PartSession {
 }
 
 impl PartSession {
+    /// `rows` made-up input rows (values, mask, box rows) for runs whose answer nobody reads:
+    /// the warm-up, and the batcher's keep-warm runs.
+    pub fn synthetic_rows(&self, rows: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let n = rows * self.d();
+        let values = vec![0.5f32; n];
+        // Alternate observed / missing entries, as real inputs do.
+        let mask: Vec<f32> = (0..n).map(|i| (i % 3 == 0) as u8 as f32).collect();
+        // Every other row with a box around the observed ones, the rest without.
+        let with_box = [0.25f32, 0.2, 0.75, 0.8, 1.0];
+        let boxes: Vec<f32> = (0..rows * self.box_width())
+            .map(|i| match (i / BOX_WIDTH) % 2 {
+                0 => with_box[i % BOX_WIDTH],
+                _ => 0.0,
+            })
+            .collect();
+        (values, mask, boxes)
+    }
+
     /// Runs `rows` rows in session runs of at most `max_batch` rows, appending the outputs to
     /// `out`; `ran` is told the rows of each run. `boxes` as in [`PartSession::run`].
     #[allow(clippy::too_many_arguments)]
@@ -712,18 +730,7 @@ impl Sessions {
     pub fn warm_up(&mut self, max_batch: usize) -> Result<(), String> {
         for part in &mut self.parts {
             for rows in [1, max_batch.max(1)] {
-                let n = rows * part.d();
-                let values = vec![0.5f32; n];
-                // Alternate observed / missing entries, as real inputs do.
-                let mask: Vec<f32> = (0..n).map(|i| (i % 3 == 0) as u8 as f32).collect();
-                // Every other row with a box around the observed ones, the rest without.
-                let with_box = [0.25f32, 0.2, 0.75, 0.8, 1.0];
-                let boxes: Vec<f32> = (0..rows * part.box_width())
-                    .map(|i| match (i / BOX_WIDTH) % 2 {
-                        0 => with_box[i % BOX_WIDTH],
-                        _ => 0.0,
-                    })
-                    .collect();
+                let (values, mask, boxes) = part.synthetic_rows(rows);
                 let mut out = Vec::with_capacity(rows * part.out_width());
                 part.run(&values, &mask, &boxes, rows, &mut out)?;
                 if let Some(bad) = out.iter().find(|v| !v.is_finite()) {

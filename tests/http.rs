@@ -1307,3 +1307,55 @@ async fn small_requests_on_an_idle_server_run_inline_and_agree_with_batched_ones
     assert_eq!(inline_jobs(&server).await, 0.0);
     server.stop().await.unwrap();
 }
+
+/// The keeper's runs (`--keep-warm-us`) so far.
+async fn keep_warm_runs(server: &common::TestServer) -> f64 {
+    common::metric_of(
+        &common::scrape(server.http).await,
+        "sdr_gain_keep_warm_runs_total",
+    )
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_keeper_runs_an_idle_model_and_changes_no_answer_nor_request_metric() {
+    let alone = json!({"poses": [pose_json(&[4, 17])]});
+    // off by default
+    let server = start(TestConfig::default()).await;
+    let (status, cold) = post(&server.url("/v1/complete"), &alone).await;
+    assert_eq!(status, StatusCode::OK, "{cold}");
+    tokio::time::sleep(Duration::from_millis(20)).await;
+    assert_eq!(keep_warm_runs(&server).await, 0.0);
+    server.stop().await.unwrap();
+
+    let mut config = TestConfig::default();
+    config.batcher.keep_warm = Duration::from_millis(1);
+    let server = start(config).await;
+    let (_, models) = get(&server.url("/v1/models")).await;
+    let models: Value = serde_json::from_slice(&models).unwrap();
+    assert_eq!(
+        models["models"][0]["batching"]["keep_warm_us"], 1000,
+        "{models}"
+    );
+    // an idle server: the keeper runs about every millisecond
+    common::metrics_until(
+        server.http,
+        Duration::from_secs(10),
+        "three keep-warm runs",
+        |m| common::metric(m, "sdr_gain_keep_warm_runs_total").is_some_and(|n| n >= 3.0),
+    )
+    .await;
+    let (status, warm) = post(&server.url("/v1/complete"), &alone).await;
+    assert_eq!(status, StatusCode::OK, "{warm}");
+    // the same answer, bit for bit, as a server without a keeper
+    assert_eq!(warm["poses"], cold["poses"]);
+    // its runs are not requests: the stage and batch metrics saw the one request only
+    let text = common::scrape(server.http).await;
+    for series in [
+        "sdr_gain_stage_duration_seconds_count{stage=\"inference\"}",
+        "sdr_gain_batch_size_poses_count{part=\"pose\"}",
+        "sdr_gain_inline_jobs_total",
+    ] {
+        assert_eq!(common::metric_of(&text, series), 1.0, "{series}");
+    }
+    server.stop().await.unwrap();
+}
