@@ -18,8 +18,9 @@
 //! ONNX Runtime's code and our buffers have left the caches meanwhile (spinning through the gap
 //! does not keep them; running the model does). With `keep_warm` set, a keeper thread runs the
 //! inline sessions on made-up rows whenever they have been idle that long, so a request after a
-//! quiet spell finds them warm. It costs one one-pose run per period of idleness (a few per
-//! cent of a core) and never delays a caller by more than one such run; off by default.
+//! quiet spell finds them warm. It costs one one-pose run per period of idleness (at 100 µs a
+//! fifth of a core on the development VM) and never delays a caller by more than one such
+//! run; off by default.
 
 use std::{
     panic::AssertUnwindSafe,

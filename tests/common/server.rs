@@ -30,13 +30,13 @@ pub fn repo_root() -> PathBuf {
 
 /// The shipped default model (one whole-pose part, with uncertainty radii).
 pub fn model_dir() -> PathBuf {
-    repo_root().join("models/sdr-gain-coco")
+    repo_root().join(SHIPPED[0].0)
 }
 
 /// The shipped paper-architecture model (two parts, head and body, without radii): the tests
 /// that need work of one part only run on it.
 pub fn paper_model_dir() -> PathBuf {
-    repo_root().join("models/sdr-gain-paper")
+    repo_root().join(SHIPPED[2].0)
 }
 
 /// Every shipped model directory with the golden fixture file the trainer wrote for it
