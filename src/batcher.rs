@@ -226,6 +226,14 @@ impl Batcher {
                 "max batch, inference threads and queue capacity must be at least 1".into(),
             ));
         }
+        let inline_on = config.inline_max_poses > 0 && config.max_wait.is_zero();
+        if !config.keep_warm.is_zero() && !inline_on {
+            return Err(StartupError::Config(
+                "--keep-warm-us keeps the inline sessions warm: it needs --inline-max-poses \
+                 above 0 and --max-wait-us 0"
+                    .into(),
+            ));
+        }
         let (tx, rx) = mpsc::channel::<Job>();
         let rx = Arc::new(Mutex::new(rx));
         let names: Vec<&'static str> = model.manifest.parts.iter().map(|p| p.spec.name).collect();
@@ -247,9 +255,9 @@ impl Batcher {
             })
         };
         // A wait window asks for fuller batches at the cost of latency: no inline runs then.
-        let inline = match config.inline_max_poses == 0 || !config.max_wait.is_zero() {
-            true => None,
-            false => Some(Arc::new(Mutex::new(runner()?))),
+        let inline = match inline_on {
+            true => Some(Arc::new(Mutex::new(runner()?))),
+            false => None,
         };
         let admitted = Arc::new(AtomicUsize::new(0));
         let mut threads = Vec::with_capacity(config.threads + 1);
@@ -603,7 +611,8 @@ struct Runner {
     metrics: Metrics,
     /// Part names, manifest order (batch size metric).
     names: Vec<&'static str>,
-    /// When the sessions last ran (a job's or the keeper's run).
+    /// When the sessions last ran one job alone or the keeper's rows (what the keeper reads,
+    /// of the inline set).
     last_run: Instant,
 }
 
@@ -666,7 +675,6 @@ impl Runner {
             }
             return Ok(());
         }
-        self.last_run = Instant::now();
         for p in 0..self.sessions.parts.len() {
             self.run_part(p, Input::Packed(batch))?;
         }

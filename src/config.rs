@@ -109,6 +109,7 @@ pub struct ModelArgs {
     /// keeper thread runs them on made-up rows, so that a request after a quiet spell finds
     /// them in the caches (0: off; at most 1 s). Costs one one-pose run per period while idle
     /// and delays a request by at most one such run; see docs/BENCHMARKS.md for what it buys.
+    /// Needs receiving-thread runs (--inline-max-poses above 0, --max-wait-us 0).
     #[arg(long, env = "SDR_GAIN_KEEP_WARM_US", default_value_t = 0, value_parser = clap::value_parser!(u64).range(0..=1_000_000))]
     pub keep_warm_us: u64,
 

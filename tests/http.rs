@@ -1255,18 +1255,21 @@ async fn metrics_can_have_their_own_port() {
     server.stop().await.unwrap();
 }
 
+/// One series of the server's metrics, scraped now.
+async fn series_now(server: &common::TestServer, series: &str) -> f64 {
+    common::metric_of(&common::scrape(server.http).await, series)
+}
+
 async fn preprocess_count(server: &common::TestServer) -> f64 {
-    common::metric_of(
-        &common::scrape(server.http).await,
+    series_now(
+        server,
         "sdr_gain_stage_duration_seconds_count{stage=\"preprocess\"}",
     )
+    .await
 }
 
 async fn inline_jobs(server: &common::TestServer) -> f64 {
-    common::metric_of(
-        &common::scrape(server.http).await,
-        "sdr_gain_inline_jobs_total",
-    )
+    series_now(server, "sdr_gain_inline_jobs_total").await
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -1308,14 +1311,6 @@ async fn small_requests_on_an_idle_server_run_inline_and_agree_with_batched_ones
     server.stop().await.unwrap();
 }
 
-/// The keeper's runs (`--keep-warm-us`) so far.
-async fn keep_warm_runs(server: &common::TestServer) -> f64 {
-    common::metric_of(
-        &common::scrape(server.http).await,
-        "sdr_gain_keep_warm_runs_total",
-    )
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_keeper_runs_an_idle_model_and_changes_no_answer_nor_request_metric() {
     let alone = json!({"poses": [pose_json(&[4, 17])]});
@@ -1324,7 +1319,10 @@ async fn the_keeper_runs_an_idle_model_and_changes_no_answer_nor_request_metric(
     let (status, cold) = post(&server.url("/v1/complete"), &alone).await;
     assert_eq!(status, StatusCode::OK, "{cold}");
     tokio::time::sleep(Duration::from_millis(20)).await;
-    assert_eq!(keep_warm_runs(&server).await, 0.0);
+    assert_eq!(
+        series_now(&server, "sdr_gain_keep_warm_runs_total").await,
+        0.0
+    );
     server.stop().await.unwrap();
 
     let mut config = TestConfig::default();
@@ -1358,4 +1356,16 @@ async fn the_keeper_runs_an_idle_model_and_changes_no_answer_nor_request_metric(
         assert_eq!(common::metric_of(&text, series), 1.0, "{series}");
     }
     server.stop().await.unwrap();
+
+    // without inline runs there is nothing for it to keep warm: refused at start-up
+    let mut config = sdr_gain::CoreConfig::default();
+    config.batcher.keep_warm = Duration::from_millis(1);
+    config.batcher.inline_max_poses = 0;
+    let refused = sdr_gain::Core::new(
+        common::load_model_from(common::model_dir()),
+        config,
+        sdr_gain::Metrics::new(),
+    )
+    .expect_err("--keep-warm-us without inline runs");
+    assert!(refused.to_string().contains("--keep-warm-us"), "{refused}");
 }
