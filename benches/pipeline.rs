@@ -1,5 +1,8 @@
-//! In-process stage benchmark: validation, preprocessing, inference, postprocessing and a
-//! whole completion, at 1, 8, 64, 512 and 4096 poses a call, on real held-out poses; and the
+//! In-process stage benchmark: the HTTP front end's JSON decoding and encoding, the gRPC
+//! front end's protobuf decoding and encoding (with their conversions), validation,
+//! preprocessing, inference, postprocessing, a whole completion and the whole of what the HTTP
+//! handler does (JSON body to JSON body), at 1, 8, 64, 512 and 4096 poses a call, on real
+//! held-out poses; and the
 //! same stages at 1 pose with a gap before every call (`IDLE_GAP`), as a server sees them
 //! under a moderate open-loop load: a hot loop keeps caches, branch predictors and the CPU's
 //! clock warm, which one call per millisecond does not. The gap is slept (the thread leaves
@@ -26,6 +29,8 @@ use sdr_gain::{
     CompleteRequest, Core, CoreConfig, Metrics,
     batcher::BatcherConfig,
     core::{Pose, validate},
+    grpc::{codec, convert, pb},
+    json::parse_json,
     layout::{Keypoint, Layout},
 };
 use serde::Deserialize;
@@ -82,6 +87,50 @@ fn poses(model_dir: &std::path::Path) -> Vec<Pose> {
         .collect();
     assert!(!poses.is_empty(), "no fixture case with every part imputed");
     poses
+}
+
+/// The body a client POSTs to `/v1/complete` for `req` (its poses as the fixtures hold them).
+fn request_body(req: &CompleteRequest) -> Vec<u8> {
+    let poses: Vec<_> = req
+        .poses
+        .iter()
+        .map(|p| match p.bbox {
+            Some(b) => json!({"keypoints": p.keypoints, "bbox": b}),
+            None => json!({"keypoints": p.keypoints}),
+        })
+        .collect();
+    serde_json::to_vec(&json!({"layout": "openpose18", "poses": poses})).expect("json")
+}
+
+/// The message a gRPC client sends for `req`, encoded (a keypoint not given is `c = 0`: gRPC
+/// has no nulls).
+fn request_message(req: &CompleteRequest) -> Vec<u8> {
+    let poses = req
+        .poses
+        .iter()
+        .map(|p| pb::Pose {
+            keypoints: p
+                .keypoints
+                .iter()
+                .map(|k| {
+                    let [x, y, c] = k.unwrap_or([0.0; 3]);
+                    pb::Keypoint { x, y, c }
+                })
+                .collect(),
+            bbox: p.bbox.map(|[x_min, y_min, x_max, y_max]| pb::BoundingBox {
+                x_min,
+                y_min,
+                x_max,
+                y_max,
+            }),
+        })
+        .collect();
+    let message = pb::CompleteRequest {
+        layout: pb::Layout::Openpose18 as i32,
+        min_confidence: 0.0,
+        poses,
+    };
+    prost::Message::encode_to_vec(&message)
 }
 
 fn request(poses: &[Pose], n: usize) -> CompleteRequest {
@@ -267,6 +316,28 @@ fn main() {
                 times,
             });
         };
+        // the HTTP front end's own work on either side of the core: the request's JSON in,
+        // the answer's JSON out (a refused request does neither)
+        let body = request_body(&req);
+        cell("decode JSON request", &mut || {
+            std::hint::black_box(parse_json::<CompleteRequest>(&body).expect("request"));
+        });
+        let answer = batched.complete_blocking(&req).expect("complete");
+        cell("encode JSON answer", &mut || {
+            std::hint::black_box(serde_json::to_vec(&answer).expect("answer"));
+        });
+        // the gRPC front end's: the message in (decoded as the codec does, then converted),
+        // the answer out (converted, then encoded as the codec does)
+        let message = request_message(&req);
+        cell("decode protobuf request", &mut || {
+            let m = <pb::CompleteRequest as prost::Message>::decode(message.as_slice());
+            std::hint::black_box(convert::from_pb(m.expect("message")).expect("request"));
+        });
+        let mut scratch = Vec::new();
+        cell("encode protobuf answer", &mut || {
+            codec::encode_into(&convert::to_pb(&answer), &mut scratch);
+            std::hint::black_box(&scratch);
+        });
         cell("validate", &mut || validate(&req, 4096).expect("valid"));
         cell("preprocess", &mut || {
             std::hint::black_box(batched.preprocess(&req));
@@ -306,6 +377,14 @@ fn main() {
         cell("complete via inference thread", &mut || {
             queued.complete_blocking(&req).expect("complete");
         });
+        cell(
+            "JSON body to JSON body (decode, complete, encode)",
+            &mut || {
+                let req: CompleteRequest = parse_json(&body).expect("request");
+                let answer = batched.complete_blocking(&req).expect("complete");
+                std::hint::black_box(serde_json::to_vec(&answer).expect("answer"));
+            },
+        );
         if gap != Gap::None {
             // a hot loop keeps itself warm: the keeper only acts in the gaps. Its core exists
             // only for this cell, so that its keeper's runs take no CPU from the others.
@@ -318,7 +397,7 @@ fn main() {
 
     println!();
     println!(
-        "| {:<33} | {:>5} | {:>11} | {:>12} | {:>12} | {:>11} | {:>11} | {:>12} |",
+        "| {:<50} | {:>5} | {:>11} | {:>12} | {:>12} | {:>11} | {:>11} | {:>12} |",
         "stage",
         "batch",
         "before each",
@@ -329,7 +408,7 @@ fn main() {
         "poses/s p50"
     );
     println!(
-        "|{:-<35}|{:->7}|{:->13}|{:->14}|{:->14}|{:->13}|{:->13}|{:->14}|",
+        "|{:-<52}|{:->7}|{:->13}|{:->14}|{:->14}|{:->13}|{:->13}|{:->14}|",
         "", "", "", "", "", "", "", ""
     );
     let mut rows = Vec::new();
@@ -338,7 +417,7 @@ fn main() {
         let us = |d: Duration| d.as_secs_f64() * 1e6;
         let rate = c.batch as f64 / p50.as_secs_f64();
         println!(
-            "| {:<33} | {:>5} | {:>11} | {:>12.2} | {:>12.2} | {:>11.3} | {:>11.3} | {:>12.0} |",
+            "| {:<50} | {:>5} | {:>11} | {:>12.2} | {:>12.2} | {:>11.3} | {:>11.3} | {:>12.0} |",
             c.stage,
             c.batch,
             c.gap.label(),

@@ -10,6 +10,18 @@ use crate::error::Error;
 /// and numbers too large for f64) are `invalid_json` (400), type and rule errors are
 /// `invalid_argument` (422).
 pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, Error> {
+    // Tracking the path wraps every value: it is about a third of the parse of a batch of
+    // poses (`cargo bench --bench pipeline`, "decode JSON request"). So a body is parsed
+    // without it first, and only one that fails is parsed again, tracked, to name where: the
+    // same error as before, for the price of a second parse of a body that is refused anyway.
+    if let Ok(value) = serde_json::from_slice(bytes) {
+        return Ok(value);
+    }
+    parse_tracked(bytes)
+}
+
+/// [`parse_json`]'s second pass: the parse that tracks the path, so its error names it.
+fn parse_tracked<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, Error> {
     let de = &mut serde_json::Deserializer::from_slice(bytes);
     let value: T = serde_path_to_error::deserialize(&mut *de).map_err(|e| {
         let path = e.path().to_string();
@@ -35,6 +47,30 @@ mod tests {
 
     use super::*;
     use crate::core::CompleteRequest;
+
+    #[test]
+    fn the_untracked_first_pass_changes_no_answer() {
+        let pose = r#"{"keypoints": [[1, 2, 0.5], null, [3.5, 4, 1]], "bbox": [0, 0, 9, 9]}"#;
+        let bodies = [
+            format!(r#"{{"layout": "coco17", "poses": [{pose}, {pose}]}}"#),
+            format!(r#"{{"poses": [{pose}], "min_confidence": 0.1}}"#),
+            // refused at every depth: syntax, a type, an unknown field, trailing bytes
+            format!(r#"{{"poses": [{pose}, {{"keypoints": [[1, 2, "x"]]}}]}}"#),
+            format!(r#"{{"poses": [{pose}, {{"keypoints": [[1, 2]], "bbox": [1, 2, 3]}}]}}"#),
+            format!(r#"{{"poses": [{pose}, {{"keypoints": [], "box": null}}]}}"#),
+            format!(r#"{{"poses": [{pose}]}} ,"#),
+            format!(r#"{{"poses": [{pose}"#),
+            r#"{"layout": 3, "poses": []}"#.to_string(),
+        ];
+        for body in &bodies {
+            let fast = parse_json::<CompleteRequest>(body.as_bytes());
+            let tracked = parse_tracked::<CompleteRequest>(body.as_bytes());
+            assert_eq!(format!("{fast:?}"), format!("{tracked:?}"), "{body}");
+        }
+        // the refused ones name where, as the tracked parse does
+        let e = parse_json::<CompleteRequest>(bodies[2].as_bytes()).unwrap_err();
+        assert!(e.to_string().starts_with("poses[1].keypoints[0]"), "{e}");
+    }
 
     #[test]
     fn json_errors_classified() {

@@ -31,7 +31,7 @@ fn check(data: &[u8], converted: Result<CompleteRequest, Error>) {
     };
     let mut model = FakeModel::from_input(data);
     let poses = check_pipeline(&req, shipped_specs(), true, &mut |_, _| model.output());
-    let answer = to_pb(response(&req, poses));
+    let answer = to_pb(&response(&req, poses));
     assert_ne!(answer.layout, 0, "the answer names its layout");
     check_answer(&req, &answer, true);
     // On the wire: prost writes a proto3 double only when it is `!= 0.0`, so -0.0 arrives as

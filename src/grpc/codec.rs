@@ -64,15 +64,20 @@ impl<T: Message> Encoder for SliceEncoder<T> {
     type Error = Status;
 
     fn encode(&mut self, item: T, dst: &mut EncodeBuf<'_>) -> Result<(), Status> {
-        self.scratch.clear();
-        self.scratch.reserve(item.encoded_len());
-        // A Vec grows as needed, so encoding cannot run out of space.
-        item.encode(&mut self.scratch)
-            .map_err(|e| Status::internal(format!("cannot encode the answer: {e}")))?;
+        encode_into(&item, &mut self.scratch);
         dst.reserve(self.scratch.len());
         dst.put_slice(&self.scratch);
         Ok(())
     }
+}
+
+/// Encodes `item` into `scratch` (cleared first), as the encoder does for every answer.
+pub fn encode_into(item: &impl Message, scratch: &mut Vec<u8>) {
+    scratch.clear();
+    scratch.reserve(item.encoded_len());
+    // `encode` would walk the whole message once more for its length, only to check a
+    // capacity that a Vec does not need (it grows); `encode_raw` writes the same bytes.
+    item.encode_raw(scratch);
 }
 
 /// Decodes from the message's bytes as one slice (copied together only if tonic's buffer

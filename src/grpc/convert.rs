@@ -69,45 +69,49 @@ fn status_pb(status: PartStatus) -> pb::PartStatus {
     }
 }
 
-/// Converts the core's response to protobuf.
-pub fn to_pb(resp: CompleteResponse) -> pb::CompleteResponse {
+/// Converts the core's response to protobuf (by reference: every field is copied into the
+/// message's own vectors either way).
+pub fn to_pb(resp: &CompleteResponse) -> pb::CompleteResponse {
     pb::CompleteResponse {
         model: resp.model.to_string(),
         layout: layout_pb(resp.layout) as i32,
         poses: resp
             .poses
-            .into_iter()
+            .iter()
             .map(|p| pb::CompletedPose {
                 keypoints: p
                     .keypoints
-                    .into_iter()
+                    .iter()
                     .map(|k| {
                         // gRPC requests carry no nulls, so every keypoint is present.
                         let [x, y, c] = k.unwrap_or([0.0; 3]);
                         pb::Keypoint { x, y, c }
                     })
                     .collect(),
-                imputed: p.imputed,
+                imputed: p.imputed.clone(),
                 parts: p
                     .parts
                     .0
-                    .into_iter()
-                    .map(|(name, status)| pb::PartResult {
+                    .iter()
+                    .map(|&(name, status)| pb::PartResult {
                         name: name.to_string(),
                         status: status_pb(status) as i32,
                     })
                     .collect(),
                 radius: p
                     .radius
-                    .unwrap_or_default()
-                    .into_iter()
+                    .iter()
+                    .flatten()
                     .map(|r| pb::Radius {
                         pixels: r.map_or_else(Vec::new, |r| r.as_slice().to_vec()),
                     })
                     .collect(),
             })
             .collect(),
-        radius_levels: resp.radius_levels.map_or_else(Vec::new, |l| l.to_vec()),
+        radius_levels: resp
+            .radius_levels
+            .as_deref()
+            .map_or_else(Vec::new, <[f64]>::to_vec),
     }
 }
 

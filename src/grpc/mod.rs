@@ -212,7 +212,7 @@ impl PoseCompletion for Service {
             Ok(resp) => {
                 answered(&self.unary, started);
                 let answer = span
-                    .in_scope(|| crate::stage_span!("encode").in_scope(|| convert::to_pb(resp)));
+                    .in_scope(|| crate::stage_span!("encode").in_scope(|| convert::to_pb(&resp)));
                 let mut response = Response::new(answer);
                 traced_ok(&span, &mut response);
                 Ok(response)

@@ -190,7 +190,7 @@ fn frame_result(
     match result {
         Ok(resp) => {
             answered(metrics, started);
-            pb::complete_stream_response::Result::Response(to_pb(resp))
+            pb::complete_stream_response::Result::Response(to_pb(&resp))
         }
         Err(e) => {
             failed(metrics, started, &e);
