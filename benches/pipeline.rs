@@ -30,7 +30,7 @@ use sdr_gain::{
     batcher::BatcherConfig,
     core::{Pose, validate},
     grpc::{codec, convert, pb},
-    json::parse_json,
+    json::{parse_json, parse_tracked},
     layout::{Keypoint, Layout},
 };
 use serde::Deserialize;
@@ -321,6 +321,11 @@ fn main() {
         let body = request_body(&req);
         cell("decode JSON request", &mut || {
             std::hint::black_box(parse_json::<CompleteRequest>(&body).expect("request"));
+        });
+        // what a refused body costs on top (parse_json's second pass); before 2026-12-21
+        // every body was parsed this way
+        cell("decode JSON request, path tracked", &mut || {
+            std::hint::black_box(parse_tracked::<CompleteRequest>(&body).expect("request"));
         });
         let answer = batched.complete_blocking(&req).expect("complete");
         cell("encode JSON answer", &mut || {

@@ -10,8 +10,8 @@ use crate::error::Error;
 /// and numbers too large for f64) are `invalid_json` (400), type and rule errors are
 /// `invalid_argument` (422).
 pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, Error> {
-    // Tracking the path wraps every value: it is about a third of the parse of a batch of
-    // poses (`cargo bench --bench pipeline`, "decode JSON request"). So a body is parsed
+    // Tracking the path wraps every value and nearly doubles the parse (`cargo bench --bench
+    // pipeline`: "decode JSON request" against "..., path tracked"). So a body is parsed
     // without it first, and only one that fails is parsed again, tracked, to name where: the
     // same error as before, for the price of a second parse of a body that is refused anyway.
     if let Ok(value) = serde_json::from_slice(bytes) {
@@ -20,8 +20,9 @@ pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, Error> {
     parse_tracked(bytes)
 }
 
-/// [`parse_json`]'s second pass: the parse that tracks the path, so its error names it.
-fn parse_tracked<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, Error> {
+/// [`parse_json`]'s second pass: the parse that tracks the path, so its error names it
+/// (public for `cargo bench --bench pipeline`, which times what it costs).
+pub fn parse_tracked<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, Error> {
     let de = &mut serde_json::Deserializer::from_slice(bytes);
     let value: T = serde_path_to_error::deserialize(&mut *de).map_err(|e| {
         let path = e.path().to_string();
