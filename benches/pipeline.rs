@@ -102,21 +102,13 @@ fn request_body(req: &CompleteRequest) -> Vec<u8> {
     serde_json::to_vec(&json!({"layout": "openpose18", "poses": poses})).expect("json")
 }
 
-/// The message a gRPC client sends for `req`, encoded (a keypoint not given is `c = 0`: gRPC
-/// has no nulls).
+/// The message a gRPC client sends for `req`, encoded.
 fn request_message(req: &CompleteRequest) -> Vec<u8> {
     let poses = req
         .poses
         .iter()
         .map(|p| pb::Pose {
-            keypoints: p
-                .keypoints
-                .iter()
-                .map(|k| {
-                    let [x, y, c] = k.unwrap_or([0.0; 3]);
-                    pb::Keypoint { x, y, c }
-                })
-                .collect(),
+            keypoints: p.keypoints.iter().map(convert::keypoint_pb).collect(),
             bbox: p.bbox.map(|[x_min, y_min, x_max, y_max]| pb::BoundingBox {
                 x_min,
                 y_min,

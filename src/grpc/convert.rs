@@ -5,7 +5,7 @@ use super::pb;
 use crate::{
     core::{self, CompleteRequest, CompleteResponse},
     error::Error,
-    layout::Layout,
+    layout::{Keypoint, Layout},
     transforms::Status as PartStatus,
 };
 
@@ -69,6 +69,13 @@ fn status_pb(status: PartStatus) -> pb::PartStatus {
     }
 }
 
+/// A keypoint as protobuf, which has no null: a keypoint not given is `(0, 0, 0)`, whose
+/// `c = 0` makes it missing.
+pub fn keypoint_pb(k: &Keypoint) -> pb::Keypoint {
+    let [x, y, c] = k.unwrap_or([0.0; 3]);
+    pb::Keypoint { x, y, c }
+}
+
 /// Converts the core's response to protobuf (by reference: every field is copied into the
 /// message's own vectors either way).
 pub fn to_pb(resp: &CompleteResponse) -> pb::CompleteResponse {
@@ -79,15 +86,8 @@ pub fn to_pb(resp: &CompleteResponse) -> pb::CompleteResponse {
             .poses
             .iter()
             .map(|p| pb::CompletedPose {
-                keypoints: p
-                    .keypoints
-                    .iter()
-                    .map(|k| {
-                        // gRPC requests carry no nulls, so every keypoint is present.
-                        let [x, y, c] = k.unwrap_or([0.0; 3]);
-                        pb::Keypoint { x, y, c }
-                    })
-                    .collect(),
+                // gRPC requests carry no nulls, so every keypoint of the answer is present
+                keypoints: p.keypoints.iter().map(keypoint_pb).collect(),
                 imputed: p.imputed.clone(),
                 parts: p
                     .parts
