@@ -6,8 +6,8 @@
 use bytes::Bytes;
 use prost::Message;
 use sdr_gain::{
-    grpc::pb,
-    layout::{Keypoint, Layout},
+    grpc::{convert, pb},
+    layout::Keypoint,
 };
 use serde::Serialize;
 
@@ -69,28 +69,14 @@ struct JsonPose<'a> {
     keypoints: &'a [Keypoint],
 }
 
-fn layout_pb(layout: Layout) -> pb::Layout {
-    match layout {
-        Layout::Openpose18 => pb::Layout::Openpose18,
-        Layout::Coco17 => pb::Layout::Coco17,
-        Layout::Body25 => pb::Layout::Body25,
-    }
-}
-
 /// The protobuf request `j`. A missing (null) keypoint is sent as 0, 0, 0, as OpenPose does.
 fn pb_request(set: &PoseSet, k: usize, j: usize) -> pb::CompleteRequest {
     pb::CompleteRequest {
-        layout: layout_pb(set.layout) as i32,
+        layout: convert::layout_pb(set.layout) as i32,
         min_confidence: set.min_confidence,
         poses: poses_of(set, k, j)
             .map(|kps| pb::Pose {
-                keypoints: kps
-                    .iter()
-                    .map(|kp| {
-                        let [x, y, c] = kp.unwrap_or([0.0; 3]);
-                        pb::Keypoint { x, y, c }
-                    })
-                    .collect(),
+                keypoints: kps.iter().map(convert::keypoint_pb).collect(),
                 bbox: None,
             })
             .collect(),
@@ -145,7 +131,7 @@ pub fn encode(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use sdr_gain::{CompleteRequest, json::parse_json};
+    use sdr_gain::{CompleteRequest, json::parse_json, layout::Layout};
 
     fn set(n: usize) -> PoseSet {
         PoseSet {

@@ -52,7 +52,8 @@ pub fn from_pb_frame(frame: pb::CompleteStreamRequest) -> Result<CompleteRequest
     from_pb(req)
 }
 
-fn layout_pb(layout: Layout) -> pb::Layout {
+/// A layout as protobuf.
+pub fn layout_pb(layout: Layout) -> pb::Layout {
     match layout {
         Layout::Openpose18 => pb::Layout::Openpose18,
         Layout::Coco17 => pb::Layout::Coco17,
