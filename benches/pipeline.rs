@@ -29,7 +29,7 @@ use sdr_gain::{
     CompleteRequest, Core, CoreConfig, Metrics,
     batcher::BatcherConfig,
     core::{Pose, validate},
-    grpc::{codec, convert, pb},
+    grpc::{answer, codec, convert, pb},
     json::{parse_json, parse_tracked},
     layout::{Keypoint, Layout},
 };
@@ -330,8 +330,12 @@ fn main() {
             let m = <pb::CompleteRequest as prost::Message>::decode(message.as_slice());
             std::hint::black_box(convert::from_pb(m.expect("message")).expect("request"));
         });
-        let mut scratch = Vec::new();
         cell("encode protobuf answer", &mut || {
+            std::hint::black_box(answer::Answer::new(&answer));
+        });
+        // the same bytes through the generated message (the server's way before 2026-12-22)
+        let mut scratch = Vec::new();
+        cell("encode protobuf answer, generated message", &mut || {
             codec::encode_into(&convert::to_pb(&answer), &mut scratch);
             std::hint::black_box(&scratch);
         });

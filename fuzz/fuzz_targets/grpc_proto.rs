@@ -1,11 +1,12 @@
 //! gRPC `Complete` and `CompleteStream`: raw message bytes → prost decode of
 //! `sdrgain.v1.CompleteRequest` and of `sdrgain.v1.CompleteStreamRequest` →
 //! `grpc::convert::from_pb` / `grpc::convert::from_pb_frame` → `core::validate` → the core's
-//! pipeline with a stand-in model → `grpc::convert::to_pb` → encode → decode.
+//! pipeline with a stand-in model → `grpc::convert::to_pb` → encode → decode, and the
+//! server's own encoding of the answer (`grpc::answer`).
 //!
 //! Checks: no panic; conversion and validation reject with INVALID_ARGUMENT only; a validated
 //! request passes every pipeline invariant; the encoded answer carries the observed keypoints
-//! bit for bit and the layout of the request.
+//! bit for bit and the layout of the request; the server's bytes are prost's.
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
@@ -14,6 +15,7 @@ use sdr_gain::{
     core::{self, CompleteRequest},
     error::Error,
     grpc::{
+        answer::Answer,
         convert::{from_pb, from_pb_frame, to_pb},
         pb,
     },
@@ -31,13 +33,16 @@ fn check(data: &[u8], converted: Result<CompleteRequest, Error>) {
     };
     let mut model = FakeModel::from_input(data);
     let poses = check_pipeline(&req, shipped_specs(), true, &mut |_, _| model.output());
-    let answer = to_pb(&response(&req, poses));
+    let resp = response(&req, poses);
+    let answer = to_pb(&resp);
     assert_ne!(answer.layout, 0, "the answer names its layout");
     check_answer(&req, &answer, true);
+    // What the server sends: its own encoding of the answer, prost's byte for byte.
+    let bytes = answer.encode_to_vec();
+    assert_eq!(Answer::new(&resp).as_bytes(), bytes.as_slice());
     // On the wire: prost writes a proto3 double only when it is `!= 0.0`, so -0.0 arrives as
     // +0.0 (tokio-rs/prost#1177; the protobuf spec says -0 should be written). Equal as numbers.
-    let wire = pb::CompleteResponse::decode(answer.encode_to_vec().as_slice())
-        .expect("the answer decodes");
+    let wire = pb::CompleteResponse::decode(bytes.as_slice()).expect("the answer decodes");
     check_answer(&req, &wire, false);
 }
 

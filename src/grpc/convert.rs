@@ -61,7 +61,8 @@ pub fn layout_pb(layout: Layout) -> pb::Layout {
     }
 }
 
-fn status_pb(status: PartStatus) -> pb::PartStatus {
+/// A part's status as protobuf.
+pub fn status_pb(status: PartStatus) -> pb::PartStatus {
     match status {
         PartStatus::Imputed => pb::PartStatus::Imputed,
         PartStatus::Complete => pb::PartStatus::Complete,
@@ -78,7 +79,8 @@ pub fn keypoint_pb(k: &Keypoint) -> pb::Keypoint {
 }
 
 /// Converts the core's response to protobuf (by reference: every field is copied into the
-/// message's own vectors either way).
+/// message's own vectors either way). The server sends `grpc::answer::Answer` instead, the
+/// same bytes written without this message; this is the reference its tests hold it to.
 pub fn to_pb(resp: &CompleteResponse) -> pb::CompleteResponse {
     pb::CompleteResponse {
         model: resp.model.to_string(),

@@ -8,6 +8,7 @@
 //! Here: the service, the call metadata (request id, deadline) and the one failure path
 //! (`failed`).
 
+pub mod answer;
 pub mod codec;
 pub mod convert;
 pub mod edge;
@@ -34,7 +35,15 @@ pub mod pb {
         tonic::include_file_descriptor_set!("sdrgain_descriptor");
 }
 
-use pb::pose_completion_server::{PoseCompletion, PoseCompletionServer};
+/// The generated `PoseCompletion` server, whose answers are [`answer::Answer`] and
+/// [`answer::StreamAnswer`] (`build.rs`).
+#[allow(missing_docs, clippy::all)]
+mod server {
+    include!(concat!(env!("OUT_DIR"), "/server/sdrgain.v1.rs"));
+}
+
+use answer::Answer;
+use server::pose_completion_server::{PoseCompletion, PoseCompletionServer};
 
 /// The fully qualified service name (health status is reported under it).
 pub const SERVICE_NAME: &str = "sdrgain.v1.PoseCompletion";
@@ -196,7 +205,7 @@ impl PoseCompletion for Service {
     async fn complete(
         &self,
         request: Request<pb::CompleteRequest>,
-    ) -> Result<Response<pb::CompleteResponse>, Status> {
+    ) -> Result<Response<Answer>, Status> {
         let started = Instant::now();
         edge::Reached::mark(request.extensions());
         let id = id_of(&request);
@@ -211,8 +220,8 @@ impl PoseCompletion for Service {
         match result {
             Ok(resp) => {
                 answered(&self.unary, started);
-                let answer = span
-                    .in_scope(|| crate::stage_span!("encode").in_scope(|| convert::to_pb(&resp)));
+                let answer =
+                    span.in_scope(|| crate::stage_span!("encode").in_scope(|| Answer::new(&resp)));
                 let mut response = Response::new(answer);
                 traced_ok(&span, &mut response);
                 Ok(response)

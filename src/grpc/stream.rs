@@ -13,8 +13,9 @@ use tonic::{Code, Status, Streaming};
 use tracing::{Instrument, Span};
 
 use super::{
+    answer::StreamAnswer,
     answered,
-    convert::{error_pb, from_pb_frame, to_pb},
+    convert::{error_pb, from_pb_frame},
     failed, pb,
 };
 use crate::{
@@ -28,7 +29,7 @@ use crate::{
 const STREAM_WINDOW: usize = 32;
 
 /// What the stream answers with.
-pub type Answers = ReceiverStream<Result<pb::CompleteStreamResponse, Status>>;
+pub type Answers = ReceiverStream<Result<StreamAnswer, Status>>;
 
 /// Starts the reader and the writer of one stream (in `span`) and returns its answers.
 pub fn start(
@@ -149,7 +150,7 @@ fn start_frame(core: &Core, frame: pb::CompleteStreamRequest) -> Ordered {
 /// reader).
 async fn answer_in_order(
     mut order: mpsc::Receiver<Ordered>,
-    out: mpsc::Sender<Result<pb::CompleteStreamResponse, Status>>,
+    out: mpsc::Sender<Result<StreamAnswer, Status>>,
     metrics: RouteMetrics,
 ) {
     while let Some(item) = order.recv().await {
@@ -171,10 +172,7 @@ async fn answer_in_order(
         };
         let result =
             joined.unwrap_or_else(|e| Err(Error::Internal(format!("frame task failed: {e}"))));
-        let answer = pb::CompleteStreamResponse {
-            frame_id,
-            result: Some(frame_result(result, started, &metrics)),
-        };
+        let answer = frame_answer(frame_id, result, started, &metrics);
         if out.send(Ok(answer)).await.is_err() {
             break;
         }
@@ -182,19 +180,20 @@ async fn answer_in_order(
 }
 
 /// A frame's answer (its response or its error), recorded in the stream's metrics.
-fn frame_result(
+fn frame_answer(
+    frame_id: u64,
     result: Result<CompleteResponse, Error>,
     started: Instant,
     metrics: &RouteMetrics,
-) -> pb::complete_stream_response::Result {
+) -> StreamAnswer {
     match result {
         Ok(resp) => {
             answered(metrics, started);
-            pb::complete_stream_response::Result::Response(to_pb(&resp))
+            StreamAnswer::new(frame_id, Ok(&resp))
         }
         Err(e) => {
             failed(metrics, started, &e);
-            pb::complete_stream_response::Result::Error(error_pb(&e))
+            StreamAnswer::new(frame_id, Err(&error_pb(&e)))
         }
     }
 }
