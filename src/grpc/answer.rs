@@ -19,7 +19,10 @@ use prost::{
 };
 
 use super::{convert, pb};
-use crate::core::{CompleteResponse, CompletedPose, Radius};
+use crate::{
+    core::{CompleteResponse, CompletedPose, Radius},
+    transforms::Status,
+};
 
 /// `sdrgain.v1.CompleteResponse`, encoded.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -46,17 +49,12 @@ pub struct StreamAnswer(Vec<u8>);
 impl StreamAnswer {
     /// The answer to frame `frame_id`: its response, or why it failed.
     pub fn new(frame_id: u64, result: Result<&CompleteResponse, &pb::Error>) -> StreamAnswer {
-        let frame_id_len = if frame_id != 0 {
-            KEY + encoded_len_varint(frame_id)
-        } else {
-            0
-        };
         let mut bytes = Vec::new();
         // a oneof member is written even when it is empty
         match result {
             Ok(resp) => {
                 let len = response_len(resp);
-                bytes.reserve(frame_id_len + delimited_len(len));
+                bytes.reserve(uint64_len(frame_id) + delimited_len(len));
                 uint64(STREAM_FRAME_ID, frame_id, &mut bytes);
                 encode_key(STREAM_RESPONSE, WireType::LengthDelimited, &mut bytes);
                 encode_varint(len as u64, &mut bytes);
@@ -140,14 +138,14 @@ fn encode_pose(pose: &CompletedPose, buf: &mut impl BufMut) {
         }
     }
     for &(name, status) in &pose.parts.0 {
-        let status = convert::status_pb(status) as i32;
+        let status = status_value(status);
         encode_key(POSE_PARTS, WireType::LengthDelimited, buf);
         encode_varint((string_len(name) + int32_len(status)) as u64, buf);
         string(PART_NAME, name, buf);
         int32(PART_STATUS, status, buf);
     }
     for r in pose.radius.iter().flatten() {
-        let pixels = r.as_ref().map_or(&[][..], Radius::as_slice);
+        let pixels = pixels(r);
         encode_key(POSE_RADIUS, WireType::LengthDelimited, buf);
         encode_varint(packed_doubles_len(pixels) as u64, buf);
         packed_doubles(RADIUS_PIXELS, pixels, buf);
@@ -169,20 +167,25 @@ fn pose_len(pose: &CompletedPose) -> usize {
         .parts
         .0
         .iter()
-        .map(|&(name, status)| {
-            delimited_len(string_len(name) + int32_len(convert::status_pb(status) as i32))
-        })
+        .map(|&(name, status)| delimited_len(string_len(name) + int32_len(status_value(status))))
         .sum();
     let radius: usize = pose
         .radius
         .iter()
         .flatten()
-        .map(|r| {
-            let pixels = r.as_ref().map_or(&[][..], Radius::as_slice);
-            delimited_len(packed_doubles_len(pixels))
-        })
+        .map(|r| delimited_len(packed_doubles_len(pixels(r))))
         .sum();
     keypoints + imputed + parts + radius
+}
+
+/// A part's status as the enum's number.
+fn status_value(status: Status) -> i32 {
+    convert::status_pb(status) as i32
+}
+
+/// A keypoint's radii: none for a keypoint that is not imputed (an empty `Radius`).
+fn pixels(r: &Option<Radius>) -> &[f64] {
+    r.as_ref().map_or(&[], Radius::as_slice)
 }
 
 fn keypoint_len(k: &pb::Keypoint) -> usize {
@@ -223,6 +226,14 @@ fn uint64(tag: u32, v: u64, buf: &mut impl BufMut) {
     if v != 0 {
         encode_key(tag, WireType::Varint, buf);
         encode_varint(v, buf);
+    }
+}
+
+fn uint64_len(v: u64) -> usize {
+    if v != 0 {
+        KEY + encoded_len_varint(v)
+    } else {
+        0
     }
 }
 
@@ -306,7 +317,7 @@ mod tests {
     use crate::{
         core::Parts,
         layout::{Keypoint, Layout},
-        transforms::{MAX_LEVELS, Status},
+        transforms::MAX_LEVELS,
     };
 
     fn keypoint() -> impl Strategy<Value = Keypoint> {
