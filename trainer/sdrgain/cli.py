@@ -135,8 +135,10 @@ def load_split(path: Path, seed: int):
 # The shipped whole-pose model (MODEL_CARD.md): one network within the serving budget, trained
 # long. A wide teacher distilled into it (--teacher-steps N --distill 1) measured no better on the
 # validation persons than the same steps spent on the student itself, so the default has none.
+# 200,000 steps before the box rather than 100,000: 0.987-1.002x the error on the validation
+# persons at the same serving cost, for 28 of the 30 training minutes on the reference VM.
 TEACHER = {"hidden": 1024, "layers": 3, "steps": 0, "lr": 1e-3, "rotate": False, "threads": 2}
-STUDENT = {"hidden": 160, "layers": 4, "residual": True, "steps": 100000, "jitter": 0.005, "rotate": False,
+STUDENT = {"hidden": 160, "layers": 4, "residual": True, "steps": 200000, "jitter": 0.005, "rotate": False,
            "box": True, "box_steps": 20000, "box_lr": 1e-3, "threads": 2}
 
 
@@ -382,7 +384,7 @@ def main(argv=None) -> int:
     split_options(t)
     t.add_argument("--out", type=Path, default=DEFAULT_MODEL, help="model directory to write")
     t.add_argument("--name", default="sdr-gain-coco")
-    t.add_argument("--version", default="2.3.0")
+    t.add_argument("--version", default="2.4.0")
     t.add_argument("--quiet", action="store_true", help="no progress lines")
     t.add_argument("--mirror-average", type=lambda v: v.lower() in ("1", "true", "yes"), default=False,
                    help="the exported graph also runs the mirrored pose and averages (twice the cost)")
