@@ -255,7 +255,9 @@ class PyPOTSImputer(Baseline):
                                     batch_size=self.train_args["batch_size"], shuffle=True, num_workers=0)
                 self.model._train_model(loader, None)
                 self.model.model.load_state_dict(self.model.best_model_dict)
-        self.info.update(rows=int(len(X)), target="true hidden entries" if truth is not None else "PyPOTS MIT")
+        batches = -(-len(X) // self.train_args["batch_size"])  # PyPOTS keeps the last, short batch
+        self.info.update(rows=int(len(X)), optimisation_steps=batches * self.train_args["epochs"],
+                         target="true hidden entries" if truth is not None else "PyPOTS MIT")
 
     def _series(self, X):
         """[N, d] -> [N, steps, features]; [x..., y...] reshaped row-major, so back is reshape(N, d)."""

@@ -150,18 +150,21 @@ def training_rows(train_set: D.Poses, mix: dict, n: int, seed: int):
     return np.where(mask > 0, values, np.nan), np.where(known, truth, np.nan)
 
 
+def pypots_imputer(kind: str, S: Settings, epochs: int | None = None) -> B.PyPOTSImputer:
+    """The PyPOTS model `kind` as the evaluation fits it (its epochs unless `epochs` is given)."""
+    return B.PyPOTSImputer(kind, W.WHOLE.d, S.pypots_epochs[kind] if epochs is None else epochs, S.pypots_batch,
+                           S.seed, S.threads, S.pypots_lr, d_model=S.pypots_d_model, d_ffn=2 * S.pypots_d_model,
+                           n_heads=4 if S.pypots_d_model >= 32 else 2)
+
+
 def fitted_baselines(train_set: D.Poses, mix: dict, S: Settings) -> list[Method]:
     """Mean, MissForest and the PyPOTS models in the default model's normalized space."""
     masked, truth = training_rows(train_set, mix, S.rows, S.seed + 3)
-    d = W.WHOLE.d
     makers = [
         ("Mean", lambda: B.MeanImputer(), masked.shape[0]),
         ("MissForest", lambda: B.MissForest(S.mf_trees, S.mf_depth, S.mf_iter, S.seed, max_samples=S.mf_max_samples),
          S.mf_rows),
-        *[(k, (lambda k=k: B.PyPOTSImputer(k, d, S.pypots_epochs[k], S.pypots_batch, S.seed, S.threads, S.pypots_lr,
-                                           d_model=S.pypots_d_model, d_ffn=2 * S.pypots_d_model,
-                                           n_heads=4 if S.pypots_d_model >= 32 else 2)), S.pypots_rows)
-          for k in B.PYPOTS_MODELS],
+        *[(k, (lambda k=k: pypots_imputer(k, S)), S.pypots_rows) for k in B.PYPOTS_MODELS],
     ]
     out = []
     for name, make, rows in makers:
@@ -171,12 +174,9 @@ def fitted_baselines(train_set: D.Poses, mix: dict, S: Settings) -> list[Method]
             model.fit(masked[half:2 * half], truth[:half])
         else:
             model.fit(masked[:rows], truth[:rows])
-        steps = None
-        if name in B.PYPOTS_MODELS:
-            steps = int(np.ceil(min(rows, len(masked)) / S.pypots_batch)) * S.pypots_epochs[name]
         log(f"  fitted {name}: {model.fit_seconds:.0f} s")
         out.append(pipeline_method(name, {W.WHOLE.name: model}, {W.WHOLE.name: W.WHOLE}, model.fit_seconds,
-                                   {**model.info, "optimisation_steps": steps}))
+                                   {"optimisation_steps": None, **model.info}))
     return out
 
 

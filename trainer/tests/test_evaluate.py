@@ -188,6 +188,20 @@ def test_baselines_keep_observed_entries_and_fill_the_rest():
         np.testing.assert_array_equal(out[mask > 0], (values * mask)[mask > 0])
 
 
+def test_a_pypots_model_reports_the_optimisation_steps_it_took(monkeypatch):
+    import torch
+
+    taken = []
+    step = torch.optim.Adam.step
+    monkeypatch.setattr(torch.optim.Adam, "step", lambda self, *a, **k: taken.append(1) or step(self, *a, **k))
+    rng = np.random.default_rng(0)
+    truth = rng.random((70, 36))
+    masked = np.where(rng.random(truth.shape) < 0.3, np.nan, truth)
+    model = B.PyPOTSImputer("Transformer", 36, epochs=2, batch_size=32, d_model=16, d_ffn=32, n_heads=2)
+    model.fit(masked, truth)
+    assert model.info["optimisation_steps"] == 3 * 2 == len(taken)  # 70 rows: 2 full batches and a short one
+
+
 def test_pypots_configs_satisfy_their_constraints():
     for d in (10, 26, 36):
         for kind in B.PYPOTS_MODELS:
