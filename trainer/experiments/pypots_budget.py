@@ -9,7 +9,8 @@ model's training draws them, evaluate.training_rows) with more rows at the same 
 budget sees fresh masks rather than the same rows again. It fits on the fit persons and scores
 on the validation persons (the test split is not read), beside the mean imputation (the floor)
 and the evaluation's k-NN (k 20, distance-weighted, mirrored donors). Ratios are to the first
-budget's error, with paired bootstrap 95 % intervals over validation images.
+budget's error, with paired bootstrap 95 % intervals over validation images (✓: the whole interval
+below 1).
 
     cd trainer && ../.venv/bin/python experiments/pypots_budget.py [--rows 60000,960000,1920000x32]
 
@@ -71,10 +72,16 @@ def extra(ap):
     ap.add_argument("--jobs", type=int, default=2, help="budgets fitted at once, one process each")
 
 
-def budget(text: str, epochs: int | None) -> tuple[int, int | None]:
-    """"ROWS" or "ROWSxEPOCHS" -> (rows, epochs or the default)."""
+def budget(text: str, epochs: int) -> tuple[int, int]:
+    """"ROWS" or "ROWSxEPOCHS" -> (rows, its epochs or `epochs`)."""
     rows, _, own = text.strip().partition("x")
     return int(rows), int(own) if own else epochs
+
+
+def paired(run_a, run_b, b: BM.Bench) -> dict:
+    """Error of a / error of b on the keypoints both complete, with its interval over images."""
+    sel = b.scored & run_a[1] & run_b[1]
+    return EV.bootstrap_ratio(run_a[0], run_b[0], sel, b.group, EV.FULL.bootstrap, EV.FULL.seed)
 
 
 def fit_and_score(task):
@@ -94,14 +101,13 @@ def fit_and_score(task):
 def main() -> int:
     args = _common.parse(__doc__, extra=extra)
     t0 = time.time()
-    budgets = [budget(b, args.epochs) for b in args.rows.split(",")]
+    budgets = [budget(b, args.epochs or EV.FULL.pypots_epochs[args.kind]) for b in args.rows.split(",")]
     _, _, _, fit, val = cli.fit_split(args)
     benches = BM.build(val, seed=args.val_seed + 1)
     mix = json.loads((args.model / "manifest.json").read_text())["training"]["student"]["config"]["mix"]
     pool = ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context("spawn"))
-    cost = {b: b[0] * (b[1] or EV.FULL.pypots_epochs[args.kind]) for b in budgets}
     futures = {b: pool.submit(fit_and_score, (args.kind, *b, fit, mix, benches))
-               for b in sorted(budgets, key=cost.get, reverse=True)}
+               for b in sorted(budgets, key=lambda b: b[0] * b[1], reverse=True)}
     # the references, while the workers train
     masked, truth = EV.training_rows(fit, mix, EV.FULL.rows, EV.FULL.seed + 3)
     ours = f"the default model ({args.model.name})"
@@ -120,12 +126,8 @@ def main() -> int:
     print("| method | rows | epochs | steps | fit | " + " | ".join(BM.LABEL[k] for k in benches) + " |")
     print("|---|---:|---:|---:|---:|" + "---|" * len(benches))
     for rows, info, secs, runs in done:
-        cells = []
-        for k, b in benches.items():
-            sel = b.scored & runs[k][1] & first[k][1]
-            r = EV.bootstrap_ratio(runs[k][0], first[k][0], sel, b.group, EV.FULL.bootstrap, EV.FULL.seed)
-            cells.append(f"{BM.summary(runs[k][0], sel)['mean_err']:.4f} ({r['ratio']:.3f} "
-                         f"[{r['ci95'][0]:.3f}, {r['ci95'][1]:.3f}])")
+        cells = [f"{BM.summary(runs[k][0], b.scored & runs[k][1] & first[k][1])['mean_err']:.4f} "
+                 f"({EV._ratio(paired(runs[k], first[k], b))})" for k, b in benches.items()]
         print(f"| {args.kind} | {info['rows']:,} | {info['epochs']} | {info['optimisation_steps']:,} | {secs:.0f} s | "
               + " | ".join(cells) + " |")
     for name, runs in ref_runs.items():
@@ -138,11 +140,7 @@ def main() -> int:
     mine = ref_runs[ours]
     against = [(f"{args.kind}, {info['optimisation_steps']:,} steps", runs) for _, info, _, runs in done]
     for name, runs in [*against, *((n, r) for n, r in ref_runs.items() if n != ours)]:
-        cells = []
-        for k, b in benches.items():
-            sel = b.scored & runs[k][1] & mine[k][1]
-            r = EV.bootstrap_ratio(mine[k][0], runs[k][0], sel, b.group, EV.FULL.bootstrap, EV.FULL.seed)
-            cells.append(f"{r['ratio']:.3f} [{r['ci95'][0]:.3f}, {r['ci95'][1]:.3f}]")
+        cells = [EV._ratio(paired(mine[k], runs[k], b)) for k, b in benches.items()]
         print(f"| {name} | " + " | ".join(cells) + " |")
     print(f"\n{(time.time() - t0) / 60:.1f} min; {EV.FULL.threads} thread per fit, {args.jobs} fits at once")
     return 0
