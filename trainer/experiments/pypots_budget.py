@@ -44,6 +44,11 @@ everywhere (every interval below 1), but its ratios to the best baseline at a co
 are 0.92-0.94x rather than 0.83-0.94x against the k-NN alone: on random keypoints 0.915x
 rather than 0.825x (0.844x against the k-NN on the test split), so the issue's <= 0.85x is not
 met there either once the baseline gets its budget.
+
+What came of it: `evaluate` now screens the four PyPOTS models at this first budget on the
+validation persons and fits the best (the Transformer) again at the 32x budget (1,920,000 rows
+drawn, 16 epochs: 108,848 steps; the run now takes 64 min on 2 cores); on the test split that row is the
+best baseline on real occlusions, random keypoints and legs (evaluation.md, 2026-12-23).
 """
 
 import json

@@ -23,7 +23,9 @@ as the query; budgets reported):
   variant with complete persons only as donors (what the issue measured);
 - Mean, MissForest, the four PyPOTS models: fitted in the default model's normalized space on
   training rows drawn as its training draws them (every labelled person, its masks), the truth of
-  the hidden labelled entries as their target where the method can use one;
+  the hidden labelled entries as their target where the method can use one; the four PyPOTS
+  models at a short budget (a screen), then the one with the lowest validation error again at
+  a budget comparable to the default model's (fresh rows, ~32x the steps);
 - vanilla GAIN (Yoon et al.: no L1 term, alpha 100, hint 0.9), one generator over the whole pose;
 - the paper-architecture model (models/sdr-gain-paper), when present.
 Ratios are ours / baseline (< 1: ours is better) with paired bootstrap 95 % intervals over test
@@ -78,6 +80,11 @@ class Settings:
     # costs ~6x a step of the others); steps are reported beside the default model's
     pypots_epochs: dict = field(default_factory=lambda: {"Transformer": 16, "Reformer": 16, "Pyraformer": 16,
                                                          "Crossformer": 3})
+    # the PyPOTS model with the lowest validation error at that budget is fitted again with fresh rows at
+    # about 32x its steps (experiments/pypots_budget.py: 16-64x measured; 64x would add as much again to
+    # the run), so the best PyPOTS row has a budget comparable to the default model's
+    pypots_long_rows: int = 1920000
+    pypots_long_epochs: int = 16
     pypots_batch: int = 256
     pypots_lr: float = 1e-3
     pypots_d_model: int = 64
@@ -92,7 +99,8 @@ class Settings:
 
 FULL = Settings()
 QUICK = Settings(test_max=60, val_max=60, rows=600, mf_rows=300, mf_trees=4, mf_depth=6, mf_iter=2, pypots_rows=300,
-                 pypots_epochs={k: 1 for k in B.PYPOTS_MODELS}, pypots_batch=32, pypots_d_model=16,
+                 pypots_epochs={k: 1 for k in B.PYPOTS_MODELS}, pypots_long_rows=600, pypots_long_epochs=2,
+                 pypots_batch=32, pypots_d_model=16,
                  gain_iterations=40, gain_batch=64, bootstrap=50, latency_poses=2, paper=P.QUICK)
 
 
@@ -157,9 +165,12 @@ def pypots_imputer(kind: str, S: Settings, epochs: int | None = None) -> B.PyPOT
                            n_heads=4 if S.pypots_d_model >= 32 else 2)
 
 
-def fitted_baselines(train_set: D.Poses, mix: dict, S: Settings) -> list[Method]:
-    """Mean, MissForest and the PyPOTS models in the default model's normalized space."""
-    masked, truth = training_rows(train_set, mix, S.rows, S.seed + 3)
+def fitted_baselines(train_set: D.Poses, fit: D.Poses, mix: dict, S: Settings, val_benches: dict) -> list[Method]:
+    """Mean, MissForest and the PyPOTS models in the default model's normalized space, on rows of
+    the fit persons (the training persons less the validation ones: their draw of S.rows rows
+    loses nothing by it, and the PyPOTS models' screen on the validation persons stays clean);
+    then the PyPOTS model best there, fitted again at the long budget on every training person."""
+    masked, truth = training_rows(fit, mix, S.rows, S.seed + 3)
     makers = [
         ("Mean", lambda: B.MeanImputer(), masked.shape[0]),
         ("MissForest", lambda: B.MissForest(S.mf_trees, S.mf_depth, S.mf_iter, S.seed, max_samples=S.mf_max_samples),
@@ -174,9 +185,33 @@ def fitted_baselines(train_set: D.Poses, mix: dict, S: Settings) -> list[Method]
             model.fit(masked[half:2 * half], truth[:half])
         else:
             model.fit(masked[:rows], truth[:rows])
-        log(f"  fitted {name}: {model.fit_seconds:.0f} s")
-        out.append(pipeline_method(name, {W.WHOLE.name: model}, {W.WHOLE.name: W.WHOLE}, model.fit_seconds,
-                                   {"optimisation_steps": None, **model.info}))
+        out.append(_fitted(name, model))
+    del masked, truth
+    screen = screen_pypots([m for m in out if m.name in B.PYPOTS_MODELS], val_benches)
+    kind = min(screen, key=screen.get)
+    masked, truth = training_rows(train_set, mix, S.pypots_long_rows, S.seed + 5)  # fresh masks, not the same rows
+    model = pypots_imputer(kind, S, S.pypots_long_epochs).fit(masked, truth)
+    name = f"{kind}, {model.info['optimisation_steps']:,} steps — chosen on validation"
+    out.append(_fitted(name, model, {"screen_validation": screen}))
+    return out
+
+
+def _fitted(name: str, model, extra: dict | None = None) -> Method:
+    log(f"  fitted {name}: {model.fit_seconds:.0f} s")
+    return pipeline_method(name, {W.WHOLE.name: model}, {W.WHOLE.name: W.WHOLE}, model.fit_seconds,
+                           {"optimisation_steps": None, **model.info, **(extra or {})})
+
+
+def screen_pypots(methods: list[Method], val_benches: dict) -> dict:
+    """name -> mean error over the validation benchmarks (each kind weighted equally, as the
+    k-NN's choice): which PyPOTS model gets the long budget."""
+    plain = {k: b for k, b in val_benches.items() if b.box is None}
+    out = {}
+    for m in methods:
+        runs = run_method(m, plain)
+        out[m.name] = float(np.mean([BM.summary(runs[k][0], b.scored & runs[k][1])["mean_err"]
+                                     for k, b in plain.items()]))
+        log(f"  {m.name} on validation persons: {out[m.name]:.4f}")
     return out
 
 
@@ -427,7 +462,7 @@ def _methods(model_dir: Path, paper_dir: Path | None, train_set: D.Poses, fit: D
     comp = train_set.subset(train_set.complete())
     methods.append(knn_method(B.FrameKNN(comp.xy, comp.obs, k=10, weights="distance"),
                               "k-NN (k 10, distance, complete persons as donors)"))
-    methods += fitted_baselines(train_set, mix, S)
+    methods += fitted_baselines(train_set, fit, mix, S, val_benches)
     stages.done("baselines fitted")
     return methods, knn_choice, knn_val
 
@@ -751,9 +786,25 @@ def _baselines(doc: dict) -> list[str]:
         rows.append([n, fit, str(info.get("optimisation_steps") or "—"), _f(r.get("latency"), "{:.2e} s")])
     return L + [table(["method", "fit / train", "optimisation steps", "latency, 1 pose (Python, batch 1)"], rows),
                 "", f"The default model trained for {_f(doc['model'].get('steps'), '{:,}')} steps of 512 rows "
-                "(MODEL_CARD.md); the PyPOTS models the steps listed (Crossformer's step costs ~6× the others'), "
-                f"vanilla GAIN {_f(doc['settings'].get('gain_iterations'), '{:,}')} iterations of "
-                f"{doc['settings'].get('gain_batch')} rows.", ""]
+                f"(MODEL_CARD.md); the PyPOTS models the steps listed, of {doc['settings'].get('pypots_batch')} rows "
+                "(Crossformer's step costs ~6× the others'), vanilla GAIN "
+                f"{_f(doc['settings'].get('gain_iterations'), '{:,}')} iterations of "
+                f"{doc['settings'].get('gain_batch')} rows.", ""] + _pypots_screen(doc)
+
+
+def _pypots_screen(doc: dict) -> list[str]:
+    """Which PyPOTS model got the long budget, and why."""
+    for n, r in doc["results"].items():
+        screen = (r["info"] or {}).get("screen_validation")
+        if screen:
+            st = doc["settings"]
+            return ["- The PyPOTS models were screened at the short budget: mean error over the validation "
+                    "benchmarks (fitted on the fit persons, which exclude them) " +
+                    ", ".join(f"{k} {_f(v)}" for k, v in screen.items()) +
+                    f". The lowest was fitted again on {r['info'].get('rows', 0):,} fresh rows of every training "
+                    f"person ({st.get('pypots_long_rows', 0):,} drawn) for {st.get('pypots_long_epochs')} epochs: "
+                    f"the row \"{n}\".", ""]
+    return []
 
 
 def _paper_section(doc: dict) -> list[str]:

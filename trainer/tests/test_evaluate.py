@@ -248,6 +248,15 @@ def test_evaluate_quick_writes_the_report(subset_file, tmp_path):
     assert {"Mean", "MissForest", "Transformer", "Reformer", "Pyraformer", "Crossformer",
             "GAIN (vanilla, whole pose)"} <= names
     assert any(n.startswith("k-NN") and "chosen on validation" in n for n in names)
+    # the PyPOTS model best on the validation persons at the short budget, again at the long one
+    long = [n for n in names if n.split(",")[0] in B.PYPOTS_MODELS and n.endswith("chosen on validation")]
+    assert len(long) == 1, names
+    info = res[long[0]]["info"]
+    screen = info["screen_validation"]
+    assert set(screen) == set(B.PYPOTS_MODELS) and long[0].split(",")[0] == min(screen, key=screen.get)
+    assert info["epochs"] == EV.QUICK.pypots_long_epochs and info["optimisation_steps"] > \
+        res[long[0].split(",")[0]]["info"]["optimisation_steps"]
+    assert f"| {long[0]} |" in md and "screened at the short budget" in md
     if (PAPER_MODEL / "manifest.json").exists():
         assert EV.PAPER_MODEL in names
     ours = res[EV.OURS]["kinds"]
