@@ -203,14 +203,13 @@ def _fitted(name: str, model, extra: dict | None = None) -> Method:
 
 
 def screen_pypots(methods: list[Method], val_benches: dict) -> dict:
-    """name -> mean error over the validation benchmarks (each kind weighted equally, as the
-    k-NN's choice): which PyPOTS model gets the long budget."""
-    plain = {k: b for k, b in val_benches.items() if b.box is None}
+    """name -> mean error over the validation benchmarks without boxes (each kind weighted
+    equally, as the k-NN's choice): which PyPOTS model gets the long budget."""
     out = {}
     for m in methods:
-        runs = run_method(m, plain)
+        runs = run_method(m, val_benches)
         out[m.name] = float(np.mean([BM.summary(runs[k][0], b.scored & runs[k][1])["mean_err"]
-                                     for k, b in plain.items()]))
+                                     for k, b in val_benches.items()]))
         log(f"  {m.name} on validation persons: {out[m.name]:.4f}")
     return out
 
@@ -447,7 +446,8 @@ def _methods(model_dir: Path, paper_dir: Path | None, train_set: D.Poses, fit: D
     methods = [model_method(OURS, model_dir)]
     if paper_dir is not None:
         methods.append(model_method(PAPER_MODEL, paper_dir))
-    knn_choice, knn_val = choose_knn(fit, {k: b for k, b in val_benches.items() if b.box is None})
+    plain_val = {k: b for k, b in val_benches.items() if b.box is None}  # what every choice is made on
+    knn_choice, knn_val = choose_knn(fit, plain_val)
     if "occluded_box" in val_benches:
         knn_choice["box_weight"], knn_choice["box_weight_validation"] = choose_box_weight(fit, val_benches,
                                                                                           knn_choice)
@@ -462,7 +462,7 @@ def _methods(model_dir: Path, paper_dir: Path | None, train_set: D.Poses, fit: D
     comp = train_set.subset(train_set.complete())
     methods.append(knn_method(B.FrameKNN(comp.xy, comp.obs, k=10, weights="distance"),
                               "k-NN (k 10, distance, complete persons as donors)"))
-    methods += fitted_baselines(train_set, fit, mix, S, val_benches)
+    methods += fitted_baselines(train_set, fit, mix, S, plain_val)
     stages.done("baselines fitted")
     return methods, knn_choice, knn_val
 
