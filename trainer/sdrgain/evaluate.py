@@ -31,7 +31,8 @@ as the query; budgets reported):
 Ratios are ours / baseline (< 1: ours is better) with paired bootstrap 95 % intervals over test
 images; "beats" only where the whole interval is below 1. The radii's coverage is measured per
 benchmark and part. The paper's own protocol (both readings of its eq. 3, its ablations;
-paper.py) and the vanilla GAIN's training run beside, in two worker processes.
+paper.py), the vanilla GAIN's training, the k-NN's choice and runs and MissForest's fit run
+beside the PyPOTS fits, in two worker processes; the report says when each piece ran.
 """
 
 from __future__ import annotations
@@ -165,27 +166,30 @@ def pypots_imputer(kind: str, S: Settings, epochs: int | None = None) -> B.PyPOT
                            n_heads=4 if S.pypots_d_model >= 32 else 2)
 
 
+def baseline_rows(fit: D.Poses, mix: dict, S: Settings):
+    """The rows Mean, MissForest and the short PyPOTS fits learn from: S.rows drawn from the fit
+    persons (the training persons less the validation ones: their draw loses nothing by it, and
+    the PyPOTS models' screen on the validation persons stays clean). The same rows wherever
+    drawn (the draw is seeded), so a worker that fits MissForest draws them itself."""
+    return training_rows(fit, mix, S.rows, S.seed + 3)
+
+
+def fit_missforest(fit: D.Poses, mix: dict, S: Settings) -> B.MissForest:
+    """MissForest on the baseline rows: half of them masked, the other half with their truth."""
+    masked, truth = baseline_rows(fit, mix, S)
+    half = min(S.mf_rows, len(masked)) // 2
+    model = B.MissForest(S.mf_trees, S.mf_depth, S.mf_iter, S.seed, max_samples=S.mf_max_samples)
+    return model.fit(masked[half:2 * half], truth[:half])
+
+
 def fitted_baselines(train_set: D.Poses, fit: D.Poses, mix: dict, S: Settings, val_benches: dict) -> list[Method]:
-    """Mean, MissForest and the PyPOTS models in the default model's normalized space, on rows of
-    the fit persons (the training persons less the validation ones: their draw of S.rows rows
-    loses nothing by it, and the PyPOTS models' screen on the validation persons stays clean);
-    then the PyPOTS model best there, fitted again at the long budget on every training person."""
-    masked, truth = training_rows(fit, mix, S.rows, S.seed + 3)
-    makers = [
-        ("Mean", lambda: B.MeanImputer(), masked.shape[0]),
-        ("MissForest", lambda: B.MissForest(S.mf_trees, S.mf_depth, S.mf_iter, S.seed, max_samples=S.mf_max_samples),
-         S.mf_rows),
-        *[(k, (lambda k=k: pypots_imputer(k, S)), S.pypots_rows) for k in B.PYPOTS_MODELS],
-    ]
-    out = []
-    for name, make, rows in makers:
-        model = make()
-        if name == "MissForest":  # learns from masked rows plus as many rows with their truth
-            half = min(rows, len(masked)) // 2
-            model.fit(masked[half:2 * half], truth[:half])
-        else:
-            model.fit(masked[:rows], truth[:rows])
-        out.append(_fitted(name, model))
+    """Mean and the PyPOTS models in the default model's normalized space, on the baseline rows;
+    then the PyPOTS model best on the validation persons, fitted again at the long budget on every
+    training person. (MissForest is fitted beside, in a worker: fit_missforest.)"""
+    masked, truth = baseline_rows(fit, mix, S)
+    out = [_fitted("Mean", B.MeanImputer().fit(masked, truth))]
+    for kind in B.PYPOTS_MODELS:
+        out.append(_fitted(kind, pypots_imputer(kind, S).fit(masked[:S.pypots_rows], truth[:S.pypots_rows])))
     del masked, truth
     screen = screen_pypots([m for m in out if m.name in B.PYPOTS_MODELS], val_benches)
     kind = min(screen, key=screen.get)
@@ -298,11 +302,11 @@ def bootstrap_ratio(err_a, err_b, sel, group, draws: int, seed: int) -> dict:
     return {"ratio": ratio, "ci95": [float(lo), float(hi)]}
 
 
-def score(methods: list[Method], benches: dict, S: Settings) -> dict:
+def score(methods: list[Method], benches: dict, S: Settings, done: dict | None = None) -> dict:
     """Per method and benchmark: error summaries on the keypoints the default model completes,
     ratios to the default model with intervals, coverage, and (for models with radii) how often
-    the radii hold the truth."""
-    runs = {m.name: run_method(m, benches) for m in methods}
+    the radii hold the truth. `done`: name -> run_method's runs of methods run already (a worker's)."""
+    runs = {m.name: (done or {}).get(m.name) or run_method(m, benches) for m in methods}
     ours = runs[OURS]
     shipped = [n for n in (OURS, PAPER_MODEL) if n in runs]
     res = {}
@@ -403,15 +407,46 @@ def choose_box_weight(fit: D.Poses, val_benches: dict, knn_choice: dict) -> tupl
 
 def _job(task):
     """One piece of the run in a worker process (single-threaded, as the main one): a reading of
-    the paper protocol, its ablations, or the vanilla GAIN's training."""
+    the paper protocol, its ablations, the vanilla GAIN's training, the k-NN's choice and runs,
+    or MissForest's fit."""
     what, S, payload = task
     torch.set_num_threads(S.threads)
+    t0 = time.time()
     if what == "vanilla GAIN":
-        return train_vanilla_gain(payload, S)
-    train_xy, test_xy, recipe = payload
-    if what == "ablations":
-        return P.ablations(train_xy, test_xy, S.paper, recipe)
-    return P.reading(what, train_xy, test_xy, S.paper, recipe)
+        out = train_vanilla_gain(payload, S)
+    elif what == "k-NN":
+        out = knn_part(*payload)
+    elif what == "MissForest":
+        out = fit_missforest(*payload, S)
+    else:
+        train_xy, test_xy, recipe = payload
+        if what.startswith("ablations "):  # "ablations i/n": a share of them (paper.ablations)
+            i, n = (int(v) for v in what.split()[1].split("/"))
+            out = P.ablations(train_xy, test_xy, S.paper, recipe, (i - 1, n))
+        else:
+            out = P.reading(what, train_xy, test_xy, S.paper, recipe)
+    return out, (t0, time.time())
+
+
+class Workers:
+    """The worker processes' pieces: submitted in order, each one's result and when it ran."""
+
+    def __init__(self, n: int = 2):
+        self.pool = ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn"))
+        self.futures: dict = {}
+        self.spans: dict[str, tuple[float, float]] = {}
+
+    def submit(self, what: str, S: Settings, payload) -> None:
+        self.futures[what] = self.pool.submit(_job, (what, S, payload))
+
+    def result(self, what: str):
+        out, self.spans[what] = self.futures[what].result()
+        return out
+
+    def shutdown(self, t_start: float) -> dict:
+        """Each piece's start and end, in seconds from the run's start."""
+        self.pool.shutdown()
+        return {w: [round(a - t_start, 1), round(b - t_start, 1)] for w, (a, b) in self.spans.items()}
 
 
 class Stages:
@@ -440,31 +475,36 @@ def _output_dir(args, model_dir: Path, quick: bool) -> Path:
     return out
 
 
-def _methods(model_dir: Path, paper_dir: Path | None, train_set: D.Poses, fit: D.Poses, val_benches: dict,
-             mix: dict, S: Settings, stages: Stages):
-    """The shipped models, then every baseline (the k-NN's settings chosen on validation)."""
-    methods = [model_method(OURS, model_dir)]
-    if paper_dir is not None:
-        methods.append(model_method(PAPER_MODEL, paper_dir))
-    plain_val = {k: b for k, b in val_benches.items() if b.box is None}  # what every choice is made on
-    knn_choice, knn_val = choose_knn(fit, plain_val)
-    if "occluded_box" in val_benches:
-        knn_choice["box_weight"], knn_choice["box_weight_validation"] = choose_box_weight(fit, val_benches,
-                                                                                          knn_choice)
-    stages.done("k-NN choice on validation persons")
+def knn_methods(train_set: D.Poses, knn_choice: dict) -> list[Method]:
+    """The k-NN rows: the variant chosen on validation (and with the box, when a box weight was
+    chosen), both with every training person as a donor; and the complete persons as donors."""
     plain = {k: knn_choice[k] for k in ("k", "weights", "mirrored")}
     best = B.FrameKNN(train_set.xy, train_set.obs, **plain)
-    methods.append(knn_method(best, f"{best.name} — chosen on validation"))
+    out = [knn_method(best, f"{best.name} — chosen on validation")]
     if "box_weight" in knn_choice:
         boxed = B.FrameKNN(train_set.xy, train_set.obs, boxes=train_set.box, box_weight=knn_choice["box_weight"],
                            **plain)
-        methods.append(knn_method(boxed, f"{boxed.name} — chosen on validation"))
+        out.append(knn_method(boxed, f"{boxed.name} — chosen on validation"))
     comp = train_set.subset(train_set.complete())
-    methods.append(knn_method(B.FrameKNN(comp.xy, comp.obs, k=10, weights="distance"),
-                              "k-NN (k 10, distance, complete persons as donors)"))
-    methods += fitted_baselines(train_set, fit, mix, S, plain_val)
-    stages.done("baselines fitted")
-    return methods, knn_choice, knn_val
+    out.append(knn_method(B.FrameKNN(comp.xy, comp.obs, k=10, weights="distance"),
+                          "k-NN (k 10, distance, complete persons as donors)"))
+    return out
+
+
+def knn_part(train_set: D.Poses, fit: D.Poses, val_benches: dict, benches: dict) -> tuple[dict, dict, dict]:
+    """The k-NN's share of the run (a worker's): its settings chosen on the validation persons
+    (the box weight too where the benchmarks have boxes), then every k-NN row run on the test
+    benchmarks. (its settings, every variant's validation scores, name -> run_method's runs)."""
+    knn_choice, knn_val = choose_knn(fit, plain_benches(val_benches))
+    if "occluded_box" in val_benches:
+        knn_choice["box_weight"], knn_choice["box_weight_validation"] = choose_box_weight(fit, val_benches,
+                                                                                          knn_choice)
+    return knn_choice, knn_val, {m.name: run_method(m, benches) for m in knn_methods(train_set, knn_choice)}
+
+
+def plain_benches(benches: dict) -> dict:
+    """The benchmarks without boxes: what every choice on the validation persons is made on."""
+    return {k: b for k, b in benches.items() if b.box is None}
 
 
 def _command(args, model_dir: Path, quick: bool) -> str:
@@ -530,32 +570,48 @@ def main(args) -> int:
                         "may overlap the test persons")
     stages.done("data")
 
-    # the longest pieces (the paper protocol's readings and ablations, the vanilla GAIN's
-    # training, the longest, first) run beside in two worker processes; with the main process
-    # that is three single-threaded processes on two cores, which keeps both busy to the end
+    # The pieces that need nothing the main process makes run beside it in two worker processes:
+    # the paper protocol's readings and ablations and the vanilla GAIN's training (the longest
+    # first), then the k-NN's choice and its runs on the test benchmarks, and MissForest. The
+    # main process fits the PyPOTS models, whose long fit is the run's longest piece; three
+    # single-threaded processes on two cores keep both busy to the end.
     paper_dir = Path(getattr(args, "paper_model", None) or PAPER_DIR)
     paper_manifest = json.loads((paper_dir / "manifest.json").read_text()) \
         if (paper_dir / "manifest.json").exists() else None
     recipe = P.served_recipe(paper_manifest.get("training", {}), S.paper.recipe_iterations) if paper_manifest else {}
     comp_train, comp_test = train_set.subset(train_set.complete()), test_set.subset(test_set.complete())
     paper_payload = (comp_train.xy, comp_test.xy, recipe)
-    pool = ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn"))
-    gain_future = pool.submit(_job, ("vanilla GAIN", S, train_set))
-    paper_futures = {what: pool.submit(_job, (what, S, paper_payload))
-                     for what in (*P.READINGS, *(("ablations",) if S.paper.ablations else ()))}
-
     mix = manifest.get("training", {}).get("student", {}).get("config", {}).get("mix") or dict(W.DEFAULT_MIX)
-    methods, knn_choice, knn_val = _methods(model_dir, paper_dir if paper_manifest else None, train_set, fit,
-                                            val_benches, mix, S, stages)
-    methods.append(vanilla_gain_method(gain_future.result(), S))
-    stages.done("vanilla GAIN (waited for)")
-    results = score(methods, benches, S)
+    workers = Workers()
+    workers.submit("vanilla GAIN", S, train_set)
+    for what in P.READINGS:
+        workers.submit(what, S, paper_payload)
+    workers.submit("k-NN", S, (train_set, fit, val_benches, benches))
+    workers.submit("MissForest", S, (fit, mix))
+    # the ablations last, one piece each, so that both workers end together
+    n = len(P.ablation_variants(recipe)) if S.paper.ablations else 0
+    paper_parts = (*P.READINGS, *(f"ablations {i}/{n}" for i in range(1, n + 1)))
+    for what in paper_parts[len(P.READINGS):]:
+        workers.submit(what, S, paper_payload)
+
+    fitted = fitted_baselines(train_set, fit, mix, S, plain_benches(val_benches))
+    stages.done("PyPOTS models fitted")
+    knn_choice, knn_val, knn_runs = workers.result("k-NN")
+    stages.done("k-NN chosen on validation persons and run (waited for)")
+    methods = [model_method(OURS, model_dir)]
+    if paper_manifest:
+        methods.append(model_method(PAPER_MODEL, paper_dir))
+    methods += knn_methods(train_set, knn_choice)
+    methods += [fitted[0], _fitted("MissForest", workers.result("MissForest")), *fitted[1:]]
+    methods.append(vanilla_gain_method(workers.result("vanilla GAIN"), S))
+    stages.done("MissForest and vanilla GAIN (waited for)")
+    results = score(methods, benches, S, knn_runs)
     for m in methods:
         results[m.name]["latency"] = latency(m, benches["keypoint"], S.latency_poses)
     stages.done("scoring")
-    paper = P.assemble({what: f.result() for what, f in paper_futures.items()}, comp_train.xy, comp_test.xy, S.paper)
-    pool.shutdown()
+    paper = P.assemble({what: workers.result(what) for what in paper_parts}, comp_train.xy, comp_test.xy, S.paper)
     stages.done("paper protocol (waited for)")
+    worker_spans = workers.shutdown(t_start)
 
     doc = {
         "command": _command(args, model_dir, quick), "quick": quick,
@@ -572,6 +628,7 @@ def main(args) -> int:
                  "scored_keypoints": {k: int(b.scored.sum()) for k, b in benches.items()}},
         "labels": {k: BM.LABEL[k] for k in benches}, "ours": OURS, "knn_choice": knn_choice, "knn_validation": knn_val,
         "results": results, "paper": paper, "stage_seconds": stages.seconds,
+        "worker_spans": worker_spans,
     }
     doc["plots"] = plots(out, doc)
     doc["wall_seconds"] = time.time() - t_start
@@ -689,7 +746,15 @@ def render(doc: dict, name: str = OURS, title: str | None = None) -> str:
     """The report, read from one shipped model's row (`name`): its ratios, coverage and radii."""
     L = _intro(doc, name, title) + _headline(doc, name) + _uncertainty(doc, name) + _baselines(doc) + \
         _paper_section(doc)
-    L += ["## Stages", "", ", ".join(f"{k} {v:.0f} s" for k, v in doc["stage_seconds"].items()) + ".", ""]
+    L += ["## Stages", "", "Main process: " + ", ".join(f"{k} {v:.0f} s" for k, v in doc["stage_seconds"].items())
+          + ".", ""]
+    if doc.get("worker_spans"):
+        spans = {k: v for k, v in doc["worker_spans"].items() if not k.startswith("ablations ")}
+        abl = [v for k, v in doc["worker_spans"].items() if k.startswith("ablations ")]
+        if abl:
+            spans[f"the {len(abl)} ablations, one piece each"] = [min(a for a, _ in abl), max(b for _, b in abl)]
+        L += ["Beside it, in two worker processes (minutes from the start): " + ", ".join(
+            f"{k} {a / 60:.1f}–{b / 60:.1f}" for k, (a, b) in sorted(spans.items(), key=lambda s: s[1])) + ".", ""]
     L += [f"![{f}]({f})" for f in doc["plots"]] + [""]
     return "\n".join(L)
 

@@ -364,13 +364,14 @@ def ablation_rmse(parts: dict, mode: str, train_xy: np.ndarray, test_xy: np.ndar
     return {"rmse": float(np.sqrt(sse / max(n, 1))), "train_seconds": seconds}
 
 
-def ablations(train_xy: np.ndarray, test_xy: np.ndarray, S: Settings, recipe: dict) -> dict:
-    """Each variant differs from ABLATION_BASE (the paper's defaults with the paper model's loss
-    terms) in one respect; the first rows are the paper's defaults as they are and with λ·mean|W|."""
+def ablation_variants(recipe: dict) -> list:
+    """(name, parts, mode, overrides) of each ablation: each differs from ABLATION_BASE (the
+    paper's defaults with the paper model's loss terms) in one respect; the first rows are the
+    paper's defaults as they are and with λ·mean|W|."""
     losses = {k: v for k, v in recipe.get("body", {}).items() if k in RECIPE_LOSSES}
     base = dict(losses)
     norot = {n: dataclasses.replace(p, rotate=False) for n, p in PARTS.items()}
-    variants = [
+    return [
         ("paper defaults", PARTS, "paper", {}),
         ("paper defaults, λ·mean|W|", PARTS, "paper", {"l1_reduction": "mean"}),
         (ABLATION_BASE, PARTS, "paper", base),
@@ -384,8 +385,14 @@ def ablations(train_xy: np.ndarray, test_xy: np.ndarray, S: Settings, recipe: di
         ("GAIN (w/o S, R, DR; MSE, no Res)", {"all": whole_part(False)}, "paper-joint",
          {"loss": "mse", "residual": False}),
     ]
+
+
+def ablations(train_xy: np.ndarray, test_xy: np.ndarray, S: Settings, recipe: dict, share: tuple = (0, 1)) -> dict:
+    """The ablations' RMSEs (ablation_variants), name -> {rmse, train_seconds}; `share` (i, n):
+    only every n-th variant from the i-th, so that n workers can share them (each variant's
+    result does not depend on the others)."""
     out = {}
-    for name, parts, mode, over in variants:
+    for name, parts, mode, over in ablation_variants(recipe)[share[0]::share[1]]:
         out[name] = ablation_rmse(parts, mode, train_xy, test_xy, S, over)
         log(f"  ablation {name}: RMSE {out[name]['rmse']:.4f}")
     return out
@@ -397,6 +404,8 @@ def assemble(parts: dict, train_xy: np.ndarray, test_xy: np.ndarray, S: Settings
     doc = {"readings": {r: parts[r] for r in READINGS},
            "train_persons": int(len(train_xy)), "test_persons": int(len(test_xy)), "p_m": P_M,
            "settings": dataclasses.asdict(S)}
-    if "ablations" in parts:
-        doc["ablations"] = parts["ablations"]
+    shares = [v for k, v in parts.items() if k.startswith("ablations")]
+    if shares:  # in the variants' own order, whichever worker ran each
+        done = {name: r for share in shares for name, r in share.items()}
+        doc["ablations"] = {name: done[name] for name, *_ in ablation_variants({}) if name in done}
     return doc

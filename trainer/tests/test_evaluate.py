@@ -257,6 +257,13 @@ def test_evaluate_quick_writes_the_report(subset_file, tmp_path):
     assert info["epochs"] == EV.QUICK.pypots_long_epochs and info["optimisation_steps"] > \
         res[long[0].split(",")[0]]["info"]["optimisation_steps"]
     assert f"| {long[0]} |" in md and "screened at the short budget" in md
+    # the workers' pieces, each with when it ran; the k-NN's (its choice and runs) among them
+    spans = doc["worker_spans"]
+    assert {"vanilla GAIN", "k-NN", "MissForest", "per-pose", "dataset"} <= set(spans)
+    assert all(0 <= a <= b <= doc["wall_seconds"] for a, b in spans.values())
+    assert doc["knn_choice"]["k"] in (10, 20, 40) and "two worker processes" in md
+    assert res[EV.OURS]["kinds"]["occluded"]["vs"] and all(
+        res[n]["kinds"]["keypoint"]["n"] > 0 for n in names if n.startswith("k-NN") and "box weight" not in n)
     if (PAPER_MODEL / "manifest.json").exists():
         assert EV.PAPER_MODEL in names
     ours = res[EV.OURS]["kinds"]
@@ -278,6 +285,8 @@ def test_evaluate_quick_writes_the_report(subset_file, tmp_path):
         assert {"Mean", "k-NN", "MissForest", P.PAPER_DEFAULTS, P.WHOLE_ROW} <= set(rows)
         assert all(v["rmse"]["pooled"] > 0 for v in rows.values())
     assert "w/o rotation" in doc["paper"]["ablations"]
+    # one piece each in the workers, back in the variants' order
+    assert list(doc["paper"]["ablations"]) == [n for n, *_ in P.ablation_variants({})]
     assert "## Headline" in md and f"| {EV.OURS} |" in md and "0.0225" in md
     if (PAPER_MODEL / "manifest.json").exists():  # the paper model's report, from the same run
         pmd = (tmp_path / "paper-model" / "evaluation.md").read_text()
