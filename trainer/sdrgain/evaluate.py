@@ -26,7 +26,8 @@ as the query; budgets reported):
   the hidden labelled entries as their target where the method can use one; the four PyPOTS
   models at a short budget (a screen), then the one with the lowest validation error again at
   a budget comparable to the default model's (fresh rows, ~32x the steps);
-- vanilla GAIN (Yoon et al.: no L1 term, alpha 100, hint 0.9), one generator over the whole pose;
+- vanilla GAIN (Yoon et al.: no L1 term, alpha 100, hint 0.9), one generator over the whole pose,
+  the number of its iterations chosen on the validation persons (it does not improve steadily);
 - the paper-architecture model (models/sdr-gain-paper), when present.
 Ratios are ours / baseline (< 1: ours is better) with paired bootstrap 95 % intervals over test
 images; "beats" only where the whole interval is below 1. The radii's coverage is measured per
@@ -91,6 +92,12 @@ class Settings:
     pypots_d_model: int = 64
     gain_iterations: int = 100000
     gain_batch: int = 512
+    # the vanilla GAIN is trained on the fit persons and scored on the validation persons every that
+    # many iterations, the best kept, stopping after gain_patience scores no better: it does not improve
+    # steadily (its error on the validation persons' real occlusions: 0.39 / 0.35 / 0.31 / 0.36 / 0.51 at
+    # 2k / 4k / 6k / 10k / 20k iterations; 0: the whole budget on every training person, without a choice)
+    gain_checkpoint_every: int = 2000
+    gain_patience: int = 5
     bootstrap: int = 1000
     latency_poses: int = 30
     seed: int = 0
@@ -102,7 +109,8 @@ FULL = Settings()
 QUICK = Settings(test_max=60, val_max=60, rows=600, mf_rows=300, mf_trees=4, mf_depth=6, mf_iter=2, pypots_rows=300,
                  pypots_epochs={k: 1 for k in B.PYPOTS_MODELS}, pypots_long_rows=600, pypots_long_epochs=2,
                  pypots_batch=32, pypots_d_model=16,
-                 gain_iterations=40, gain_batch=64, bootstrap=50, latency_poses=2, paper=P.QUICK)
+                 gain_iterations=40, gain_batch=64, gain_checkpoint_every=10, gain_patience=2, bootstrap=50,
+                 latency_poses=2, paper=P.QUICK)
 
 
 # ----------------------------------------------------------------------------- methods
@@ -206,33 +214,48 @@ def _fitted(name: str, model, extra: dict | None = None) -> Method:
                            {"optimisation_steps": None, **model.info, **(extra or {})})
 
 
+def validation_error(m: Method, val_benches: dict) -> float:
+    """Mean error over the validation benchmarks given (each kind weighted equally, as the k-NN's
+    choice): what every choice on the validation persons minimises."""
+    runs = run_method(m, val_benches)
+    return float(np.mean([BM.summary(runs[k][0], b.scored & runs[k][1])["mean_err"] for k, b in val_benches.items()]))
+
+
 def screen_pypots(methods: list[Method], val_benches: dict) -> dict:
-    """name -> mean error over the validation benchmarks without boxes (each kind weighted
-    equally, as the k-NN's choice): which PyPOTS model gets the long budget."""
+    """name -> validation_error over the validation benchmarks without boxes: which PyPOTS model
+    gets the long budget."""
     out = {}
     for m in methods:
-        runs = run_method(m, val_benches)
-        out[m.name] = float(np.mean([BM.summary(runs[k][0], b.scored & runs[k][1])["mean_err"]
-                                     for k, b in val_benches.items()]))
+        out[m.name] = validation_error(m, val_benches)
         log(f"  {m.name} on validation persons: {out[m.name]:.4f}")
     return out
 
 
-def train_vanilla_gain(train_set: D.Poses, S: Settings):
+def train_vanilla_gain(train_set: D.Poses, fit: D.Poses, val_benches: dict, S: Settings):
     """GAIN as Yoon et al. wrote it (MSE on observed entries, adversarial term with hints, no L1
     penalty, alpha 100), one generator over all 18 keypoints without rotation, trained on every
-    labelled person (masks as the default model's, over its labelled keypoints). (served
-    generator, its part, training record, training persons); run in a worker process (the
-    longest fit)."""
+    labelled person (masks as the default model's, over its labelled keypoints). With
+    S.gain_checkpoint_every, on the fit persons only, scored on the validation benchmarks (without
+    boxes) that often, and the best generator kept (train.train's checkpoints): the recipe at its
+    best, since it does not improve steadily. (served generator, its part, training record,
+    training persons); run in a worker process."""
     from .train import Sampler, TrainConfig, train
+    from .train import runner as torch_runner
 
     part = P.whole_part(rotate=False)
     cfg = TrainConfig(part="all", mask="mixture", mix={"keypoint": 0.4, "real": 0.4, "legs": 0.1, "arm": 0.1},
                       iterations=S.gain_iterations, batch_size=S.gain_batch, loss="mse", residual=False,
                       l1_lambda=0.0, alpha=100.0, seed=S.seed, threads=S.threads)
-    pool = train_set.subset(train_set.obs.sum(1) >= 6)
-    sampler = Sampler(pool.xy, part, cfg, M_patterns(train_set), labelled=pool.obs)
-    served, rec = train(sampler, cfg, progress=False)
+    persons = fit if S.gain_checkpoint_every else train_set  # never trained on the persons it is chosen on
+    pool = persons.subset(persons.obs.sum(1) >= 6)
+    sampler = Sampler(pool.xy, part, cfg, M_patterns(persons), labelled=pool.obs)
+    checkpoints = None
+    if S.gain_checkpoint_every:
+        def score(served):
+            return validation_error(pipeline_method("GAIN", {"all": torch_runner(served)}, {"all": part}), val_benches)
+
+        checkpoints = (S.gain_checkpoint_every, S.gain_patience, score)
+    served, rec = train(sampler, cfg, progress=False, checkpoints=checkpoints)
     return served, part, rec, int(len(pool))
 
 
@@ -241,10 +264,12 @@ def vanilla_gain_method(trained, S: Settings) -> Method:
 
     served, part, rec, persons = trained
     log(f"  trained vanilla GAIN: {rec['seconds']:.0f} s")
-    return pipeline_method("GAIN (vanilla, whole pose)", {"all": torch_runner(served)},
-                           {"all": part}, rec["seconds"],
-                           {"config": rec["config"], "optimisation_steps": S.gain_iterations,
-                            "training_persons": persons})
+    info = {"config": rec["config"], "optimisation_steps": rec.get("kept_step", S.gain_iterations),
+            "training_persons": persons}
+    if "checkpoints" in rec:
+        info.update({k: rec[k] for k in ("checkpoints", "kept_step", "trained_steps")})
+    return pipeline_method("GAIN (vanilla, whole pose)", {"all": torch_runner(served)}, {"all": part}, rec["seconds"],
+                           info)
 
 
 def M_patterns(poses: D.Poses) -> np.ndarray:
@@ -413,7 +438,7 @@ def _job(task):
     torch.set_num_threads(S.threads)
     t0 = time.time()
     if what == "vanilla GAIN":
-        out = train_vanilla_gain(payload, S)
+        out = train_vanilla_gain(*payload, S)
     elif what == "k-NN":
         out = knn_part(*payload)
     elif what == "MissForest":
@@ -583,7 +608,7 @@ def main(args) -> int:
     paper_payload = (comp_train.xy, comp_test.xy, recipe)
     mix = manifest.get("training", {}).get("student", {}).get("config", {}).get("mix") or dict(W.DEFAULT_MIX)
     workers = Workers()
-    workers.submit("vanilla GAIN", S, train_set)
+    workers.submit("vanilla GAIN", S, (train_set, fit, plain_benches(val_benches)))
     for what in P.READINGS:
         workers.submit(what, S, paper_payload)
     workers.submit("k-NN", S, (train_set, fit, val_benches, benches))
@@ -854,7 +879,18 @@ def _baselines(doc: dict) -> list[str]:
                 f"(MODEL_CARD.md); the PyPOTS models the steps listed, of {doc['settings'].get('pypots_batch')} rows "
                 "(Crossformer's step costs ~6× the others'), vanilla GAIN "
                 f"{_f(doc['settings'].get('gain_iterations'), '{:,}')} iterations of "
-                f"{doc['settings'].get('gain_batch')} rows.", ""] + _pypots_screen(doc)
+                f"{doc['settings'].get('gain_batch')} rows{_gain_checkpoints(doc)}.", ""] + _pypots_screen(doc)
+
+
+def _gain_checkpoints(doc: dict) -> str:
+    """How the vanilla GAIN's iterations were chosen, where they were (Settings.gain_checkpoint_every)."""
+    info = next((r["info"] for n, r in doc["results"].items() if n.startswith("GAIN (vanilla") and r["info"]), {})
+    if "checkpoints" not in info:
+        return ""
+    return (f" at most: trained on the fit persons, scored on the validation persons every "
+            f"{doc['settings']['gain_checkpoint_every']:,} iterations ("
+            + ", ".join(f"{c['step']:,}: {_f(c['score'])}" for c in info["checkpoints"])
+            + f"), the generator of {info['kept_step']:,} kept and training stopped at {info['trained_steps']:,}")
 
 
 def _pypots_screen(doc: dict) -> list[str]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import time
@@ -171,9 +172,13 @@ def _euclidean(pred, target, m, width):
     return total.sum() / (both + only_x + only_y).sum().clamp_min(1.0)
 
 
-def train(sampler: Sampler, cfg: TrainConfig, progress: bool = True, log_every: int = 100, position: int = 0):
-    """Train G and D; returns (generator, history of losses). position: the progress bar's line
-    (parts trained side by side each get their own)."""
+def train(sampler: Sampler, cfg: TrainConfig, progress: bool = True, log_every: int = 100, position: int = 0,
+          checkpoints: tuple | None = None):
+    """Train G and D; returns (generator, record with the history of losses). position: the
+    progress bar's line (parts trained side by side each get their own). `checkpoints` (every,
+    patience, score): every `every` iterations `score(served generator)` (lower is better, e.g.
+    an error on validation persons); the generator kept is the best one scored, and training
+    stops once `patience` scores in a row are no better (the record says which step was kept)."""
     d = sampler.part.d
     cfg = cfg.resolved(d)
     torch.manual_seed(cfg.seed)
@@ -192,11 +197,26 @@ def train(sampler: Sampler, cfg: TrainConfig, progress: bool = True, log_every: 
         schedules = [torch.optim.lr_scheduler.LambdaLR(o, decay) for o in (opt_g, opt_d)]
     gen = torch.Generator().manual_seed(cfg.seed)
     scale = column_scale(sampler, cfg.scale_quantile, cfg.scale_shared)
-    history = []
+    history, scored, best = [], [], None  # best: (score, steps trained, G's weights)
+
+    def checkpoint(steps: int) -> bool:
+        """Scores G after `steps` updates, keeps it if best; True: stop (no better for `patience`)."""
+        nonlocal best
+        every, patience, score = checkpoints
+        scored.append({"step": steps, "score": float(score(Served(G, scale, cfg.noise / 2).eval()))})
+        G.train()
+        if best is None or scored[-1]["score"] < best[0]:
+            best = (scored[-1]["score"], steps, copy.deepcopy(G.state_dict()))
+        return steps >= best[1] + patience * every
+
     bar = tqdm(range(cfg.iterations), desc=f"train {cfg.part}", disable=not progress, mininterval=1.0,
                 position=position)
     t0 = time.time()
+    trained = cfg.iterations
     for step in bar:
+        if checkpoints and step and step % checkpoints[0] == 0 and checkpoint(step):
+            trained = step
+            break
         x, m = sampler.batch(cfg.batch_size)
         x = scale.to_unit(x)
         z = torch.rand(x.shape, generator=gen) * cfg.noise
@@ -238,10 +258,15 @@ def train(sampler: Sampler, cfg: TrainConfig, progress: bool = True, log_every: 
             history.append(rec)
             bar.set_postfix(d=f"{rec['loss_d']:.3f}", g=f"{rec['loss_g']:.3f}", rmse=f"{rmse_hidden:.4f}")
     G.eval()
-    served = Served(G, scale, cfg.noise / 2).eval()
     record = {"config": dataclasses.asdict(cfg), "history": history, "seconds": time.time() - t0,
               "column_scale": {"lo": scale.lo.tolist(), "hi": (scale.lo + scale.width).tolist()}}
-    return served, record
+    if checkpoints:
+        if trained == cfg.iterations:  # the last generator is a candidate too
+            checkpoint(trained)
+        G.load_state_dict(best[2])
+        G.eval()
+        record.update(checkpoints=scored, kept_step=best[1], trained_steps=trained)
+    return Served(G, scale, cfg.noise / 2).eval(), record
 
 
 def column_scale(sampler: Sampler, q: float, shared: bool = False) -> ColumnScale:

@@ -257,6 +257,10 @@ def test_evaluate_quick_writes_the_report(subset_file, tmp_path):
     assert info["epochs"] == EV.QUICK.pypots_long_epochs and info["optimisation_steps"] > \
         res[long[0].split(",")[0]]["info"]["optimisation_steps"]
     assert f"| {long[0]} |" in md and "screened at the short budget" in md
+    # the vanilla GAIN at its best on the validation persons (QUICK scores it every 10 iterations)
+    gain = res["GAIN (vanilla, whole pose)"]["info"]
+    assert gain["kept_step"] in [c["step"] for c in gain["checkpoints"]] and gain["trained_steps"] <= 40
+    assert gain["optimisation_steps"] == gain["kept_step"] and "generator of" in md
     # the workers' pieces, each with when it ran; the k-NN's (its choice and runs) among them
     spans = doc["worker_spans"]
     assert {"vanilla GAIN", "k-NN", "MissForest", "per-pose", "dataset"} <= set(spans)

@@ -16,11 +16,12 @@ from sdrgain.train import Sampler, TrainConfig, runner, train
 PARTS = T.default_parts()
 
 
-def tiny(pool, part="body", **kw):
+def tiny(pool, part="body", checkpoints=None, **kw):
     cfg = TrainConfig(part=part, iterations=kw.pop("iterations", 300), batch_size=64,
                       hidden_weight=10.0, l1_reduction="mean", **kw)
     patterns = M.real_patterns(pool.obs)
-    return train(Sampler(pool.xy, PARTS[part], cfg, patterns, chunk=4096), cfg, progress=False, log_every=10)
+    return train(Sampler(pool.xy, PARTS[part], cfg, patterns, chunk=4096), cfg, progress=False, log_every=10,
+                 checkpoints=checkpoints)
 
 
 def test_training_loss_falls_and_is_reproducible(real_poses):
@@ -33,6 +34,30 @@ def test_training_loss_falls_and_is_reproducible(real_poses):
     _, again = tiny(pool, iterations=600)
     assert rec["history"] == again["history"]
     assert rec["config"]["hidden"] == 26 and rec["config"]["residual"] is True
+
+
+def test_checkpoints_keep_the_best_scored_generator_and_stop_after_patience(real_poses):
+    pool = real_poses.subset(real_poses.complete(PARTS["body"].indices))
+    probe = torch.from_numpy(np.random.default_rng(0).random((8, PARTS["body"].d)).astype(np.float32))
+    ones = torch.ones_like(probe)
+    scores, seen = iter([3.0, 1.0, 2.0, 2.0, 2.0]), []
+
+    def score(served):  # made-up scores; records what each scored generator answers
+        with torch.no_grad():
+            seen.append(served(probe, ones * (probe > 0.3)).clone())
+        return next(scores)
+
+    served, rec = tiny(pool, iterations=100, checkpoints=(5, 2, score))
+    # scored after 5 (3.0), 10 (1.0: best), 15 and 20 updates (2.0: two no better, the patience): stop at 20
+    assert [c["step"] for c in rec["checkpoints"]] == [5, 10, 15, 20]
+    assert rec["kept_step"] == 10 and rec["trained_steps"] == 20
+    with torch.no_grad():
+        kept = served(probe, ones * (probe > 0.3))
+    assert torch.equal(kept, seen[1]) and not torch.equal(kept, seen[3])
+    # without a stop, the last generator is scored too and kept when it is the best
+    scores, seen = iter([2.0, 1.0]), []
+    served, rec = tiny(pool, iterations=10, checkpoints=(5, 3, score))
+    assert [c["step"] for c in rec["checkpoints"]] == [5, 10] and rec["kept_step"] == 10 == rec["trained_steps"]
 
 
 def test_paper_protocol_with_coordinate_masks_trains(real_poses):
