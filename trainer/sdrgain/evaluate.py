@@ -608,7 +608,8 @@ def main(args) -> int:
     paper_payload = (comp_train.xy, comp_test.xy, recipe)
     mix = manifest.get("training", {}).get("student", {}).get("config", {}).get("mix") or dict(W.DEFAULT_MIX)
     workers = Workers()
-    workers.submit("vanilla GAIN", S, (train_set, fit, plain_benches(val_benches)))
+    plain_val = plain_benches(val_benches)  # what the choices on the validation persons are made on
+    workers.submit("vanilla GAIN", S, (train_set, fit, plain_val))
     for what in P.READINGS:
         workers.submit(what, S, paper_payload)
     workers.submit("k-NN", S, (train_set, fit, val_benches, benches))
@@ -619,7 +620,7 @@ def main(args) -> int:
     for what in paper_parts[len(P.READINGS):]:
         workers.submit(what, S, paper_payload)
 
-    fitted = fitted_baselines(train_set, fit, mix, S, plain_benches(val_benches))
+    fitted = fitted_baselines(train_set, fit, mix, S, plain_val)
     stages.done("PyPOTS models fitted")
     knn_choice, knn_val, knn_runs = workers.result("k-NN")
     stages.done("k-NN chosen on validation persons and run (waited for)")
