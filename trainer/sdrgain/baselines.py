@@ -322,7 +322,7 @@ class FrameKNN:
         self.labelled_t = np.ascontiguousarray(labelled.T)
         self.anchors = (centre_kp, other_kp)
         self.box_rotated = self.box_plain = None
-        if box_weight > 0:  # the two corners as two more points, [2, 2, donors] like the keypoints
+        if boxes is not None:  # the two corners as two more points, [2, 2, donors] like the keypoints
             corners = np.asarray(boxes, np.float64).reshape(-1, 2, 2)
             self.box_rotated = np.ascontiguousarray(T.rotate(corners, theta, centre).transpose(1, 2, 0))
             self.box_plain = np.ascontiguousarray(corners.transpose(1, 2, 0))
@@ -337,31 +337,37 @@ class FrameKNN:
         return self.complete_variants(xy, observed, [(self.k, self.weights, self.mirrored)], box)[0]
 
     def complete_variants(self, xy: np.ndarray, observed: np.ndarray, variants, box: np.ndarray | None = None) -> list:
-        """complete() for several (k, weights, mirrored) at once: the donors' normalization and the
-        distances, most of the cost, are computed once per observed set and shared (a variant
-        without mirrored donors uses the unmirrored ones only). One (completed, done) per variant."""
+        """complete() for several (k, weights, mirrored[, box weight]) at once: the donors'
+        normalization and the keypoints' distances, most of the cost, are computed once per
+        observed set and shared (a variant without mirrored donors uses the unmirrored ones only;
+        a variant without a box weight takes this k-NN's). One (completed, done) per variant."""
         T, part = self.T, self.part
-        for k, weights, mirrored in variants:
+        variants = [(*v[:3], float(v[3]) if len(v) > 3 else self.box_weight) for v in variants]
+        for k, weights, mirrored, box_weight in variants:
             if weights not in ("distance", "uniform") or k < 1:
                 raise ValueError(f"k-NN variant needs k >= 1 and weights distance or uniform, got {k}, {weights!r}")
             if mirrored and not self.mirrored:
                 raise ValueError("a mirrored variant needs a FrameKNN built with mirrored=True")
+            if box_weight > 0 and self.box_plain is None:
+                raise ValueError("a box weight needs the donors' boxes")
         xy, observed = np.asarray(xy, np.float64), np.asarray(observed, bool)
         _, _, frame, _ = T.forward(xy, observed, part, "observed")
         ok = frame.status == T.OK
         query = T.expand(T.normalize_with(xy, frame))
-        use_box = self.box_weight > 0 and box is not None
+        use_box = box is not None and any(v[3] > 0 for v in variants)
         if use_box:
             qbox = T.box_rows(box, frame)  # [N, 5]: corners in the query's frame, then "has a box"
         preds = [np.full(xy.shape, np.nan) for _ in variants]
         code = (observed.astype(np.int64) << np.arange(observed.shape[1])).sum(1)
         anchor_c, anchor_o = self.anchors
-        # the donor sets the variants use, all (mirrored ones included) or the first n_plain:
-        # set -> (its end, its variants, the most neighbours any of them takes)
+        # the distances the variants use (one per box weight, 0 when no box is given) and, per
+        # distance, the donor sets: all (mirrored ones included) or the first n_plain;
+        # (box weight, mirrored) -> (the set's end, its variants, the most neighbours any takes)
+        weight_of = [v[3] if use_box else 0.0 for v in variants]
         pools = {}
-        for m in sorted({bool(v[2]) for v in variants}):
-            mine = [i for i, v in enumerate(variants) if bool(v[2]) == m]
-            pools[m] = (len(self.labelled) if m else self.n_plain, mine, max(variants[i][0] for i in mine))
+        for bw, m in sorted({(weight_of[i], bool(v[2])) for i, v in enumerate(variants)}):
+            mine = [i for i, v in enumerate(variants) if weight_of[i] == bw and bool(v[2]) == m]
+            pools[bw, m] = (len(self.labelled) if m else self.n_plain, mine, max(variants[i][0] for i in mine))
         for c in np.unique(code[ok]):
             qi = np.flatnonzero((code == c) & ok)
             seen = observed[qi[0]]
@@ -388,16 +394,19 @@ class FrameKNN:
             b = sub.reshape(2 * len(cols), -1)  # rows in the query's order: (keypoint, axis)
             a = query[qi][:, cols].reshape(len(qi), -1)
             d2 = (a ** 2).sum(1)[:, None] + np.einsum("ij,ij->j", b, b)[None] - 2 * a @ b
+            dists = {bw: d2 for bw, _ in pools if bw == 0}
             if use_box:  # the donors' corners in the query's frame, [4, donors] as x0, y0, x1, y1
                 bb = ((self.box_rotated if rotated else self.box_plain)[:, :, donors] - origin) / scale
                 bb = bb.reshape(4, -1)
-                qa, has = qbox[qi, :4], qbox[qi, 4:5]
-                d2 = d2 + self.box_weight * has * ((qa ** 2).sum(1)[:, None] + (bb ** 2).sum(0)[None] - 2 * qa @ bb)
-            dist = np.sqrt(np.maximum(d2, 0.0))
+                qa, qhas = qbox[qi, :4], qbox[qi, 4:5]
+                box_d2 = (qa ** 2).sum(1)[:, None] + (bb ** 2).sum(0)[None] - 2 * qa @ bb
+                dists.update({bw: d2 + bw * qhas * box_d2 for bw, _ in pools if bw > 0})
+            dists = {bw: np.sqrt(np.maximum(d, 0.0)) for bw, d in dists.items()}
             outs = [np.full((len(qi), xy.shape[1], 2), np.nan) for _ in variants]
             for j in np.flatnonzero(~seen):
                 lab_j = self.labelled_t[j, donors]
-                for end, mine, k_most in pools.values():
+                for (bw, _), (end, mine, k_most) in pools.items():
+                    dist = dists[bw]
                     has = np.flatnonzero(lab_j[:np.searchsorted(donors, end)])
                     if len(has) == 0:
                         continue
@@ -410,7 +419,7 @@ class FrameKNN:
                     # the neighbours' keypoint j in the query's frame, as the distance's columns
                     dnj = (base[j][:, donors[nb]] - origin[:, nb]).transpose(1, 2, 0) / scale[nb][..., None]
                     for i in mine:
-                        k, weights, _ = variants[i]
+                        k, weights, _, _ = variants[i]
                         kk = min(k, len(has))
                         w = 1.0 / (dnb[:, :kk] + 1e-6) if weights == "distance" else np.ones((len(qi), kk))
                         w /= w.sum(axis=1, keepdims=True)

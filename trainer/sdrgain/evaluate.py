@@ -63,6 +63,7 @@ from .report import _f, _pct, bars, clean, log, table
 
 OURS = "SDR-GAIN v2 (default model)"
 PAPER_MODEL = "SDR-GAIN paper architecture (models/sdr-gain-paper)"
+WORKER_NICENESS = 5  # the worker processes' nice value (Workers)
 
 
 @dataclass
@@ -421,10 +422,11 @@ def choose_box_weight(fit: D.Poses, val_benches: dict, knn_choice: dict) -> tupl
     """The box weight of the chosen k-NN with the lowest error on the validation persons' real
     occlusions given their box; (it, every weight's error)."""
     b = val_benches["occluded_box"]
+    knn = B.FrameKNN(fit.xy, fit.obs, boxes=fit.box, **knn_choice)
+    plain = (knn_choice["k"], knn_choice["weights"], knn_choice["mirrored"])
+    runs = knn.complete_variants(b.xy, b.observed, [(*plain, w) for w in BOX_WEIGHTS], b.box)  # distances shared
     scores = {}
-    for w in BOX_WEIGHTS:
-        knn = B.FrameKNN(fit.xy, fit.obs, boxes=fit.box, box_weight=w, **knn_choice)
-        xy, done = knn.complete(b.xy, b.observed, b.box)
+    for w, (xy, done) in zip(BOX_WEIGHTS, runs):
         scores[w] = BM.summary(BM.errors(xy, b), b.scored & done)["mean_err"]
         log(f"  k-NN box weight {w:g}: real occlusions with the box {scores[w]:.4f}")
     return min(scores, key=scores.get), scores
@@ -457,7 +459,10 @@ class Workers:
     """The worker processes' pieces: submitted in order, each one's result and when it ran."""
 
     def __init__(self, n: int = 2):
-        self.pool = ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn"))
+        # The workers run niced: the main process's PyPOTS fits are the critical path, and on two
+        # cores the scheduler then keeps one core for them and shares the other between the workers.
+        self.pool = ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn"),
+                                        initializer=os.nice, initargs=(WORKER_NICENESS,))
         self.futures: dict = {}
         self.spans: dict[str, tuple[float, float]] = {}
 
@@ -598,8 +603,9 @@ def main(args) -> int:
     # The pieces that need nothing the main process makes run beside it in two worker processes:
     # the paper protocol's readings and ablations and the vanilla GAIN's training (the longest
     # first), then the k-NN's choice and its runs on the test benchmarks, and MissForest. The
-    # main process fits the PyPOTS models, whose long fit is the run's longest piece; three
-    # single-threaded processes on two cores keep both busy to the end.
+    # main process fits the PyPOTS models, whose long fit is the run's longest piece (the workers
+    # are niced so that it keeps a core); three single-threaded processes on two cores keep both
+    # busy to the end.
     paper_dir = Path(getattr(args, "paper_model", None) or PAPER_DIR)
     paper_manifest = json.loads((paper_dir / "manifest.json").read_text()) \
         if (paper_dir / "manifest.json").exists() else None
@@ -632,12 +638,13 @@ def main(args) -> int:
     methods.append(vanilla_gain_method(workers.result("vanilla GAIN"), S))
     stages.done("MissForest and vanilla GAIN (waited for)")
     results = score(methods, benches, S, knn_runs)
-    for m in methods:
-        results[m.name]["latency"] = latency(m, benches["keypoint"], S.latency_poses)
     stages.done("scoring")
     paper = P.assemble({what: workers.result(what) for what in paper_parts}, comp_train.xy, comp_test.xy, S.paper)
     stages.done("paper protocol (waited for)")
     worker_spans = workers.shutdown(t_start)
+    for m in methods:  # once the workers are done: timed on an otherwise idle machine
+        results[m.name]["latency"] = latency(m, benches["keypoint"], S.latency_poses)
+    stages.done("latency")
 
     doc = {
         "command": _command(args, model_dir, quick), "quick": quick,
@@ -654,7 +661,7 @@ def main(args) -> int:
                  "scored_keypoints": {k: int(b.scored.sum()) for k, b in benches.items()}},
         "labels": {k: BM.LABEL[k] for k in benches}, "ours": OURS, "knn_choice": knn_choice, "knn_validation": knn_val,
         "results": results, "paper": paper, "stage_seconds": stages.seconds,
-        "worker_spans": worker_spans,
+        "worker_spans": worker_spans, "worker_niceness": WORKER_NICENESS,
     }
     doc["plots"] = plots(out, doc)
     doc["wall_seconds"] = time.time() - t_start
@@ -779,7 +786,8 @@ def render(doc: dict, name: str = OURS, title: str | None = None) -> str:
         abl = [v for k, v in doc["worker_spans"].items() if k.startswith("ablations ")]
         if abl:
             spans[f"the {len(abl)} ablations, one piece each"] = [min(a for a, _ in abl), max(b for _, b in abl)]
-        L += ["Beside it, in two worker processes (minutes from the start): " + ", ".join(
+        nice = f", at nice {doc['worker_niceness']}" if "worker_niceness" in doc else ""
+        L += [f"Beside it, in two worker processes{nice} (minutes from the start): " + ", ".join(
             f"{k} {a / 60:.1f}–{b / 60:.1f}" for k, (a, b) in sorted(spans.items(), key=lambda s: s[1])) + ".", ""]
     L += [f"![{f}]({f})" for f in doc["plots"]] + [""]
     return "\n".join(L)

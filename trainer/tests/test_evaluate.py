@@ -265,7 +265,7 @@ def test_evaluate_quick_writes_the_report(subset_file, tmp_path):
     spans = doc["worker_spans"]
     assert {"vanilla GAIN", "k-NN", "MissForest", "per-pose", "dataset"} <= set(spans)
     assert all(0 <= a <= b <= doc["wall_seconds"] for a, b in spans.values())
-    assert doc["knn_choice"]["k"] in (10, 20, 40) and "two worker processes" in md
+    assert doc["knn_choice"]["k"] in (10, 20, 40) and "two worker processes, at nice 5" in md
     assert res[EV.OURS]["kinds"]["occluded"]["vs"] and all(
         res[n]["kinds"]["keypoint"]["n"] > 0 for n in names if n.startswith("k-NN") and "box weight" not in n)
     if (PAPER_MODEL / "manifest.json").exists():
@@ -313,6 +313,16 @@ def test_evaluate_quick_writes_the_report(subset_file, tmp_path):
 
 @pytest.mark.skipif(not (MODEL / "manifest.json").exists() or not (PAPER_MODEL / "manifest.json").exists(),
                     reason="no shipped models")
+def test_workers_run_niced_so_the_main_process_keeps_a_core():
+    import os
+
+    workers = EV.Workers(1)
+    try:
+        assert workers.pool.submit(os.nice, 0).result() == min(os.nice(0) + EV.WORKER_NICENESS, 19)
+    finally:
+        workers.pool.shutdown()
+
+
 def test_compare_pairs_two_models_on_the_same_keypoints(subset_file, tmp_path, capsys):
     out = tmp_path / "compare.json"
     args = argparse.Namespace(data=subset_file, split_seed=0, val_seed=123, val_fraction=0.1, model=MODEL,

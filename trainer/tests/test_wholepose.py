@@ -363,6 +363,18 @@ def test_frame_knn_uses_the_box_only_when_given_a_weight_and_a_box(real_poses):
     np.testing.assert_allclose(got[done], q.xy[done], atol=1e-6)
     with pytest.raises(ValueError, match="boxes"):
         B.FrameKNN(donors.xy, donors.obs, box_weight=0.1)
+    # several box weights in one call (their keypoint distances shared) answer exactly as one
+    # k-NN per weight; a variant without a weight takes the k-NN's own
+    weights = (0.0, 0.02, 0.5)
+    shared = boxed.complete_variants(b.xy, b.observed, [(5, "distance", True, w) for w in weights]
+                                     + [(5, "distance", True)], b.box)
+    for w, (p, d) in zip((*weights, 0.1), shared):
+        alone = B.FrameKNN(donors.xy, donors.obs, k=5, mirrored=True, boxes=donors.box, box_weight=w)
+        pa, da = alone.complete(b.xy, b.observed, b.box)
+        assert np.array_equal(d, da) and np.array_equal(np.nan_to_num(p), np.nan_to_num(pa))
+    assert not np.array_equal(np.nan_to_num(shared[0][0]), np.nan_to_num(shared[2][0]))
+    with pytest.raises(ValueError, match="boxes"):
+        plain.complete_variants(b.xy, b.observed, [(5, "distance", True, 0.1)], b.box)
 
 
 def test_box_benchmark_shares_the_real_occlusion_rows(real_poses):
