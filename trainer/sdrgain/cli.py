@@ -370,6 +370,12 @@ def split_options(p):
 
 
 def main(argv=None) -> int:
+    args = parse(argv)
+    return args.func(args)
+
+
+def parse(argv=None) -> argparse.Namespace:
+    """The command line: a command and its options."""
     ap = argparse.ArgumentParser(prog="sdrgain", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
 
@@ -453,7 +459,7 @@ def main(argv=None) -> int:
     e.add_argument("--model", type=Path, default=DEFAULT_MODEL, help="the default model (scored first)")
     e.add_argument("--paper-model", type=Path, default=PAPER_MODEL,
                    help="the paper-architecture model, scored beside it when present")
-    e.add_argument("--out", type=Path, default=DEFAULT_MODEL, help="where evaluation.md/json go")
+    e.add_argument("--out", type=Path, help="where evaluation.md/json go (default: the --model directory)")
     e.add_argument("--quick", action="store_true", help="small sizes (for tests)")
     e.set_defaults(func=cmd_evaluate)
 
@@ -474,5 +480,4 @@ def main(argv=None) -> int:
     if pre.parse_known_args(argv)[0].served:
         for p in (tp, vp):
             p.set_defaults(**served_defaults())
-    args = ap.parse_args(argv)
-    return args.func(args)
+    return ap.parse_args(argv)

@@ -313,6 +313,17 @@ def test_evaluate_quick_writes_the_report(subset_file, tmp_path):
 
 @pytest.mark.skipif(not (MODEL / "manifest.json").exists() or not (PAPER_MODEL / "manifest.json").exists(),
                     reason="no shipped models")
+def test_evaluate_writes_beside_the_model_it_scores(tmp_path):
+    from sdrgain import cli
+
+    other = tmp_path / "candidate"
+    args = cli.parse(["evaluate", "--model", str(other)])
+    assert EV._output_dir(args, other, quick=False) == other  # never over the default model's report
+    assert EV._output_dir(cli.parse(["evaluate", "--model", str(other), "--out", str(tmp_path / "r")]), other,
+                          quick=False) == tmp_path / "r"
+    assert cli.parse(["evaluate"]).model == cli.DEFAULT_MODEL
+
+
 def test_workers_run_niced_so_the_main_process_keeps_a_core():
     import os
 
