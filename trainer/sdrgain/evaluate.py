@@ -61,7 +61,7 @@ from . import pipeline as PL
 from . import wholepose as W
 from .report import _f, _pct, bars, clean, log, table
 
-OURS = "SDR-GAIN v2 (default model)"
+OURS = "SDR-GAIN v2 (default model)"  # the scored model's row, when it is the shipped default
 PAPER_MODEL = "SDR-GAIN paper architecture (models/sdr-gain-paper)"
 WORKER_NICENESS = 5  # the worker processes' nice value (Workers)
 
@@ -137,6 +137,16 @@ def pipeline_method(name: str, runners: dict, parts: dict, seconds=None, info=No
 
     uses_box = any(getattr(r, "takes_box", False) for r in runners.values())
     return Method(name, complete, seconds, info or {}, uses_box)
+
+
+def scored_label(model_dir: Path, manifest: dict) -> str:
+    """The scored model's row: OURS for the shipped default, else its name and version (another
+    profile or a candidate is not the default model)."""
+    from .cli import DEFAULT_MODEL
+
+    if model_dir.resolve() == DEFAULT_MODEL.resolve():
+        return OURS
+    return f"SDR-GAIN v2 ({manifest['model']['name']} {manifest['model']['version']})"
 
 
 def model_method(name: str, model_dir: Path) -> Method:
@@ -329,12 +339,12 @@ def bootstrap_ratio(err_a, err_b, sel, group, draws: int, seed: int) -> dict:
 
 
 def score(methods: list[Method], benches: dict, S: Settings, done: dict | None = None) -> dict:
-    """Per method and benchmark: error summaries on the keypoints the default model completes,
-    ratios to the default model with intervals, coverage, and (for models with radii) how often
+    """Per method and benchmark: error summaries on the keypoints the scored model (the first
+    method) completes, ratios to it with intervals, coverage, and (for models with radii) how often
     the radii hold the truth. `done`: name -> run_method's runs of methods run already (a worker's)."""
     runs = {m.name: (done or {}).get(m.name) or run_method(m, benches) for m in methods}
-    ours = runs[OURS]
-    shipped = [n for n in (OURS, PAPER_MODEL) if n in runs]
+    ours = runs[methods[0].name]
+    shipped = [n for n in (methods[0].name, PAPER_MODEL) if n in runs]
     res = {}
     for m in methods:
         r = runs[m.name]
@@ -591,6 +601,7 @@ def main(args) -> int:
     train_set, test_set = poses.subset(tr), poses.subset(te)
     manifest = json.loads((model_dir / "manifest.json").read_text())
     box = any(i["name"] == E.BOX for p in manifest["parts"] for i in p.get("inputs", []))
+    ours = scored_label(model_dir, manifest)
     benches = benches_of_test_split(test_set, S, box)
     val_benches = _cap(BM.build(val, seed=args.val_seed + 1, box=box), S.val_max, S.seed)
     split = D.split_record(poses, tr, te, args.split_seed)
@@ -630,7 +641,7 @@ def main(args) -> int:
     stages.done("PyPOTS models fitted")
     knn_choice, knn_val, knn_runs = workers.result("k-NN")
     stages.done("k-NN chosen on validation persons and run (waited for)")
-    methods = [model_method(OURS, model_dir)]
+    methods = [model_method(ours, model_dir)]
     if paper_manifest:
         methods.append(model_method(PAPER_MODEL, paper_dir))
     methods += knn_methods(train_set, knn_choice)
@@ -659,7 +670,7 @@ def main(args) -> int:
                  "split": split, "validation_persons": len(val),
                  "benchmark_rows": {k: len(b) for k, b in benches.items()},
                  "scored_keypoints": {k: int(b.scored.sum()) for k, b in benches.items()}},
-        "labels": {k: BM.LABEL[k] for k in benches}, "ours": OURS, "knn_choice": knn_choice, "knn_validation": knn_val,
+        "labels": {k: BM.LABEL[k] for k in benches}, "ours": ours, "knn_choice": knn_choice, "knn_validation": knn_val,
         "results": results, "paper": paper, "stage_seconds": stages.seconds,
         "worker_spans": worker_spans, "worker_niceness": WORKER_NICENESS,
     }
@@ -730,13 +741,14 @@ def _cores() -> int:
 def best_baseline(doc: dict, kind: str) -> str | None:
     """The baseline with the lowest error on a benchmark (the shipped models are not baselines)."""
     cands = [(r["kinds"][kind]["mean_err"], n) for n, r in doc["results"].items()
-             if n not in (OURS, PAPER_MODEL) and r["kinds"][kind]["mean_err"] is not None
+             if n not in (doc.get("ours", OURS), PAPER_MODEL) and r["kinds"][kind]["mean_err"] is not None
              and r["kinds"][kind]["share_of_scored"] >= 0.99]
     return min(cands)[1] if cands else None
 
 
-def headline(doc: dict, name: str = OURS) -> dict:
-    """What a shipped model's manifest keeps of the report (`name`: its row)."""
+def headline(doc: dict, name: str | None = None) -> dict:
+    """What a shipped model's manifest keeps of the report (`name`: its row; the scored model's)."""
+    name = name or doc.get("ours", OURS)
     ours = doc["results"][name]["kinds"]
     out = {"report": "evaluation.md", "created": doc["created"],
            "pixel_error_over_bbox_diagonal": {k: v["mean_err"] for k, v in ours.items()},
@@ -767,7 +779,7 @@ def plots(out: Path, doc: dict) -> list[str]:
     series = {n: [doc["results"][n]["kinds"][k]["mean_err"] for k in kinds] for n in names}
     bars(out / "error_by_benchmark.png", [doc["labels"][k] for k in kinds], series, (13, 4.8),
          "mean error of hidden keypoints / bbox diagonal", "Error by benchmark (COCO test split, by image)")
-    ours = doc["results"][OURS]["kinds"]
+    ours = doc["results"][doc["ours"]]["kinds"]
     cov = {f"{q} radius": [(ours[k].get("radius_coverage") or {}).get(q, {}).get("all") for k in kinds]
            for q in ("0.5", "0.9")}
     bars(out / "radius_coverage.png", [doc["labels"][k] for k in kinds], cov, (10, 4),
@@ -775,8 +787,10 @@ def plots(out: Path, doc: dict) -> list[str]:
     return ["error_by_benchmark.png", "radius_coverage.png"]
 
 
-def render(doc: dict, name: str = OURS, title: str | None = None) -> str:
-    """The report, read from one shipped model's row (`name`): its ratios, coverage and radii."""
+def render(doc: dict, name: str | None = None, title: str | None = None) -> str:
+    """The report, read from one shipped model's row (`name`; the scored model's): its ratios,
+    coverage and radii."""
+    name = name or doc.get("ours", OURS)
     L = _intro(doc, name, title) + _headline(doc, name) + _uncertainty(doc, name) + _baselines(doc) + \
         _paper_section(doc)
     L += ["## Stages", "", "Main process: " + ", ".join(f"{k} {v:.0f} s" for k, v in doc["stage_seconds"].items())
@@ -791,6 +805,13 @@ def render(doc: dict, name: str = OURS, title: str | None = None) -> str:
             f"{k} {a / 60:.1f}–{b / 60:.1f}" for k, (a, b) in sorted(spans.items(), key=lambda s: s[1])) + ".", ""]
     L += [f"![{f}]({f})" for f in doc["plots"]] + [""]
     return "\n".join(L)
+
+
+def _scored(doc: dict, start: bool = False) -> str:
+    """The scored model in a sentence: "the default model", or its row's name for another one."""
+    if doc.get("ours", OURS) != OURS:
+        return doc["ours"]
+    return "The default model" if start else "the default model"
 
 
 def _intro(doc: dict, name: str, title: str | None) -> list[str]:
@@ -810,7 +831,7 @@ def _intro(doc: dict, name: str, title: str | None) -> list[str]:
     L += ["", "Rows scored per benchmark: " + ", ".join(f"{labels[k]} {di['benchmark_rows'][k]} persons / "
                                                         f"{di['scored_keypoints'][k]} keypoints" for k in labels) + ".",
           "", "Metric: distance between completed and true keypoint over the person's bbox diagonal (lower is "
-          "better), over the hidden keypoints the default model completes (coverage below); every method is scored "
+          f"better), over the hidden keypoints {_scored(doc)} completes (coverage below); every method is scored "
           f"on those same keypoints. Ratio = {name} / baseline (on the keypoints both completed) with a paired "
           f"bootstrap 95 % interval over test images ({doc['settings']['bootstrap']} draws); ✓ = the interval is "
           "below 1 (it beats that baseline).", ""]
@@ -884,7 +905,7 @@ def _baselines(doc: dict) -> list[str]:
             ("none (search at query time)" if n.startswith("k-NN") else _f(r["train_seconds"], "{:.0f} s"))
         rows.append([n, fit, str(info.get("optimisation_steps") or "—"), _f(r.get("latency"), "{:.2e} s")])
     return L + [table(["method", "fit / train", "optimisation steps", "latency, 1 pose (Python, batch 1)"], rows),
-                "", f"The default model trained for {_f(doc['model'].get('steps'), '{:,}')} steps of 512 rows "
+                "", f"{_scored(doc, True)} trained for {_f(doc['model'].get('steps'), '{:,}')} steps of 512 rows "
                 f"(MODEL_CARD.md); the PyPOTS models the steps listed, of {doc['settings'].get('pypots_batch')} rows "
                 "(Crossformer's step costs ~6× the others'), vanilla GAIN "
                 f"{_f(doc['settings'].get('gain_iterations'), '{:,}')} iterations of "

@@ -233,7 +233,9 @@ def subset_file(tmp_path_factory):
 
 @pytest.mark.skipif(not (MODEL / "manifest.json").exists(), reason="no shipped model")
 def test_evaluate_quick_writes_the_report(subset_file, tmp_path):
-    args = argparse.Namespace(data=subset_file, split_seed=0, val_seed=123, val_fraction=0.1, model=MODEL,
+    scored = tmp_path / "candidate"  # a copy of the default model: a model other than the shipped default
+    shutil.copytree(MODEL, scored)
+    args = argparse.Namespace(data=subset_file, split_seed=0, val_seed=123, val_fraction=0.1, model=scored,
                               paper_model=PAPER_MODEL, out=tmp_path, quick=True)
     t0 = time.time()
     assert EV.main(args) == 0
@@ -243,7 +245,9 @@ def test_evaluate_quick_writes_the_report(subset_file, tmp_path):
     for f in doc["plots"]:
         assert (tmp_path / f).stat().st_size > 1000
     res = doc["results"]
-    assert list(res)[0] == EV.OURS
+    row = doc["ours"]  # its row is named for it, not "the default model"
+    assert list(res)[0] == row == EV.scored_label(scored, json.loads((MODEL / "manifest.json").read_text()))
+    assert EV.OURS not in res and row in md and "the default model completes" not in md
     names = set(res)
     assert {"Mean", "MissForest", "Transformer", "Reformer", "Pyraformer", "Crossformer",
             "GAIN (vanilla, whole pose)"} <= names
@@ -266,17 +270,17 @@ def test_evaluate_quick_writes_the_report(subset_file, tmp_path):
     assert {"vanilla GAIN", "k-NN", "MissForest", "per-pose", "dataset"} <= set(spans)
     assert all(0 <= a <= b <= doc["wall_seconds"] for a, b in spans.values())
     assert doc["knn_choice"]["k"] in (10, 20, 40) and "two worker processes, at nice 5" in md
-    assert res[EV.OURS]["kinds"]["occluded"]["vs"] and all(
+    assert res[row]["kinds"]["occluded"]["vs"] and all(
         res[n]["kinds"]["keypoint"]["n"] > 0 for n in names if n.startswith("k-NN") and "box weight" not in n)
     if (PAPER_MODEL / "manifest.json").exists():
         assert EV.PAPER_MODEL in names
-    ours = res[EV.OURS]["kinds"]
+    ours = res[row]["kinds"]
     for k in BM.KINDS:
         assert ours[k]["n"] > 0 and ours[k]["mean_err"] > 0
         for name, r in res.items():
             assert r["kinds"][k]["n"] <= ours[k]["n"], (name, k)  # never more than the default model's set
-            if name != EV.OURS and r["kinds"][k]["n"]:  # (a box-only method answers no benchmark without boxes)
-                v = r["kinds"][k]["vs"][EV.OURS]
+            if name != row and r["kinds"][k]["n"]:  # (a box-only method answers no benchmark without boxes)
+                v = r["kinds"][k]["vs"][row]
                 assert v["ci95"][0] <= v["ratio"] <= v["ci95"][1], (name, k)
     assert "radius_coverage" in ours["occluded"]
     if "occluded_box" in ours:  # a model that reads the box: the k-NN gets it too
@@ -291,13 +295,13 @@ def test_evaluate_quick_writes_the_report(subset_file, tmp_path):
     assert "w/o rotation" in doc["paper"]["ablations"]
     # one piece each in the workers, back in the variants' order
     assert list(doc["paper"]["ablations"]) == [n for n, *_ in P.ablation_variants({})]
-    assert "## Headline" in md and f"| {EV.OURS} |" in md and "0.0225" in md
+    assert "## Headline" in md and f"| {row} |" in md and "0.0225" in md
     if (PAPER_MODEL / "manifest.json").exists():  # the paper model's report, from the same run
         pmd = (tmp_path / "paper-model" / "evaluation.md").read_text()
         assert f"{EV.PAPER_MODEL} / other method" in pmd
         links = re.findall(r"\]\(([^)]+\.png)\)", pmd)  # the plots, beside the default model's report
         assert links and all((tmp_path / "paper-model" / link).resolve().is_file() for link in links), links
-        assert res[EV.OURS]["kinds"]["occluded"]["vs"][EV.PAPER_MODEL]["ratio"] > 0
+        assert res[row]["kinds"]["occluded"]["vs"][EV.PAPER_MODEL]["ratio"] > 0
     assert "python -m sdrgain evaluate --quick" in doc["command"]
     print(f"quick evaluation: {seconds:.1f} s")
 
@@ -311,8 +315,6 @@ def test_evaluate_quick_writes_the_report(subset_file, tmp_path):
     assert kept["parts"] == json.loads((MODEL / "manifest.json").read_text())["parts"]
 
 
-@pytest.mark.skipif(not (MODEL / "manifest.json").exists() or not (PAPER_MODEL / "manifest.json").exists(),
-                    reason="no shipped models")
 def test_evaluate_writes_beside_the_model_it_scores(tmp_path):
     from sdrgain import cli
 
@@ -322,6 +324,10 @@ def test_evaluate_writes_beside_the_model_it_scores(tmp_path):
     assert EV._output_dir(cli.parse(["evaluate", "--model", str(other), "--out", str(tmp_path / "r")]), other,
                           quick=False) == tmp_path / "r"
     assert cli.parse(["evaluate"]).model == cli.DEFAULT_MODEL
+    # and its row says which model it is: only the shipped default is "the default model"
+    manifest = json.loads((MODEL / "manifest.json").read_text())
+    assert EV.scored_label(MODEL, manifest) == EV.OURS
+    assert EV.scored_label(other, manifest) == f"SDR-GAIN v2 (sdr-gain-coco {manifest['model']['version']})"
 
 
 def test_workers_run_niced_so_the_main_process_keeps_a_core():
@@ -334,6 +340,8 @@ def test_workers_run_niced_so_the_main_process_keeps_a_core():
         workers.pool.shutdown()
 
 
+@pytest.mark.skipif(not (MODEL / "manifest.json").exists() or not (PAPER_MODEL / "manifest.json").exists(),
+                    reason="no shipped models")
 def test_compare_pairs_two_models_on_the_same_keypoints(subset_file, tmp_path, capsys):
     out = tmp_path / "compare.json"
     args = argparse.Namespace(data=subset_file, split_seed=0, val_seed=123, val_fraction=0.1, model=MODEL,
