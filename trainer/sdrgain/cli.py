@@ -456,7 +456,8 @@ def parse(argv=None) -> argparse.Namespace:
     e = sub.add_parser("evaluate", help="the paper's comparison table and ablations on our split")
     data_options(e)
     split_options(e)
-    e.add_argument("--model", type=Path, default=DEFAULT_MODEL, help="the default model (scored first)")
+    e.add_argument("--model", type=Path, default=DEFAULT_MODEL,
+                   help="the model to score (the first row; default: the shipped default model)")
     e.add_argument("--paper-model", type=Path, default=PAPER_MODEL,
                    help="the paper-architecture model, scored beside it when present")
     e.add_argument("--out", type=Path, help="where evaluation.md/json go (default: the --model directory)")
