@@ -738,17 +738,22 @@ def _cores() -> int:
 
 # ----------------------------------------------------------------------------- report
 
+def scored_row(doc: dict) -> str:
+    """The scored model's row of a report (reports older than that key scored the default)."""
+    return doc.get("ours", OURS)
+
+
 def best_baseline(doc: dict, kind: str) -> str | None:
     """The baseline with the lowest error on a benchmark (the shipped models are not baselines)."""
     cands = [(r["kinds"][kind]["mean_err"], n) for n, r in doc["results"].items()
-             if n not in (doc.get("ours", OURS), PAPER_MODEL) and r["kinds"][kind]["mean_err"] is not None
+             if n not in (scored_row(doc), PAPER_MODEL) and r["kinds"][kind]["mean_err"] is not None
              and r["kinds"][kind]["share_of_scored"] >= 0.99]
     return min(cands)[1] if cands else None
 
 
 def headline(doc: dict, name: str | None = None) -> dict:
     """What a shipped model's manifest keeps of the report (`name`: its row; the scored model's)."""
-    name = name or doc.get("ours", OURS)
+    name = name or scored_row(doc)
     ours = doc["results"][name]["kinds"]
     out = {"report": "evaluation.md", "created": doc["created"],
            "pixel_error_over_bbox_diagonal": {k: v["mean_err"] for k, v in ours.items()},
@@ -779,7 +784,7 @@ def plots(out: Path, doc: dict) -> list[str]:
     series = {n: [doc["results"][n]["kinds"][k]["mean_err"] for k in kinds] for n in names}
     bars(out / "error_by_benchmark.png", [doc["labels"][k] for k in kinds], series, (13, 4.8),
          "mean error of hidden keypoints / bbox diagonal", "Error by benchmark (COCO test split, by image)")
-    ours = doc["results"][doc["ours"]]["kinds"]
+    ours = doc["results"][scored_row(doc)]["kinds"]
     cov = {f"{q} radius": [(ours[k].get("radius_coverage") or {}).get(q, {}).get("all") for k in kinds]
            for q in ("0.5", "0.9")}
     bars(out / "radius_coverage.png", [doc["labels"][k] for k in kinds], cov, (10, 4),
@@ -790,7 +795,7 @@ def plots(out: Path, doc: dict) -> list[str]:
 def render(doc: dict, name: str | None = None, title: str | None = None) -> str:
     """The report, read from one shipped model's row (`name`; the scored model's): its ratios,
     coverage and radii."""
-    name = name or doc.get("ours", OURS)
+    name = name or scored_row(doc)
     L = _intro(doc, name, title) + _headline(doc, name) + _uncertainty(doc, name) + _baselines(doc) + \
         _paper_section(doc)
     L += ["## Stages", "", "Main process: " + ", ".join(f"{k} {v:.0f} s" for k, v in doc["stage_seconds"].items())
@@ -807,11 +812,9 @@ def render(doc: dict, name: str | None = None, title: str | None = None) -> str:
     return "\n".join(L)
 
 
-def _scored(doc: dict, start: bool = False) -> str:
+def _scored(doc: dict) -> str:
     """The scored model in a sentence: "the default model", or its row's name for another one."""
-    if doc.get("ours", OURS) != OURS:
-        return doc["ours"]
-    return "The default model" if start else "the default model"
+    return "the default model" if scored_row(doc) == OURS else scored_row(doc)
 
 
 def _intro(doc: dict, name: str, title: str | None) -> list[str]:
@@ -904,8 +907,10 @@ def _baselines(doc: dict) -> list[str]:
         fit = "shipped (MODEL_CARD.md)" if r["train_seconds"] is None else \
             ("none (search at query time)" if n.startswith("k-NN") else _f(r["train_seconds"], "{:.0f} s"))
         rows.append([n, fit, str(info.get("optimisation_steps") or "—"), _f(r.get("latency"), "{:.2e} s")])
+    who = _scored(doc)
+    who = who[:1].upper() + who[1:]
     return L + [table(["method", "fit / train", "optimisation steps", "latency, 1 pose (Python, batch 1)"], rows),
-                "", f"{_scored(doc, True)} trained for {_f(doc['model'].get('steps'), '{:,}')} steps of 512 rows "
+                "", f"{who} trained for {_f(doc['model'].get('steps'), '{:,}')} steps of 512 rows "
                 f"(MODEL_CARD.md); the PyPOTS models the steps listed, of {doc['settings'].get('pypots_batch')} rows "
                 "(Crossformer's step costs ~6× the others'), vanilla GAIN "
                 f"{_f(doc['settings'].get('gain_iterations'), '{:,}')} iterations of "
