@@ -247,13 +247,8 @@ class PyPOTSImputer(Baseline):
             if truth is None:  # PyPOTS' own recipe: ORT on observed + MIT on 20 % re-hidden entries
                 self.model.fit(series)
             else:  # the same loop, with the true values of the hidden entries as the MIT target
-                from pypots.imputation.saits.data import DatasetForSAITS
-                from torch.utils.data import DataLoader
-
                 series["X_ori"] = self._series(truth)
-                loader = DataLoader(DatasetForSAITS(series, return_X_ori=True, return_y=False),
-                                    batch_size=self.train_args["batch_size"], shuffle=True, num_workers=0)
-                self.model._train_model(loader, None)
+                self.model._train_model(batched_loader(series, self.train_args["batch_size"]), None)
                 self.model.model.load_state_dict(self.model.best_model_dict)
         batches = -(-len(X) // self.train_args["batch_size"])  # PyPOTS keeps the last, short batch
         self.info.update(rows=int(len(X)), optimisation_steps=batches * self.train_args["epochs"],
@@ -268,6 +263,23 @@ class PyPOTSImputer(Baseline):
         with _quiet_stdout():
             out = self.model.predict({"X": self._series(X)})["imputation"]
         return np.asarray(out, dtype=np.float64).reshape(len(X), self.d)
+
+
+def batched_loader(series: dict, batch_size: int):
+    """PyPOTS' training batches of (index, X, missing mask, X_ori, indicating mask), shuffled as
+    `DataLoader(DatasetForSAITS(series, return_X_ori=True), batch_size, shuffle=True)` shuffles
+    them and with the same values, but each batch taken by one indexing per tensor: that loader
+    fetches and stacks the rows one by one, which took 42 % of the Transformer's training time."""
+    from pypots.imputation.saits.data import DatasetForSAITS
+    from torch.utils.data import DataLoader
+
+    class Batched(DatasetForSAITS):
+        def __getitems__(self, rows):
+            rows = torch.as_tensor(rows)
+            return [rows, self.X[rows], self.missing_mask[rows], self.X_ori[rows], self.indicating_mask[rows]]
+
+    return DataLoader(Batched(series, return_X_ori=True, return_y=False), batch_size=batch_size, shuffle=True,
+                      num_workers=0, collate_fn=lambda batch: batch)
 
 
 class FrameKNN:

@@ -185,10 +185,12 @@ def train(sampler: Sampler, cfg: TrainConfig, progress: bool = True, log_every: 
     torch.set_num_threads(cfg.threads)
     G = MLP(d, cfg.hidden, cfg.layers, cfg.residual)
     D = MLP(d, cfg.hidden, cfg.layers, cfg.residual)
+    # foreach: one update over all of a net's tensors rather than a loop; the same values (checked
+    # bit for bit), and the 8 small layers' per-tensor loop was a fifth of an iteration's time
     if cfg.optimizer == "adam":
-        opt_g, opt_d = torch.optim.Adam(G.parameters(), lr=cfg.lr), torch.optim.Adam(D.parameters(), lr=cfg.lr)
+        opt_g, opt_d = (torch.optim.Adam(n.parameters(), lr=cfg.lr, foreach=True) for n in (G, D))
     elif cfg.optimizer == "sgd":
-        opt_g, opt_d = torch.optim.SGD(G.parameters(), lr=cfg.lr), torch.optim.SGD(D.parameters(), lr=cfg.lr)
+        opt_g, opt_d = (torch.optim.SGD(n.parameters(), lr=cfg.lr, foreach=True) for n in (G, D))
     else:
         raise ValueError(f"unknown optimizer {cfg.optimizer!r}")
     schedules = []

@@ -202,6 +202,25 @@ def test_a_pypots_model_reports_the_optimisation_steps_it_took(monkeypatch):
     assert model.info["optimisation_steps"] == 3 * 2 == len(taken)  # 70 rows: 2 full batches and a short one
 
 
+def test_pypots_batches_are_the_ones_its_data_loader_makes():
+    import torch
+    from pypots.imputation.saits.data import DatasetForSAITS
+    from torch.utils.data import DataLoader
+
+    rng = np.random.default_rng(0)
+    truth = rng.random((70, 2, 18)).astype(np.float32)
+    series = {"X": np.where(rng.random(truth.shape) < 0.3, np.nan, truth), "X_ori": truth}
+    theirs = DataLoader(DatasetForSAITS(series, return_X_ori=True, return_y=False), batch_size=32, shuffle=True)
+    ours = B.batched_loader(series, 32)
+    for epoch in range(2):  # each epoch reshuffles, from torch's seed as PyPOTS' loop leaves it
+        torch.manual_seed(epoch)
+        expected = list(theirs)
+        torch.manual_seed(epoch)
+        got = list(ours)
+        assert [len(b[0]) for b in got] == [32, 32, 6]
+        assert all(torch.equal(e, g) for be, bg in zip(expected, got, strict=True) for e, g in zip(be, bg, strict=True))
+
+
 def test_pypots_configs_satisfy_their_constraints():
     for d in (10, 26, 36):
         for kind in B.PYPOTS_MODELS:

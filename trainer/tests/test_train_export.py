@@ -36,6 +36,17 @@ def test_training_loss_falls_and_is_reproducible(real_poses):
     assert rec["config"]["hidden"] == 26 and rec["config"]["residual"] is True
 
 
+def test_foreach_updates_train_the_generator_the_per_tensor_loop_trains(real_poses, monkeypatch):
+    # train() asks for foreach updates for speed only: the weights must be the loop's, bit for bit
+    pool = real_poses.subset(real_poses.complete(PARTS["body"].indices))
+    fast, _ = tiny(pool, iterations=150, lr_final=0.1)
+    adam = torch.optim.Adam
+    monkeypatch.setattr(torch.optim, "Adam", lambda params, lr, **_: adam(params, lr=lr, foreach=False))
+    loop, _ = tiny(pool, iterations=150, lr_final=0.1)
+    a, b = fast.state_dict(), loop.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
 def test_checkpoints_keep_the_best_scored_generator_and_stop_after_patience(real_poses):
     pool = real_poses.subset(real_poses.complete(PARTS["body"].indices))
     probe = torch.from_numpy(np.random.default_rng(0).random((8, PARTS["body"].d)).astype(np.float32))
