@@ -269,7 +269,8 @@ def batched_loader(series: dict, batch_size: int):
     """PyPOTS' training batches of (index, X, missing mask, X_ori, indicating mask), shuffled as
     `DataLoader(DatasetForSAITS(series, return_X_ori=True), batch_size, shuffle=True)` shuffles
     them and with the same values, but each batch taken by one indexing per tensor: that loader
-    fetches and stacks the rows one by one, which took 42 % of the Transformer's training time."""
+    fetches and stacks the rows one by one, 42 % of the Transformer's profiled training time (its
+    long fit takes a quarter less without it)."""
     from pypots.imputation.saits.data import DatasetForSAITS
     from torch.utils.data import DataLoader
 

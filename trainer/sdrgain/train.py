@@ -185,8 +185,9 @@ def train(sampler: Sampler, cfg: TrainConfig, progress: bool = True, log_every: 
     torch.set_num_threads(cfg.threads)
     G = MLP(d, cfg.hidden, cfg.layers, cfg.residual)
     D = MLP(d, cfg.hidden, cfg.layers, cfg.residual)
-    # foreach: one update over all of a net's tensors rather than a loop; the same values (checked
-    # bit for bit), and the 8 small layers' per-tensor loop was a fifth of an iteration's time
+    # foreach: one update over all of a net's tensors rather than a loop over its 18; the same
+    # values (checked bit for bit), and these small nets' steps are overhead: Adam's was over a
+    # third of an iteration's CPU time, and foreach makes the body's iterations ~13 % faster
     if cfg.optimizer == "adam":
         opt_g, opt_d = (torch.optim.Adam(n.parameters(), lr=cfg.lr, foreach=True) for n in (G, D))
     elif cfg.optimizer == "sgd":
