@@ -47,7 +47,7 @@ met there either once the baseline gets its budget.
 
 What came of it: `evaluate` now screens the four PyPOTS models at this first budget on the
 validation persons and fits the best (the Transformer) again at the 32x budget (1,920,000 rows
-drawn, 16 epochs: 108,848 steps; the run took 50 min on 2 cores, 44 since the fit's batches
+drawn, 16 epochs: 108,848 steps; the run took 50 min on 2 cores, 41–44 since the fit's batches
 are taken whole); on the test split that row is the
 best baseline on real occlusions, random keypoints and legs (evaluation.md, 2026-12-23).
 """
