@@ -283,6 +283,47 @@ def batched_loader(series: dict, batch_size: int):
                       num_workers=0, collate_fn=lambda batch: batch)
 
 
+# FrameKNN's candidates per query: this many times the most neighbours a variant takes. Most
+# hidden keypoints are labelled on most donors, so their k nearest donors that have one are
+# nearly always among these; a query for which they are not searches every donor (_Nearest).
+NEAR_FACTOR = 4
+
+
+class _Nearest:
+    """The nearest donors of each query (rows of `dist` [queries, donors]) that have a given
+    keypoint labelled. One partial sort of every donor finds each query's `n` nearest, sorted;
+    a keypoint's k nearest donors with it labelled are then the first k labelled ones among
+    those, whenever there are k: each keypoint then costs a pass over n candidates, not over
+    every donor. A query with fewer has its k taken from every donor that has the keypoint.
+    Ties at exactly one distance are taken in an unspecified order (as FrameKNN says)."""
+
+    def __init__(self, dist: np.ndarray, n: int):
+        self.dist = dist
+        if n < dist.shape[1]:
+            cand = np.argpartition(dist, n - 1, axis=1)[:, :n]
+        else:  # every donor is a candidate: then no query can fall short
+            cand = np.broadcast_to(np.arange(dist.shape[1]), dist.shape)
+        d = np.take_along_axis(dist, cand, 1)
+        order = np.argsort(d, axis=1, kind="stable")
+        self.cand, self.d = np.take_along_axis(cand, order, 1), np.take_along_axis(d, order, 1)
+
+    def labelled(self, lab: np.ndarray, k: int):
+        """([queries, k] donor indices, their distances), nearest first, among the donors with
+        `lab` (bool [donors]) true; k at most their number."""
+        ok = lab[self.cand]  # [queries, candidates]
+        pos = np.argsort(~ok, axis=1, kind="stable")[:, :k]  # the labelled ones first, in distance order
+        nb, dnb = np.take_along_axis(self.cand, pos, 1), np.take_along_axis(self.d, pos, 1)
+        short = np.flatnonzero(np.count_nonzero(ok, axis=1) < k)
+        if len(short):
+            has = np.flatnonzero(lab)
+            dj = self.dist[short][:, has]
+            part = np.argpartition(dj, k - 1, axis=1)[:, :k]
+            ds = np.take_along_axis(dj, part, 1)
+            order = np.argsort(ds, axis=1, kind="stable")
+            nb[short], dnb[short] = has[np.take_along_axis(part, order, 1)], np.take_along_axis(ds, order, 1)
+        return nb, dnb
+
+
 class FrameKNN:
     """k-NN in the query's own frame, over whole poses (the careful nearest-neighbour lookup).
 
@@ -416,24 +457,23 @@ class FrameKNN:
                 dists.update({bw: d2 + bw * qhas * box_d2 for bw, _ in pools if bw > 0})
             dists = {bw: np.sqrt(np.maximum(d, 0.0)) for bw, d in dists.items()}
             outs = [np.full((len(qi), xy.shape[1], 2), np.nan) for _ in variants]
-            for j in np.flatnonzero(~seen):
-                lab_j = self.labelled_t[j, donors]
-                for (bw, _), (end, mine, k_most) in pools.items():
-                    dist = dists[bw]
-                    has = np.flatnonzero(lab_j[:np.searchsorted(donors, end)])
-                    if len(has) == 0:
+            hidden = np.flatnonzero(~seen)
+            labs = self.labelled_t[hidden][:, donors]  # [hidden keypoints, donors]
+            for (bw, _), (end, mine, k_most) in pools.items():
+                nend = int(np.searchsorted(donors, end))
+                if nend == 0:
+                    continue
+                near = _Nearest(dists[bw][:, :nend], NEAR_FACTOR * k_most)
+                for j, lab_j in zip(hidden, labs[:, :nend]):
+                    n_has = int(np.count_nonzero(lab_j))
+                    if n_has == 0:
                         continue
-                    kmax = min(k_most, len(has))
-                    dj = dist[:, has]
-                    nb = np.argpartition(dj, kmax - 1, axis=1)[:, :kmax]
-                    dnb = np.take_along_axis(dj, nb, 1)
-                    order = np.argsort(dnb, axis=1, kind="stable")  # nearest first: any k is a prefix
-                    nb, dnb = has[np.take_along_axis(nb, order, 1)], np.take_along_axis(dnb, order, 1)
+                    nb, dnb = near.labelled(lab_j, min(k_most, n_has))  # nearest first: any k is a prefix
                     # the neighbours' keypoint j in the query's frame, as the distance's columns
                     dnj = (base[j][:, donors[nb]] - origin[:, nb]).transpose(1, 2, 0) / scale[nb][..., None]
                     for i in mine:
                         k, weights, _, _ = variants[i]
-                        kk = min(k, len(has))
+                        kk = min(k, n_has)
                         w = 1.0 / (dnb[:, :kk] + 1e-6) if weights == "distance" else np.ones((len(qi), kk))
                         w /= w.sum(axis=1, keepdims=True)
                         outs[i][:, j] = (w[..., None] * dnj[:, :kk]).sum(axis=1)

@@ -361,25 +361,33 @@ def score(methods: list[Method], benches: dict, S: Settings, done: dict | None =
             entry["vs"] = {s: bootstrap_ratio(runs[s][kind][0], err, sel & runs[s][kind][1], b.group, S.bootstrap,
                                               S.seed) for s in shipped if s != m.name}
             if radius is not None:
-                entry["radius_coverage"] = radius_coverage(err * b.diag[:, None], radius, sel)
+                entry["radius_coverage"], entry["radius_coverage_ci95"] = radius_coverage(
+                    err * b.diag[:, None], radius, sel, b.group, S.bootstrap, S.seed)
             res[m.name]["kinds"][kind] = entry
         log(f"  {m.name}: " + ", ".join(f"{k} {res[m.name]['kinds'][k]['mean_err']:.4f}" for k in benches))
     return res
 
 
-def radius_coverage(err_px, radius, sel) -> dict:
-    """Share of scored keypoints within each radius level, overall and per part."""
-    out = {}
+def radius_coverage(err_px, radius, sel, group=None, draws: int = 0, seed: int = 0):
+    """(share of scored keypoints within each radius level, overall and per part; and with
+    `group` and `draws`, the bootstrap 95 % interval of each share, resampling whole groups
+    (test images) as the ratios' intervals do, else None)."""
+    out, ci = {}, ({} if draws and group is not None else None)
     for li, q in enumerate(W.LEVELS):
-        inside = err_px <= radius[..., li]
-        row = {"all": float(inside[sel].mean()) if sel.any() else float("nan")}
-        for name, cols in (("head", BM.HEAD_KEYPOINTS), ("body", BM.BODY_KEYPOINTS)):
+        inside = (err_px <= radius[..., li]).astype(np.float64)
+        row, row_ci = {}, {}
+        for name, cols in (("all", range(18)), ("head", BM.HEAD_KEYPOINTS), ("body", BM.BODY_KEYPOINTS)):
             m = np.zeros(18, dtype=bool)
             m[list(cols)] = True
             s = sel & m[None, :]
             row[name] = float(inside[s].mean()) if s.any() else float("nan")
+            if ci is not None:
+                row_ci[name] = bootstrap_ratio(inside, np.ones_like(inside), s, group, draws, seed)["ci95"] \
+                    if s.any() else [float("nan"), float("nan")]
         out[f"{q:g}"] = row
-    return out
+        if ci is not None:
+            ci[f"{q:g}"] = row_ci
+    return out, ci
 
 
 def latency(m: Method, bench: BM.Bench, n: int, budget_s: float = 4.0) -> float:
@@ -765,6 +773,7 @@ def headline(doc: dict, name: str | None = None) -> dict:
             out["ratio_to_best_baseline"][k] = {"baseline": b, **doc["results"][b]["kinds"][k]["vs"][name]}
     if "radius_coverage" in ours.get("occluded", {}):
         out["radius_coverage"] = {k: v["radius_coverage"] for k, v in ours.items()}
+        out["radius_coverage_ci95"] = {k: v.get("radius_coverage_ci95") for k, v in ours.items()}
     rd = doc["paper"]["readings"]
     out["paper_protocol_rmse"] = {r: rd[r][P.WHOLE_ROW]["rmse"]["pooled"] for r in rd}
     return out
@@ -878,9 +887,17 @@ def _uncertainty(doc: dict, name: str) -> list[str]:
     L = ["## Uncertainty: how often the radii hold the truth", "",
          "Each imputed keypoint comes with two radii (pixels) that should hold its true position with 50 % and "
          "90 % probability, calibrated on validation persons (split conformal, per keypoint). Measured here on "
-         "the test split (target for the 90 % radius: 0.88–0.92):", ""]
+         "the test split (target for the 90 % radius: 0.88–0.92), with the bootstrap 95 % interval over test "
+         "images where the run gives one:", ""]
     cells = [(q, p) for q in ("0.5", "0.9") for p in ("all", "head", "body")]
-    rows = [[labels[k]] + [_pct(ours[k]["radius_coverage"][q][p]) for q, p in cells] for k in labels]
+
+    def cell(k, q, p):
+        v, ci = ours[k]["radius_coverage"][q][p], (ours[k].get("radius_coverage_ci95") or {}).get(q, {}).get(p)
+        if ci is None or v is None or v != v:
+            return _pct(v)
+        return f"{_pct(v)} [{ci[0] * 100:.1f}, {ci[1] * 100:.1f}]"
+
+    rows = [[labels[k]] + [cell(k, q, p) for q, p in cells] for k in labels]
     return L + [table(["benchmark"] + [f"{q} radius, {p}" for q in ("50 %", "90 %") for p in ("all", "head", "body")],
                       rows), ""]
 

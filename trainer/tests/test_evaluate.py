@@ -132,6 +132,29 @@ def test_frame_knn_variants_at_once_match_each_alone(real_poses):
         B.FrameKNN(fit.xy, fit.obs, mirrored=False).complete_variants(val.xy, obs, [(3, "distance", True)])
 
 
+
+@pytest.mark.parametrize("labelled_share", [0.9, 0.05])
+def test_nearest_labelled_donors_are_those_of_a_full_search(labelled_share):
+    # _Nearest against sorting every labelled donor's distance: the same distances in the same
+    # order (the donors may differ only at equal distances: integer distances make many ties);
+    # at 5 % labelled most queries' candidates hold too few, so the search over every donor runs
+    rng = np.random.default_rng(7)
+    dist = rng.integers(0, 60, (40, 3000)).astype(np.float64)
+    near = B._Nearest(dist, 4 * 6)
+    shorts = 0
+    for trial in range(20):
+        lab = rng.random(3000) < labelled_share
+        has = np.flatnonzero(lab)
+        k = min(6, len(has))
+        nb, dnb = near.labelled(lab, k)
+        assert nb.shape == dnb.shape == (40, k)
+        assert lab[nb].all()
+        np.testing.assert_array_equal(np.take_along_axis(dist, nb, 1), dnb)
+        np.testing.assert_array_equal(dnb, np.sort(dist[:, has], axis=1)[:, :k])
+        assert all(len(set(row)) == k for row in nb)  # k different donors
+        shorts += int((lab[near.cand].sum(1) < k).sum())
+    assert (shorts > 0) == (labelled_share < 0.5)
+
 # ----------------------------------------------------------------------------- statistics
 
 
@@ -149,6 +172,29 @@ def test_bootstrap_ratio_and_interval():
     lo, hi = noisy["ci95"]
     assert lo < noisy["ratio"] < hi and hi - lo > 0.01
 
+
+
+def test_radius_coverage_per_part_with_its_interval_over_groups():
+    # radii that hold the truth exactly where a coin says so: the share is the coin's, per part,
+    # and its interval (whole groups resampled) holds it, narrowing as the groups grow in number
+    rng = np.random.default_rng(1)
+    widths = []
+    for groups in (100, 1600):
+        n = 4 * groups
+        err = rng.gamma(2.0, 5.0, (n, 18))
+        inside = rng.random((n, 18)) < np.where(np.isin(np.arange(18), list(BM.HEAD_KEYPOINTS)), 0.6, 0.9)
+        radius = np.stack([np.where(inside, err, 0.5 * err)] * len(W.LEVELS), axis=-1)  # err <= r where inside
+        sel = rng.random((n, 18)) < 0.5
+        cov, ci = EV.radius_coverage(err, radius, sel, np.repeat(np.arange(groups), 4), 500, 0)
+        for part, cols in (("head", BM.HEAD_KEYPOINTS), ("body", BM.BODY_KEYPOINTS)):
+            m = sel & np.isin(np.arange(18), list(cols))[None]
+            assert cov["0.9"][part] == pytest.approx(inside[m].mean())
+            lo, hi = ci["0.9"][part]
+            assert lo < cov["0.9"][part] < hi
+        assert cov["0.9"]["head"] < 0.7 < 0.85 < cov["0.9"]["body"]
+        widths.append(ci["0.9"]["body"][1] - ci["0.9"]["body"][0])
+    assert widths[1] < 0.5 * widths[0]
+    assert EV.radius_coverage(err, radius, sel)[1] is None  # no groups: no interval
 
 # ----------------------------------------------------------------------------- the paper protocol
 
@@ -302,6 +348,8 @@ def test_evaluate_quick_writes_the_report(subset_file, tmp_path):
                 v = r["kinds"][k]["vs"][row]
                 assert v["ci95"][0] <= v["ratio"] <= v["ci95"][1], (name, k)
     assert "radius_coverage" in ours["occluded"]
+    lo, hi = ours["occluded"]["radius_coverage_ci95"]["0.9"]["all"]
+    assert 0 <= lo <= ours["occluded"]["radius_coverage"]["0.9"]["all"] <= hi <= 1
     if "occluded_box" in ours:  # a model that reads the box: the k-NN gets it too
         boxed = [n for n in names if "box weight" in n]
         assert len(boxed) == 1 and res[boxed[0]]["kinds"]["occluded_box"]["n"] > 0
