@@ -32,6 +32,17 @@ each cell read on the half its factors were not fitted on):
 under every scheme: the test split's cell sits ~1.3 points below what validation predicts (a
 few thousand keypoints of ~1,650 persons; the spread of one such cell), not a bias a
 finer calibration removes. The shipped calibration stays.
+
+Rerun 2026-12-24 on sdr-gain-coco 2.4.0 (the same 48,344 keypoints; 90 % level; head / body):
+
+| scheme | occluded | box given | keypoint | legs | arm | real | outside 88-92 |
+|---|---|---|---|---|---|---|---|
+| per-keypoint | 89.0 / 89.8 | 87.9 / 90.1 | 92.1 / 91.2 | 89.9 | 90.4 | 90.3 / 88.6 | 2 |
+| hidden-count | 89.6 / 89.8 | 88.7 / 90.2 | 92.3 / 90.9 | 90.1 | 89.9 | 90.3 / 88.6 | 1 |
+| kinds-equal | 88.9 / 89.7 | 87.6 / 89.9 | 91.5 / 91.0 | 89.7 | 90.4 | 89.5 / 88.5 | 1 |
+
+The same picture: every scheme leaves cells at the edges, and the body under real patterns
+(87.4 % on the test split, 95 % interval [86.0, 88.7]) is 88.5-88.6 % under all three.
 """
 
 import json
