@@ -299,13 +299,18 @@ class _Nearest:
 
     def __init__(self, dist: np.ndarray, n: int):
         self.dist = dist
+        self.cand, self.d = self.smallest(dist, n)  # n >= the donors: every one, so no query falls short
+
+    @staticmethod
+    def smallest(dist: np.ndarray, n: int):
+        """(column indices, values) of each row's n smallest (all when n >= the columns), sorted."""
         if n < dist.shape[1]:
-            cand = np.argpartition(dist, n - 1, axis=1)[:, :n]
-        else:  # every donor is a candidate: then no query can fall short
-            cand = np.broadcast_to(np.arange(dist.shape[1]), dist.shape)
-        d = np.take_along_axis(dist, cand, 1)
+            cols = np.argpartition(dist, n - 1, axis=1)[:, :n]
+        else:
+            cols = np.broadcast_to(np.arange(dist.shape[1]), dist.shape)
+        d = np.take_along_axis(dist, cols, 1)
         order = np.argsort(d, axis=1, kind="stable")
-        self.cand, self.d = np.take_along_axis(cand, order, 1), np.take_along_axis(d, order, 1)
+        return np.take_along_axis(cols, order, 1), np.take_along_axis(d, order, 1)
 
     def labelled(self, lab: np.ndarray, k: int):
         """([queries, k] donor indices, their distances), nearest first, among the donors with
@@ -316,11 +321,8 @@ class _Nearest:
         short = np.flatnonzero(np.count_nonzero(ok, axis=1) < k)
         if len(short):
             has = np.flatnonzero(lab)
-            dj = self.dist[short][:, has]
-            part = np.argpartition(dj, k - 1, axis=1)[:, :k]
-            ds = np.take_along_axis(dj, part, 1)
-            order = np.argsort(ds, axis=1, kind="stable")
-            nb[short], dnb[short] = has[np.take_along_axis(part, order, 1)], np.take_along_axis(ds, order, 1)
+            cols, dnb[short] = self.smallest(self.dist[short][:, has], k)
+            nb[short] = has[cols]
         return nb, dnb
 
 

@@ -132,7 +132,6 @@ def test_frame_knn_variants_at_once_match_each_alone(real_poses):
         B.FrameKNN(fit.xy, fit.obs, mirrored=False).complete_variants(val.xy, obs, [(3, "distance", True)])
 
 
-
 @pytest.mark.parametrize("labelled_share", [0.9, 0.05])
 def test_nearest_labelled_donors_are_those_of_a_full_search(labelled_share):
     # _Nearest against sorting every labelled donor's distance: the same distances in the same
@@ -155,6 +154,7 @@ def test_nearest_labelled_donors_are_those_of_a_full_search(labelled_share):
         shorts += int((lab[near.cand].sum(1) < k).sum())
     assert (shorts > 0) == (labelled_share < 0.5)
 
+
 # ----------------------------------------------------------------------------- statistics
 
 
@@ -171,7 +171,6 @@ def test_bootstrap_ratio_and_interval():
     noisy = EV.bootstrap_ratio(a * rng.uniform(0.5, 1.3, a.shape), a, sel, group, 500, 0)
     lo, hi = noisy["ci95"]
     assert lo < noisy["ratio"] < hi and hi - lo > 0.01
-
 
 
 def test_radius_coverage_per_part_with_its_interval_over_groups():
@@ -195,6 +194,7 @@ def test_radius_coverage_per_part_with_its_interval_over_groups():
         widths.append(ci["0.9"]["body"][1] - ci["0.9"]["body"][0])
     assert widths[1] < 0.5 * widths[0]
     assert EV.radius_coverage(err, radius, sel)[1] is None  # no groups: no interval
+
 
 # ----------------------------------------------------------------------------- the paper protocol
 
