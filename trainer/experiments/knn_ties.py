@@ -2,20 +2,20 @@
 errors depend on the order in which it meets donors tied at exactly the k-th distance?
 
 FrameKNN takes each hidden keypoint's k nearest donors; with integer pixel coordinates many
-donors can sit at exactly the k-th distance, and which of them are taken is up to the partial
-sort (baselines._Nearest). This script runs the evaluation's k-NN grid (validate.KNN_GRID) on the
-evaluation's validation benchmarks (the same persons, masks and cap) with the training donors in
-their own order and in shuffled ones: the distances are the same, only the ties break
-differently. The spread is what the k-NN's validation scores, and so its choice, carry from the
-ties alone.
+donors can sit at exactly the k-th distance (donors with the same coordinates at the query's
+keypoints: with the neck and both shoulders alone, most donors). This script runs the
+evaluation's k-NN grid (validate.KNN_GRID) on the evaluation's validation benchmarks (the same
+persons, masks and cap) with the training donors in their own order and in shuffled ones: the
+distances are the same, only the order in which the ties are met differs. The spread is what
+the k-NN's validation scores, and so its choice, carry from the ties.
 
     cd trainer && ../.venv/bin/python experiments/knn_ties.py [--orders 3]
 
 About 30 s per order. The test split is not read.
 
-Result (2026-12-24; mean error over the bbox diagonal on the 2,000 validation persons of each
-benchmark; order 0 is the donors' own, as the evaluation runs them, and gives its validation
-scores exactly; in brackets the spread, (max - min) / min):
+Result before the ties were shared (2026-12-24, commit d56b252, which took whichever tied
+donors the partial sort met first; mean error over the bbox diagonal on the 2,000 validation
+persons of each benchmark; order 0 is the donors' own; in brackets the spread, (max - min) / min):
 
 | variant | real occlusions, orders 0 / 1 / 2 | the four synthetic kinds |
 |---|---|---|
@@ -26,11 +26,12 @@ scores exactly; in brackets the spread, (max - min) / min):
 | k 20, distance, mirrored donors | 0.1009 / 0.1011 / 0.1014 (0.47 %) | equal |
 | k 40, distance, mirrored donors | 0.1018 / 0.1018 / 0.1017 (0.10 %) | equal |
 
-The real occlusions' queries can see as few as 3 keypoints, so many donors tie there; the
-synthetic masks leave more keypoints and no ties that move a score. The chosen variant (k 20,
-distance, mirrored donors; lowest mean over the five kinds) stays the chosen one in every
-order. A k-NN that gave the donors tied at the k-th distance equal shares of that place's weight
-would not depend on the order at all; it is not built.
+Now (the same day, later): the donors tied at the k-th distance share the places left equally
+(baselines.tie_weights), and every cell is the same in the three orders (the largest spread
+of any cell 1.4e-16, the rounding of a sum; the script prints it last): real
+occlusions 0.1040, 0.1033, 0.1032, 0.1025, 0.1012, 0.1017 in the rows' order, near the middle
+of each row's three orders before. The chosen variant (k 20, distance, mirrored donors; lowest
+mean over the five kinds) is the same as before.
 """
 
 import sys
@@ -69,6 +70,8 @@ def main() -> int:
             e = np.asarray(scores[v][kind])
             cells.append(" / ".join(f"{x:.4f}" for x in e) + f" ({100 * (e.max() - e.min()) / e.min():.2f} %)")
         print(f"| {B.FrameKNN.variant_name(*v)} | " + " | ".join(cells) + " |")
+    spread = max(np.ptp(e) / np.min(e) for v in grid for e in map(np.asarray, scores[v].values()))
+    print(f"\nlargest spread of any cell: {spread:.1e} (relative)")
     return 0
 
 

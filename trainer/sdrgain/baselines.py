@@ -287,19 +287,30 @@ def batched_loader(series: dict, batch_size: int):
 # hidden keypoints are labelled on most donors, so their k nearest donors that have one are
 # nearly always among these; a query for which they are not searches every donor (_Nearest).
 NEAR_FACTOR = 4
+# Two distances tie when their squares differ by at most this (in the query's normalized units:
+# far above the rounding of the distances' expansion, |a|² + |b|² - 2ab, and far below any
+# difference of poses). Donors with the same coordinates at the query's keypoints tie so.
+TIE_D2 = 1e-12
+
+
+def _tie_bound(dk: np.ndarray) -> np.ndarray:
+    """The largest distance that ties with dk."""
+    return np.sqrt(dk ** 2 + TIE_D2)
 
 
 class _Nearest:
     """The nearest donors of each query (rows of `dist` [queries, donors]) that have a given
-    keypoint labelled. One partial sort of every donor finds each query's `n` nearest, sorted;
-    a keypoint's k nearest donors with it labelled are then the first k labelled ones among
-    those, whenever there are k: each keypoint then costs a pass over n candidates, not over
-    every donor. A query with fewer has its k taken from every donor that has the keypoint.
-    Ties at exactly one distance are taken in an unspecified order (as FrameKNN says)."""
+    keypoint labelled, every donor tied at the k-th distance included (tie_weights then splits
+    that place among them, so the answer does not depend on the donors' order). One partial
+    sort of every donor finds each query's `n` nearest, sorted; a keypoint's nearest donors with
+    it labelled are then the labelled ones among those, whenever those hold k and the k-th's
+    ties end before the last candidate: each keypoint then costs a pass over n candidates, not
+    over every donor. Any other query has its donors taken from every donor that has the keypoint."""
 
     def __init__(self, dist: np.ndarray, n: int):
         self.dist = dist
-        self.cand, self.d = self.smallest(dist, n)  # n >= the donors: every one, so no query falls short
+        self.every = n >= dist.shape[1]  # the candidates are every donor: none lies beyond them
+        self.cand, self.d = self.smallest(dist, n)
 
     @staticmethod
     def smallest(dist: np.ndarray, n: int):
@@ -313,17 +324,52 @@ class _Nearest:
         return np.take_along_axis(cols, order, 1), np.take_along_axis(d, order, 1)
 
     def labelled(self, lab: np.ndarray, k: int):
-        """([queries, k] donor indices, their distances), nearest first, among the donors with
-        `lab` (bool [donors]) true; k at most their number."""
+        """([queries, m] donor indices, their distances, which entries are donors), nearest
+        first: every donor with `lab` (bool [donors]) true whose distance is at most the k-th
+        such distance or ties with it (so m >= k); the rest of a row is padding (distance inf).
+        k at most the donors with `lab`."""
         ok = lab[self.cand]  # [queries, candidates]
-        pos = np.argsort(~ok, axis=1, kind="stable")[:, :k]  # the labelled ones first, in distance order
+        pos = np.argsort(~ok, axis=1, kind="stable")  # the labelled ones first, in distance order
         nb, dnb = np.take_along_axis(self.cand, pos, 1), np.take_along_axis(self.d, pos, 1)
-        short = np.flatnonzero(np.count_nonzero(ok, axis=1) < k)
+        count = np.count_nonzero(ok, axis=1)
+        bound = _tie_bound(dnb[:, k - 1])  # a short row's is not its k-th: it is searched again below
+        valid = (np.arange(nb.shape[1])[None] < count[:, None]) & (dnb <= bound[:, None])
+        short = count < k
+        if not self.every:  # a donor beyond the candidates may still tie with the k-th
+            short |= self.d[:, -1] <= bound
+        short = np.flatnonzero(short)
+        m = int(valid.sum(1).max())
         if len(short):
             has = np.flatnonzero(lab)
-            cols, dnb[short] = self.smallest(self.dist[short][:, has], k)
-            nb[short] = has[cols]
-        return nb, dnb
+            sd = self.dist[short][:, has]
+            dk = np.partition(sd, k - 1, axis=1)[:, k - 1]
+            within = sd <= _tie_bound(dk)[:, None]
+            ms = int(within.sum(1).max())
+            cols, ds = self.smallest(sd, ms)
+            m = max(m, ms)
+            nb, dnb, valid = (np.pad(a, ((0, 0), (0, max(m - a.shape[1], 0))))[:, :m] for a in (nb, dnb, valid))
+            nb[short, :ms], dnb[short, :ms] = has[cols], ds
+            valid[short] = False
+            valid[short, :ms] = np.take_along_axis(within, cols, 1)
+        nb, dnb, valid = nb[:, :m], dnb[:, :m], valid[:, :m]
+        return np.where(valid, nb, 0), np.where(valid, dnb, np.inf), valid
+
+
+def tie_weights(d: np.ndarray, valid: np.ndarray, k: int, weights: str) -> np.ndarray:
+    """[queries, m] each listed donor's weight in the k-NN mean (_Nearest.labelled's rows, nearest
+    first; each row sums to 1). The k places go to the donors nearer than the k-th distance, one
+    each, and the places left are split equally among the donors tied with the k-th; with
+    distance weights a place weighs 1 / distance, the tied ones' the k-th's (their own differ
+    only by rounding)."""
+    dk = d[:, k - 1:k]
+    lo = np.sqrt(np.maximum(dk ** 2 - TIE_D2, 0.0))
+    tied = valid & (d >= lo) & (d <= _tie_bound(dk))
+    nearer = valid & (d < lo)
+    left = k - nearer.sum(1, keepdims=True)
+    w = np.where(nearer, 1.0, np.where(tied, left / np.maximum(tied.sum(1, keepdims=True), 1), 0.0))
+    if weights == "distance":
+        w /= np.where(tied, dk, d) + 1e-6
+    return w / w.sum(axis=1, keepdims=True)
 
 
 class FrameKNN:
@@ -336,8 +382,9 @@ class FrameKNN:
     mean of the k nearest donors that have j labelled, mapped back with the query's frame. So
     donor and query are compared in one frame; donors normalized with their own, larger set of
     keypoints would sit in another. `mirrored` adds every donor mirrored left/right, as the
-    trained models see mirrored poses. Donors at exactly the k-th distance (integer pixel
-    coordinates make such ties) are taken in an unspecified order.
+    trained models see mirrored poses. Donors tied at the k-th distance (integer pixel
+    coordinates make such ties: donors with the same coordinates at O) share the places left
+    equally, so the answer does not depend on the donors' order.
 
     With `boxes` (the donors' person boxes [P, 4]) and `box_weight` > 0, a query that comes with
     its box is compared on the box too: the squared distance gains `box_weight` times that of
@@ -470,15 +517,17 @@ class FrameKNN:
                     n_has = int(np.count_nonzero(lab_j))
                     if n_has == 0:
                         continue
-                    nb, dnb = near.labelled(lab_j, min(k_most, n_has))  # nearest first: any k is a prefix
-                    # the neighbours' keypoint j in the query's frame, as the distance's columns
-                    dnj = (base[j][:, donors[nb]] - origin[:, nb]).transpose(1, 2, 0) / scale[nb][..., None]
-                    for i in mine:
-                        k, weights, _, _ = variants[i]
-                        kk = min(k, n_has)
-                        w = 1.0 / (dnb[:, :kk] + 1e-6) if weights == "distance" else np.ones((len(qi), kk))
-                        w /= w.sum(axis=1, keepdims=True)
-                        outs[i][:, j] = (w[..., None] * dnj[:, :kk]).sum(axis=1)
+                    # nearest first, with the ties of the k_most-th: those of any smaller k too
+                    nb, dnb, valid = near.labelled(lab_j, min(k_most, n_has))
+                    ws = [tie_weights(dnb, valid, min(variants[i][0], n_has), variants[i][1]) for i in mine]
+                    # the neighbours' keypoint j in the query's frame, as the distance's columns,
+                    # one axis at a time ([queries, m]: a tie can list every donor)
+                    at, sc = donors[nb], scale[nb]
+                    for ax in range(2):
+                        v = (base[j][ax][at] - origin[ax][nb]) / sc
+                        v[~valid] = 0.0
+                        for i, w in zip(mine, ws):
+                            outs[i][:, j, ax] = (w * v).sum(axis=1)
             # back to pixels with the query's frame (the same inverse the pipeline uses)
             sub_frame = T.Frame(frame.theta[qi], frame.centre[qi], frame.origin[qi], frame.scale[qi], frame.status[qi])
             for pred, out in zip(preds, outs):

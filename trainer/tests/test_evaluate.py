@@ -134,9 +134,10 @@ def test_frame_knn_variants_at_once_match_each_alone(real_poses):
 
 @pytest.mark.parametrize("labelled_share", [0.9, 0.05])
 def test_nearest_labelled_donors_are_those_of_a_full_search(labelled_share):
-    # _Nearest against sorting every labelled donor's distance: the same distances in the same
-    # order (the donors may differ only at equal distances: integer distances make many ties);
-    # at 5 % labelled most queries' candidates hold too few, so the search over every donor runs
+    # _Nearest against every labelled donor's distance: exactly the donors at most as far as
+    # the k-th nearest (integer distances make many ties, and every tied one is listed), nearest
+    # first; at 5 % labelled most queries' candidates hold too few, so the search over every
+    # donor runs, and at 90 % some ties reach past the candidates
     rng = np.random.default_rng(7)
     dist = rng.integers(0, 60, (40, 3000)).astype(np.float64)
     near = B._Nearest(dist, 4 * 6)
@@ -145,14 +146,55 @@ def test_nearest_labelled_donors_are_those_of_a_full_search(labelled_share):
         lab = rng.random(3000) < labelled_share
         has = np.flatnonzero(lab)
         k = min(6, len(has))
-        nb, dnb = near.labelled(lab, k)
-        assert nb.shape == dnb.shape == (40, k)
-        assert lab[nb].all()
-        np.testing.assert_array_equal(np.take_along_axis(dist, nb, 1), dnb)
-        np.testing.assert_array_equal(dnb, np.sort(dist[:, has], axis=1)[:, :k])
-        assert all(len(set(row)) == k for row in nb)  # k different donors
+        nb, dnb, valid = near.labelled(lab, k)
+        assert nb.shape == dnb.shape == valid.shape and nb.shape[1] >= k
+        kth = np.sort(dist[:, has], axis=1)[:, k - 1]
+        for q in range(40):
+            expect = set(has[dist[q, has] <= kth[q]])
+            assert set(nb[q, valid[q]]) == expect and valid[q].sum() == len(expect)  # each once
+        assert (dnb[:, 1:] >= dnb[:, :-1]).all() and np.isinf(dnb[~valid]).all()
+        np.testing.assert_array_equal(np.take_along_axis(dist, nb, 1)[valid], dnb[valid])
         shorts += int((lab[near.cand].sum(1) < k).sum())
     assert (shorts > 0) == (labelled_share < 0.5)
+
+
+def test_tied_donors_share_the_places_left():
+    d = np.array([[0.1, 0.2, 0.2, 0.2 + 1e-13, 0.5, np.inf], [0.1, 0.1, 0.3, 0.4, np.inf, np.inf],
+                  [2e-8, 3e-8, 5e-7, 0.3, np.inf, np.inf]])  # rounding leaves equal points ~1e-8 apart
+    valid = np.isfinite(d)
+    third = 1 / 3
+    np.testing.assert_allclose(B.tie_weights(d, valid, 2, "uniform"),
+                               [[0.5, 1 / 6, 1 / 6, 1 / 6, 0, 0], [0.5, 0.5, 0, 0, 0, 0], [third] * 3 + [0] * 3])
+    # distance weights: a place weighs 1 / its distance; the tied donors', the k-th's
+    w = B.tie_weights(d, valid, 2, "distance")
+    near, tie = 1 / (0.1 + 1e-6), 1 / 3 / (0.2 + 1e-6)
+    np.testing.assert_allclose(w[0], np.array([near, tie, tie, tie, 0, 0]) / (near + 3 * tie))
+    np.testing.assert_allclose(w[2], [third] * 3 + [0] * 3)
+    for k in (1, 3):
+        np.testing.assert_allclose(B.tie_weights(d, valid, k, "distance").sum(1), 1)
+    np.testing.assert_allclose(B.tie_weights(d, valid, 4, "uniform")[0], [0.25] * 4 + [0, 0])
+
+
+def test_frame_knn_does_not_depend_on_the_donors_order(real_poses):
+    # every donor twice: the copy agrees with it at the queries' observed keypoints (shifted by
+    # whole pixels: the same coordinates in the query's frame, so the two tie exactly) and not
+    # at the hidden ones; with k odd a tie falls on the k-th place, and which of a pair it took
+    # used to depend on the order
+    fit = real_poses.subset(np.arange(0, len(real_poses), 2))
+    val = real_poses.subset(np.arange(1, len(real_poses), 2))
+    hidden = [4, 7, 10, 13]
+    copy = fit.xy + np.array([7.0, -3.0])
+    copy[:, hidden] += np.random.default_rng(5).normal(0, 15, (len(fit), len(hidden), 2))
+    xy, lab = np.concatenate([fit.xy, copy]), np.concatenate([fit.obs, fit.obs])
+    obs = val.obs.copy()
+    obs[:, hidden] = False
+    order = np.random.default_rng(6).permutation(len(xy))
+    for k, weights in ((3, "distance"), (5, "uniform")):
+        out, done = B.FrameKNN(xy, lab, k=k, weights=weights).complete(val.xy, obs)
+        out2, done2 = B.FrameKNN(xy[order], lab[order], k=k, weights=weights).complete(val.xy, obs)
+        np.testing.assert_array_equal(done, done2)
+        assert done[:, hidden].mean() > 0.9
+        np.testing.assert_allclose(out2[done], out[done], rtol=0, atol=1e-6)
 
 
 # ----------------------------------------------------------------------------- statistics
