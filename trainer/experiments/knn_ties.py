@@ -3,7 +3,7 @@ errors depend on the order in which it meets donors tied at exactly the k-th dis
 
 FrameKNN takes each hidden keypoint's k nearest donors; with integer pixel coordinates many
 donors can sit at exactly the k-th distance (donors with the same coordinates at the query's
-keypoints: with the neck and both shoulders alone, most donors). This script runs the
+keypoints in its frame: with the neck and both shoulders alone, most donors). This script runs the
 evaluation's k-NN grid (validate.KNN_GRID) on the evaluation's validation benchmarks (the same
 persons, masks and cap) with the training donors in their own order and in shuffled ones: the
 distances are the same, only the order in which the ties are met differs. The spread is what

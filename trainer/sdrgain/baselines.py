@@ -287,15 +287,23 @@ def batched_loader(series: dict, batch_size: int):
 # hidden keypoints are labelled on most donors, so their k nearest donors that have one are
 # nearly always among these; a query for which they are not searches every donor (_Nearest).
 NEAR_FACTOR = 4
+# The most entries (rows x donors) of one block of _Nearest's search over every donor: a tie can
+# take in most donors, and each block's arrays are [rows, donors in the tie].
+FULL_BLOCK = 1 << 21
 # Two distances tie when their squares differ by at most this (in the query's normalized units:
 # far above the rounding of the distances' expansion, |a|² + |b|² - 2ab, and far below any
-# difference of poses). Donors with the same coordinates at the query's keypoints tie so.
+# difference of poses). Donors with the same coordinates in the query's frame tie so.
 TIE_D2 = 1e-12
 
 
 def _tie_bound(dk: np.ndarray) -> np.ndarray:
     """The largest distance that ties with dk."""
     return np.sqrt(dk ** 2 + TIE_D2)
+
+
+def _padded(rows, nb, d, valid):
+    """One block of _Nearest.labelled: padding entries get index 0 and distance inf."""
+    return rows, np.where(valid, nb, 0), np.where(valid, d, np.inf), valid
 
 
 class _Nearest:
@@ -324,10 +332,11 @@ class _Nearest:
         return np.take_along_axis(cols, order, 1), np.take_along_axis(d, order, 1)
 
     def labelled(self, lab: np.ndarray, k: int):
-        """([queries, m] donor indices, their distances, which entries are donors), nearest
-        first: every donor with `lab` (bool [donors]) true whose distance is at most the k-th
-        such distance or ties with it (so m >= k); the rest of a row is padding (distance inf).
-        k at most the donors with `lab`."""
+        """Every donor with `lab` (bool [donors]) true whose distance is at most the k-th such
+        distance or ties with it, nearest first. Yields blocks of query rows, one at a time:
+        (rows, [len(rows), m] donor indices, their distances, which entries are donors), m >= k,
+        the rest of a row padding (index 0, distance inf); the rows searched over every donor
+        come in blocks of at most FULL_BLOCK entries. k at most the donors with `lab`."""
         ok = lab[self.cand]  # [queries, candidates]
         pos = np.argsort(~ok, axis=1, kind="stable")  # the labelled ones first, in distance order
         nb, dnb = np.take_along_axis(self.cand, pos, 1), np.take_along_axis(self.d, pos, 1)
@@ -337,22 +346,20 @@ class _Nearest:
         short = count < k
         if not self.every:  # a donor beyond the candidates may still tie with the k-th
             short |= self.d[:, -1] <= bound
+        served = np.flatnonzero(~short)
+        if len(served):
+            m = int(valid[served].sum(1).max())
+            yield _padded(served, nb[served, :m], dnb[served, :m], valid[served, :m])
         short = np.flatnonzero(short)
-        m = int(valid.sum(1).max())
         if len(short):
             has = np.flatnonzero(lab)
-            sd = self.dist[short][:, has]
-            dk = np.partition(sd, k - 1, axis=1)[:, k - 1]
-            within = sd <= _tie_bound(dk)[:, None]
-            ms = int(within.sum(1).max())
-            cols, ds = self.smallest(sd, ms)
-            m = max(m, ms)
-            nb, dnb, valid = (np.pad(a, ((0, 0), (0, max(m - a.shape[1], 0))))[:, :m] for a in (nb, dnb, valid))
-            nb[short, :ms], dnb[short, :ms] = has[cols], ds
-            valid[short] = False
-            valid[short, :ms] = np.take_along_axis(within, cols, 1)
-        nb, dnb, valid = nb[:, :m], dnb[:, :m], valid[:, :m]
-        return np.where(valid, nb, 0), np.where(valid, dnb, np.inf), valid
+            step = max(1, FULL_BLOCK // len(has))
+            for rows in np.array_split(short, -(-len(short) // step)):
+                sd = self.dist[rows][:, has]
+                dk = np.partition(sd, k - 1, axis=1)[:, k - 1]
+                within = sd <= _tie_bound(dk)[:, None]
+                cols, ds = self.smallest(sd, int(within.sum(1).max()))
+                yield _padded(rows, has[cols], ds, np.take_along_axis(within, cols, 1))
 
 
 def tie_weights(d: np.ndarray, valid: np.ndarray, k: int, weights: str) -> np.ndarray:
@@ -383,8 +390,8 @@ class FrameKNN:
     donor and query are compared in one frame; donors normalized with their own, larger set of
     keypoints would sit in another. `mirrored` adds every donor mirrored left/right, as the
     trained models see mirrored poses. Donors tied at the k-th distance (integer pixel
-    coordinates make such ties: donors with the same coordinates at O) share the places left
-    equally, so the answer does not depend on the donors' order.
+    coordinates make such ties: donors with the same coordinates at O in the query's frame)
+    share the places left equally, so the answer does not depend on the donors' order.
 
     With `boxes` (the donors' person boxes [P, 4]) and `box_weight` > 0, a query that comes with
     its box is compared on the box too: the squared distance gains `box_weight` times that of
@@ -518,16 +525,16 @@ class FrameKNN:
                     if n_has == 0:
                         continue
                     # nearest first, with the ties of the k_most-th: those of any smaller k too
-                    nb, dnb, valid = near.labelled(lab_j, min(k_most, n_has))
-                    ws = [tie_weights(dnb, valid, min(variants[i][0], n_has), variants[i][1]) for i in mine]
-                    # the neighbours' keypoint j in the query's frame, as the distance's columns,
-                    # one axis at a time ([queries, m]: a tie can list every donor)
-                    at, sc = donors[nb], scale[nb]
-                    for ax in range(2):
-                        v = (base[j][ax][at] - origin[ax][nb]) / sc
-                        v[~valid] = 0.0
-                        for i, w in zip(mine, ws):
-                            outs[i][:, j, ax] = (w * v).sum(axis=1)
+                    for rows, nb, dnb, valid in near.labelled(lab_j, min(k_most, n_has)):
+                        ws = [tie_weights(dnb, valid, min(variants[i][0], n_has), variants[i][1]) for i in mine]
+                        # the neighbours' keypoint j in the query's frame, as the distance's
+                        # columns, one axis at a time ([rows, m]: a tie can list most donors)
+                        at, sc = donors[nb], scale[nb]
+                        for ax in range(2):
+                            v = (base[j][ax][at] - origin[ax][nb]) / sc
+                            v[~valid] = 0.0
+                            for i, w in zip(mine, ws):
+                                outs[i][rows, j, ax] = (w * v).sum(axis=1)
             # back to pixels with the query's frame (the same inverse the pipeline uses)
             sub_frame = T.Frame(frame.theta[qi], frame.centre[qi], frame.origin[qi], frame.scale[qi], frame.status[qi])
             for pred, out in zip(preds, outs):

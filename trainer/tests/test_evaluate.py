@@ -133,29 +133,46 @@ def test_frame_knn_variants_at_once_match_each_alone(real_poses):
 
 
 @pytest.mark.parametrize("labelled_share", [0.9, 0.05])
-def test_nearest_labelled_donors_are_those_of_a_full_search(labelled_share):
+@pytest.mark.parametrize("values", [60, 200])
+def test_nearest_labelled_donors_are_those_of_a_full_search(labelled_share, values, monkeypatch):
     # _Nearest against every labelled donor's distance: exactly the donors at most as far as
     # the k-th nearest (integer distances make many ties, and every tied one is listed), nearest
-    # first; at 5 % labelled most queries' candidates hold too few, so the search over every
-    # donor runs, and at 90 % some ties reach past the candidates
+    # first. With 60 values about 50 donors share each, more than the 24 candidates, so every
+    # row is searched again over every donor (in blocks: made small here); with 200 most rows at
+    # 90 % labelled are served from their candidates, ties included, and at 5 % most hold too few
+    monkeypatch.setattr(B, "FULL_BLOCK", 3000 * 7)
     rng = np.random.default_rng(7)
-    dist = rng.integers(0, 60, (40, 3000)).astype(np.float64)
+    dist = rng.integers(0, values, (40, 3000)).astype(np.float64)
     near = B._Nearest(dist, 4 * 6)
-    shorts = 0
+    served = searched = tied_served = blocks = 0
     for trial in range(20):
         lab = rng.random(3000) < labelled_share
         has = np.flatnonzero(lab)
         k = min(6, len(has))
-        nb, dnb, valid = near.labelled(lab, k)
-        assert nb.shape == dnb.shape == valid.shape and nb.shape[1] >= k
         kth = np.sort(dist[:, has], axis=1)[:, k - 1]
-        for q in range(40):
+        listed = {}
+        for rows, nb, dnb, valid in near.labelled(lab, k):
+            assert nb.shape == dnb.shape == valid.shape == (len(rows), nb.shape[1]) and nb.shape[1] >= k
+            assert (dnb[:, 1:] >= dnb[:, :-1]).all() and np.isinf(dnb[~valid]).all()
+            np.testing.assert_array_equal(np.take_along_axis(dist[rows], nb, 1)[valid], dnb[valid])
+            for r, q in enumerate(rows):
+                assert q not in listed
+                listed[q] = nb[r, valid[r]]
+            blocks += 1
+        assert sorted(listed) == list(range(40))
+        for q, got in listed.items():
             expect = set(has[dist[q, has] <= kth[q]])
-            assert set(nb[q, valid[q]]) == expect and valid[q].sum() == len(expect)  # each once
-        assert (dnb[:, 1:] >= dnb[:, :-1]).all() and np.isinf(dnb[~valid]).all()
-        np.testing.assert_array_equal(np.take_along_axis(dist, nb, 1)[valid], dnb[valid])
-        shorts += int((lab[near.cand].sum(1) < k).sum())
-    assert (shorts > 0) == (labelled_share < 0.5)
+            assert set(got) == expect and len(got) == len(expect)  # each once
+        full = (lab[near.cand].sum(1) < k) | (near.d[:, -1] <= kth)
+        searched += int(full.sum())
+        served += int((~full).sum())
+        tied_served += int((~full & (np.array([len(listed[q]) for q in range(40)]) > k)).sum())
+    if values == 60:  # the search over every donor, in several blocks where many are labelled
+        assert served == 0 and (blocks > 20 * 2) == (labelled_share > 0.5)
+    elif labelled_share > 0.5:
+        assert served > 0 and tied_served > 0
+    else:
+        assert searched > served
 
 
 def test_tied_donors_share_the_places_left():
