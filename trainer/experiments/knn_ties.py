@@ -64,14 +64,15 @@ def main() -> int:
         print(f"order {order} done", file=sys.stderr, flush=True)
     print("| variant | " + " | ".join(BM.LABEL[k] for k in benches) + " |")
     print("|---" * (len(benches) + 1) + "|")
+    spreads = []
     for v in grid:
         cells = []
         for kind in benches:
             e = np.asarray(scores[v][kind])
-            cells.append(" / ".join(f"{x:.4f}" for x in e) + f" ({100 * (e.max() - e.min()) / e.min():.2f} %)")
+            spreads.append((e.max() - e.min()) / e.min())
+            cells.append(" / ".join(f"{x:.4f}" for x in e) + f" ({100 * spreads[-1]:.2f} %)")
         print(f"| {B.FrameKNN.variant_name(*v)} | " + " | ".join(cells) + " |")
-    spread = max(np.ptp(e) / np.min(e) for v in grid for e in map(np.asarray, scores[v].values()))
-    print(f"\nlargest spread of any cell: {spread:.1e} (relative)")
+    print(f"\nlargest spread of any cell: {max(spreads):.1e} (relative)")
     return 0
 
 
