@@ -903,7 +903,7 @@ impl Core {
         let np = specs.len();
         let mut tally = Tally::new(&loaded.names);
         let mut poses = Vec::with_capacity(req.poses.len());
-        let mut statuses: Vec<(Status, u64)> = Vec::with_capacity(np);
+        let mut statuses: Vec<(Status, u64, u64)> = Vec::with_capacity(np);
         let levels = loaded.radius_levels.as_ref().map_or(0, |l| l.len());
         for (i, pose) in req.poses.iter().enumerate() {
             let c = &prepared.canonical[i];
@@ -915,7 +915,7 @@ impl Core {
             for (p, spec) in specs.iter().enumerate() {
                 let frame = &prepared.frames[i * np + p];
                 let row = prepared.rows[i * np + p];
-                let mut filled = 0u64;
+                let (mut filled, mut left) = (0u64, 0u64);
                 if row != u32::MAX {
                     let (d, w) = (spec.d(), spec.out_width());
                     let start = row as usize * w;
@@ -927,20 +927,26 @@ impl Core {
                     };
                     let (point, radius) = slice.split_at(d);
                     let before = imputed.iter().filter(|f| **f).count();
-                    transforms::inverse_into(c, spec, frame, point, &mut completed, &mut imputed);
+                    let merged = transforms::Merged {
+                        completed: &mut completed,
+                        imputed: &mut imputed,
+                        radii: &mut radii,
+                    };
+                    left = transforms::inverse_into(c, spec, frame, point, radius, merged);
                     filled = (imputed.iter().filter(|f| **f).count() - before) as u64;
-                    let missing = spec.indices.iter().filter(|&&k| !c.observed[k]).count();
-                    if filled != missing as u64 {
-                        // Answering `imputed` with keypoints left unfilled would be a lie.
-                        return Err(Error::Internal(format!(
-                            "the {} model gave a non-finite output for pose {i}",
-                            spec.name
-                        )));
+                    if left > 0 {
+                        // CONTRACT 6: those keypoints stay missing; the rest of the request
+                        // is answered. A model that does this is defective: say so loudly.
+                        tracing::warn!(
+                            part = spec.name,
+                            pose = i,
+                            keypoints = left,
+                            "the model gave a non-finite output; those keypoints stay missing"
+                        );
                     }
-                    transforms::radii_into(spec, frame, &imputed, radius, &mut radii);
                 }
                 parts.push((spec.name, frame.status));
-                statuses.push((frame.status, filled));
+                statuses.push((frame.status, filled, left));
             }
             let (keypoints, flags) =
                 layout::from_openpose18(req.layout, &pose.keypoints, &completed, &imputed);
@@ -1003,6 +1009,17 @@ pub const PROBE_POSE: [[f64; 3]; OP18_LEN] = [
 /// draws it): the box of the self-check's probe.
 pub const PROBE_BOX: [f64; 4] = [105.0, 325.0, 200.0, 625.0];
 
+/// The missing-keypoint threshold's rule: a finite number in [0, 1e6].
+pub fn check_min_confidence(mc: f64) -> Result<(), Error> {
+    if mc.is_finite() && (0.0..=MAX_COORDINATE).contains(&mc) {
+        return Ok(());
+    }
+    Err(Error::invalid(
+        "min_confidence",
+        format!("must be a finite number in [0, 1e6], got {mc}"),
+    ))
+}
+
 /// Checks every rule a request must meet; the error names the field and the rule.
 pub fn validate(req: &CompleteRequest, max_poses: usize) -> Result<(), Error> {
     if req.poses.is_empty() {
@@ -1017,13 +1034,7 @@ pub fn validate(req: &CompleteRequest, max_poses: usize) -> Result<(), Error> {
             ),
         ));
     }
-    let mc = req.min_confidence;
-    if !(mc.is_finite() && (0.0..=MAX_COORDINATE).contains(&mc)) {
-        return Err(Error::invalid(
-            "min_confidence",
-            format!("must be a finite number in [0, 1e6], got {mc}"),
-        ));
-    }
+    check_min_confidence(req.min_confidence)?;
     let want = req.layout.len();
     for (i, pose) in req.poses.iter().enumerate() {
         if pose.keypoints.len() != want {

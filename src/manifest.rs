@@ -723,14 +723,15 @@ mod tests {
             let out = vec![1.0f32; part.spec.d()];
             let mut completed = [[0.0; 2]; 18];
             let mut imputed = [false; 18];
-            crate::transforms::inverse_into(
-                &pose,
-                &part.spec,
-                &f.frame,
-                &out,
-                &mut completed,
-                &mut imputed,
-            );
+            let radius = vec![1.0f32; part.spec.out_width() - part.spec.d()];
+            let merged = crate::transforms::Merged {
+                completed: &mut completed,
+                imputed: &mut imputed,
+                radii: &mut [None; 18],
+            };
+            let left =
+                crate::transforms::inverse_into(&pose, &part.spec, &f.frame, &out, &radius, merged);
+            assert_eq!(left, 0);
             assert!(imputed.iter().any(|f| *f));
             assert!(completed.iter().flatten().all(|x| x.is_finite()));
         }

@@ -64,6 +64,8 @@ pub struct Metrics {
     parts: IntCounterVec,
     /// Keypoints imputed, by part.
     keypoints_imputed: IntCounterVec,
+    /// Missing keypoints left missing because the model's answer was not finite, by part.
+    keypoints_not_finite: IntCounterVec,
     /// Jobs dropped because their caller went away before inference.
     pub cancelled: IntCounter,
     /// Jobs run on the receiving thread (nothing else admitted) instead of an inference thread.
@@ -171,7 +173,7 @@ impl Metrics {
                 "poses_total",
                 "Poses answered, by outcome: imputed (at least one keypoint filled, every part \
                  completed), unchanged (nothing missing), incomplete (a part could not be \
-                 completed).",
+                 completed, or a keypoint's model output was not finite).",
                 &["outcome"],
             ),
         );
@@ -188,6 +190,15 @@ impl Metrics {
             counter(
                 "keypoints_imputed_total",
                 "Keypoints filled in by the model, by part.",
+                &["part"],
+            ),
+        );
+        let keypoints_not_finite = reg(
+            &registry,
+            counter(
+                "keypoints_not_finite_total",
+                "Missing keypoints left missing because the model's output for them (position \
+                 or radius) was not finite, by part: a defective model.",
                 &["part"],
             ),
         );
@@ -271,6 +282,7 @@ impl Metrics {
             poses,
             parts,
             keypoints_imputed,
+            keypoints_not_finite,
             cancelled,
             inline_jobs,
             keep_warm_runs,
@@ -363,6 +375,11 @@ impl Metrics {
                     .with_label_values(&[part.name])
                     .inc_by(part.imputed);
             }
+            if part.not_finite > 0 {
+                self.keypoints_not_finite
+                    .with_label_values(&[part.name])
+                    .inc_by(part.not_finite);
+            }
         }
         for (outcome, n) in ["imputed", "unchanged", "incomplete"]
             .iter()
@@ -408,6 +425,8 @@ pub struct PartTally {
     pub statuses: [u64; 4],
     /// Keypoints imputed.
     pub imputed: u64,
+    /// Missing keypoints left missing because the model's output was not finite.
+    pub not_finite: u64,
 }
 
 impl Tally {
@@ -420,22 +439,26 @@ impl Tally {
                     name,
                     statuses: [0; 4],
                     imputed: 0,
+                    not_finite: 0,
                 })
                 .collect(),
             poses: [0; 3],
         }
     }
 
-    /// Adds one pose: per part (status, keypoints imputed).
-    pub fn add_pose(&mut self, parts: impl Iterator<Item = (Status, u64)>) {
+    /// Adds one pose: per part (status, keypoints imputed, keypoints left missing because
+    /// the model's output was not finite).
+    pub fn add_pose(&mut self, parts: impl Iterator<Item = (Status, u64, u64)>) {
         let mut any_imputed = false;
         let mut incomplete = false;
-        for (tally, (status, imputed)) in self.parts.iter_mut().zip(parts) {
+        for (tally, (status, imputed, not_finite)) in self.parts.iter_mut().zip(parts) {
             let i = Status::ALL.iter().position(|s| *s == status).unwrap_or(0);
             tally.statuses[i] += 1;
             tally.imputed += imputed;
+            tally.not_finite += not_finite;
             any_imputed |= imputed > 0;
-            incomplete |= matches!(status, Status::TooFewObserved | Status::Degenerate);
+            incomplete |=
+                matches!(status, Status::TooFewObserved | Status::Degenerate) || not_finite > 0;
         }
         let outcome = if incomplete {
             2
@@ -498,17 +521,21 @@ mod tests {
             .record(Duration::from_micros(30), "ok");
         m.stage(Stage::Inference, Duration::from_micros(7));
         let mut t = Tally::new(&["head", "body"]);
-        t.add_pose([(Status::Imputed, 2), (Status::Complete, 0)].into_iter());
+        t.add_pose([(Status::Imputed, 2, 0), (Status::Complete, 0, 0)].into_iter());
+        // A pose whose head had one keypoint without a finite answer is incomplete.
+        t.add_pose([(Status::Imputed, 1, 1), (Status::Complete, 0, 0)].into_iter());
         m.tally(&t);
         let text = m.render();
         for needle in [
             "sdr_gain_request_duration_seconds_bucket{route=\"/v1/complete\",transport=\"http\",le=\"0.00005\"} 1",
             "sdr_gain_requests_total{outcome=\"ok\",route=\"/v1/complete\",transport=\"http\"} 1",
             "sdr_gain_stage_duration_seconds_count{stage=\"inference\"} 1",
-            "sdr_gain_keypoints_imputed_total{part=\"head\"} 2",
+            "sdr_gain_keypoints_imputed_total{part=\"head\"} 3",
+            "sdr_gain_keypoints_not_finite_total{part=\"head\"} 1",
             "sdr_gain_poses_total{outcome=\"imputed\"} 1",
+            "sdr_gain_poses_total{outcome=\"incomplete\"} 1",
             "sdr_gain_build_info{model=\"m\",model_version=\"1\",provider=\"cpu\"",
-            "sdr_gain_parts_total{part=\"body\",status=\"complete\"} 1",
+            "sdr_gain_parts_total{part=\"body\",status=\"complete\"} 2",
         ] {
             assert!(text.contains(needle), "missing {needle}\n{text}");
         }

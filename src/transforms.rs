@@ -300,68 +300,69 @@ pub const MAX_LEVELS: usize = 4;
 /// The pixel radii of one imputed keypoint, one per level of [`PartSpec::radius_levels`].
 pub type Radii = [f64; MAX_LEVELS];
 
-/// Radii (pixels) of every imputed keypoint of a part with a `radius` output (CONTRACT 6):
-/// `radius[l·n + j] · k`. Keypoints that are not imputed, or whose radius is not a finite
-/// positive number, are left as they are (the caller starts from "none").
-pub fn radii_into(
-    spec: &PartSpec,
-    frame: &Frame,
-    imputed: &[bool; OP18_LEN],
-    model_radius: &[f32],
-    radii: &mut [Option<Radii>; OP18_LEN],
-) {
-    let n = spec.n();
-    let levels = spec.radius_levels.len();
-    if levels == 0 || frame.status != Status::Imputed {
-        return;
-    }
-    'keypoints: for (j, &idx) in spec.indices.iter().enumerate() {
-        if !imputed[idx] {
-            continue;
-        }
-        let mut r = [0.0; MAX_LEVELS];
-        for (l, slot) in r.iter_mut().enumerate().take(levels) {
-            let v = f64::from(model_radius[l * n + j]) * frame.scale;
-            if !(v.is_finite() && v >= 0.0) {
-                continue 'keypoints;
-            }
-            *slot = v;
-        }
-        radii[idx] = Some(r);
-    }
+/// Where the model's outputs for one part of one pose go: the pose's positions, flags and
+/// radii, all in OpenPose-18 order (the caller starts from "nothing imputed").
+pub struct Merged<'a> {
+    /// Pixel position of every keypoint the model filled.
+    pub completed: &'a mut [[f64; 2]; OP18_LEN],
+    /// True where the model filled the keypoint.
+    pub imputed: &'a mut [bool; OP18_LEN],
+    /// The radii of every filled keypoint, for a part with a `radius` output.
+    pub radii: &'a mut [Option<Radii>; OP18_LEN],
 }
 
 /// Inverse and merge (CONTRACT 6) for a part with status `Imputed`: every missing keypoint of
-/// the part gets the model's position in `completed` and its flag set in `imputed`. Observed
-/// keypoints are not touched (the caller copies them from the request).
+/// the part gets the model's position and, for a part with a `radius` output
+/// (`model_radius`, L·n entries), its radii in pixels, `radius[l·n + j] · k`. A keypoint whose
+/// position or any radius is not a finite number (or whose radius is negative) stays missing:
+/// the model cannot stand behind it. Returns how many did. Observed keypoints are not touched
+/// (the caller copies them from the request).
 pub fn inverse_into(
     pose: &CanonicalPose,
     spec: &PartSpec,
     frame: &Frame,
     model_output: &[f32],
-    completed: &mut [[f64; 2]; OP18_LEN],
-    imputed: &mut [bool; OP18_LEN],
-) {
+    model_radius: &[f32],
+    out: Merged<'_>,
+) -> u64 {
     if frame.status != Status::Imputed {
-        return;
+        return 0;
     }
     let n = spec.n();
+    let levels = spec.radius_levels.len();
     let (sin, cos) = frame.theta.sin_cos();
     let k = frame.scale;
-    for (j, &idx) in spec.indices.iter().enumerate() {
+    let mut left = 0;
+    'keypoints: for (j, &idx) in spec.indices.iter().enumerate() {
         if pose.observed[idx] {
             continue;
         }
         let (ox, oy) = (model_output[j], model_output[n + j]);
         if !(ox.is_finite() && oy.is_finite()) {
-            // Not a value the model can honestly stand behind: leave the keypoint missing.
+            left += 1;
             continue;
+        }
+        let mut r = [0.0; MAX_LEVELS];
+        for (l, slot) in r.iter_mut().enumerate().take(levels) {
+            // A radius the output lacks is as unusable as a non-finite one.
+            let v = model_radius
+                .get(l * n + j)
+                .map_or(f64::NAN, |&r| f64::from(r) * k);
+            if !(v.is_finite() && v >= 0.0) {
+                left += 1;
+                continue 'keypoints;
+            }
+            *slot = v;
         }
         let xr = f64::from(ox) * k + frame.origin[0];
         let yr = f64::from(oy) * k + frame.origin[1];
-        completed[idx] = unrotate([xr, yr], cos, sin, frame.centre);
-        imputed[idx] = true;
+        out.completed[idx] = unrotate([xr, yr], cos, sin, frame.centre);
+        out.imputed[idx] = true;
+        if levels > 0 {
+            out.radii[idx] = Some(r);
+        }
     }
+    left
 }
 
 /// Maps a normalized vector back to image pixels for every keypoint of the part (the
@@ -437,6 +438,17 @@ mod tests {
             p.observed[i] = true;
         }
         p
+    }
+
+    /// The neck, shoulders and hips observed; the rest missing.
+    fn torso() -> CanonicalPose {
+        pose_from(&[
+            (1, 100.0, 50.0),
+            (2, 80.0, 52.0),
+            (5, 121.0, 47.0),
+            (8, 90.0, 150.0),
+            (11, 110.0, 151.0),
+        ])
     }
 
     #[test]
@@ -517,13 +529,7 @@ mod tests {
     #[test]
     fn inverse_of_forward_recovers_observed() {
         let body = &contract_parts()[1];
-        let p = pose_from(&[
-            (1, 100.0, 50.0),
-            (2, 80.0, 52.0),
-            (5, 121.0, 47.0),
-            (8, 90.0, 150.0),
-            (11, 110.0, 151.0),
-        ]);
+        let p = torso();
         let f = forward(&p, body);
         assert_eq!(f.frame.status, Status::Imputed);
         let back = inverse_all(body, &f.frame, f.normalized());
@@ -533,6 +539,48 @@ mod tests {
                 assert!((back[j][1] - p.xy[idx][1]).abs() < 1e-9);
             }
         }
+    }
+
+    #[test]
+    fn a_keypoint_without_a_finite_answer_stays_missing() {
+        let spec = whole_pose_part();
+        let (n, d) = (spec.n(), spec.d());
+        let p = torso();
+        let f = forward(&p, &spec);
+        assert_eq!(f.frame.status, Status::Imputed);
+        let merge = |point: &[f32], radius: &[f32]| {
+            let (mut completed, mut imputed, mut radii) =
+                ([[0.0; 2]; OP18_LEN], [false; OP18_LEN], [None; OP18_LEN]);
+            let merged = Merged {
+                completed: &mut completed,
+                imputed: &mut imputed,
+                radii: &mut radii,
+            };
+            let left = inverse_into(&p, &spec, &f.frame, point, radius, merged);
+            (left, completed, imputed, radii)
+        };
+        let mut point = vec![0.5f32; d];
+        let mut radius = vec![0.1f32; 2 * n];
+        point[n] = f32::NAN; // nose: y not finite
+        point[3] = f32::INFINITY; // r_elbow: x not finite
+        radius[n + 4] = f32::NAN; // r_wrist: its 90 % radius not finite
+        radius[6] = -0.1; // l_elbow: a negative 50 % radius
+        let (left, completed, imputed, radii) = merge(&point, &radius);
+        assert_eq!(left, 4);
+        for k in 0..OP18_LEN {
+            let answered = !p.observed[k] && ![0, 3, 4, 6].contains(&k);
+            assert_eq!(imputed[k], answered, "keypoint {k}");
+            assert_eq!(radii[k].is_some(), answered, "keypoint {k}");
+            if !answered {
+                assert_eq!(completed[k], [0.0, 0.0], "keypoint {k} untouched");
+            }
+        }
+        let r = radii[7].expect("l_wrist answered");
+        assert!(r[0] == f64::from(0.1f32) * f.frame.scale && r[0] == r[1]);
+        // Too few radii for the declared levels: nothing is answered.
+        let (left, _, imputed, _) = merge(&point, &[]);
+        assert_eq!(left, p.observed.iter().filter(|o| !**o).count() as u64);
+        assert!(!imputed.iter().any(|i| *i));
     }
 
     #[test]

@@ -179,6 +179,69 @@ fn the_box_row_reaches_the_model_and_without_a_box_it_is_zeros() {
 }
 
 #[test]
+fn a_keypoint_without_a_finite_model_output_stays_missing_and_the_rest_is_answered() {
+    let dir = write_box_model(
+        "box-nan",
+        &BoxModel {
+            rotate: false,
+            sqrt_shift: true,
+            ..BoxModel::default()
+        },
+    );
+    let metrics = Metrics::new();
+    let core = Core::new(
+        load_model_from(dir.clone()),
+        CoreConfig::default(),
+        metrics.clone(),
+    )
+    .expect("the model is finite on the warm-up rows, so it loads");
+    // A box from the image's corner lies before the pose's origin: sqrt of a negative number.
+    let before_origin = [0.0, 0.0, 205.0, 630.0];
+    // A box inside the observed keypoints' frame: finite.
+    let inside = [101.5, 350.0, 205.0, 630.0];
+    let resp = core
+        .complete_blocking(&request(vec![
+            pose(&LEGS, Some(inside)),
+            pose(&LEGS, Some(before_origin)),
+            pose(&LEGS, None),
+        ]))
+        .expect("one pose without a finite answer does not fail the request");
+    for (i, want) in [(0, true), (1, false), (2, true)] {
+        let p = &resp.poses[i];
+        let got: Vec<usize> = imputed(p).into_iter().map(|(j, _)| j).collect();
+        assert_eq!(got, if want { LEGS.to_vec() } else { vec![] }, "pose {i}");
+        assert!(
+            imputed(p)
+                .iter()
+                .all(|(_, xy)| xy.iter().all(|v| v.is_finite())),
+            "pose {i}: {:?}",
+            p.keypoints
+        );
+        // the part went through the model either way
+        assert_eq!(p.parts.0[0].1.as_str(), "imputed", "pose {i}");
+    }
+    // the pose left unanswered is exactly as sent: its legs missing, the rest untouched
+    for (j, k) in resp.poses[1].keypoints.iter().enumerate() {
+        assert_eq!(
+            *k,
+            (!LEGS.contains(&j)).then_some(PERSON18[j]),
+            "keypoint {j}"
+        );
+    }
+    let text = metrics.render();
+    for needle in [
+        "sdr_gain_keypoints_not_finite_total{part=\"pose\"} 4",
+        "sdr_gain_keypoints_imputed_total{part=\"pose\"} 8",
+        "sdr_gain_poses_total{outcome=\"incomplete\"} 1",
+        "sdr_gain_poses_total{outcome=\"imputed\"} 2",
+    ] {
+        assert!(text.contains(needle), "missing {needle}");
+    }
+    drop(core);
+    std::fs::remove_dir_all(dir).ok();
+}
+
+#[test]
 fn packed_jobs_keep_each_its_own_box() {
     let dir = write_box_model("box-packed", &BoxModel::default());
     // no inline runs and a wait window: concurrent requests are packed into one batch

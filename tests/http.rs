@@ -368,6 +368,19 @@ async fn openpose_documents_are_completed_in_place() {
     let (status, v) = post(&server.url("/v1/openpose?layout=coco18"), &doc).await;
     assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY);
     assert!(error_of(&v).1.contains("unknown layout"), "{v}");
+    // A misspelt parameter would leave the threshold at 0: refused, and named.
+    let (status, v) = post(&server.url("/v1/openpose?min_confidance=0.3"), &doc).await;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY);
+    let msg = error_of(&v).1;
+    assert!(
+        msg.starts_with("query:") && msg.contains("min_confidance"),
+        "{msg}"
+    );
+    // The settings are checked whether or not the frame has people.
+    for q in ["min_confidence=-5", "min_confidence=nan", "layout=coco18"] {
+        let (status, v) = post(&server.url(&format!("/v1/openpose?{q}")), &empty).await;
+        assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{q}: {v}");
+    }
     let (status, _) = post(&server.url("/v1/openpose"), &json!({"version": 1})).await;
     assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY);
     server.stop().await.unwrap();

@@ -320,9 +320,18 @@ pub fn check_pipeline(
             }
 
             if status == Status::Imputed {
-                let out: Vec<f32> = (0..f.d).map(|e| model(p, e)).collect();
+                let out: Vec<f32> = (0..spec.out_width()).map(|e| model(p, e)).collect();
+                let (out, radius) = out.split_at(f.d);
+                let levels = spec.radius_levels.len();
                 let (before_xy, before_flags) = (completed, imputed);
-                transforms::inverse_into(&c, spec, &f.frame, &out, &mut completed, &mut imputed);
+                let mut radii = [None; OP18_LEN];
+                let merged = transforms::Merged {
+                    completed: &mut completed,
+                    imputed: &mut imputed,
+                    radii: &mut radii,
+                };
+                let left = transforms::inverse_into(&c, spec, &f.frame, out, radius, merged);
+                let mut unanswerable = 0;
                 for i in 0..OP18_LEN {
                     let target = spec.indices.contains(&i) && !c.observed[i];
                     if !target {
@@ -339,14 +348,28 @@ pub fn check_pipeline(
                     if c.observed[kp] {
                         continue;
                     }
-                    let finite = out[j].is_finite() && out[n + j].is_finite();
+                    // CONTRACT 6: filled iff its position and every radius are finite (a
+                    // radius also not negative); the rest stay missing and are counted.
+                    let k = f.frame.scale;
+                    let finite = out[j].is_finite()
+                        && out[n + j].is_finite()
+                        && (0..levels).all(|l| {
+                            let r = f64::from(radius[l * n + j]) * k;
+                            r.is_finite() && r >= 0.0
+                        });
+                    unanswerable += u64::from(!finite);
                     assert_eq!(imputed[kp], finite, "{} filled iff finite", OPENPOSE18[kp]);
+                    assert_eq!(
+                        radii[kp].is_some(),
+                        finite && levels > 0,
+                        "{} radii iff filled",
+                        OPENPOSE18[kp]
+                    );
                     if valid && finite {
                         let [x, y] = completed[kp];
                         assert!(x.is_finite() && y.is_finite(), "imputed {:?}", [x, y]);
                         // Forward of the imputed point gives the model's output back.
                         let [xr, yr] = transforms::rotate([x, y], cos, sin, f.frame.centre);
-                        let k = f.frame.scale;
                         let (u, v) = ((xr - f.frame.origin[0]) / k, (yr - f.frame.origin[1]) / k);
                         // rounding of x = u·k + origin (rotated about the centre) is relative
                         // to the magnitudes involved, which can dwarf a tiny scale k
@@ -368,6 +391,7 @@ pub fn check_pipeline(
                         );
                     }
                 }
+                assert_eq!(left, unanswerable, "{}: keypoints left missing", spec.name);
             }
             parts.push((spec.name, status));
         }

@@ -157,6 +157,11 @@ fn fp32_data(data: &Value, at: &str) -> Result<Vec<f32>, Error> {
         match v {
             Value::Array(items) => items.iter().try_for_each(|i| walk(i, out, at)),
             Value::Number(n) => match n.as_f64() {
+                // Past f32::MAX the FP32 tensor would hold inf: name the value sent instead.
+                Some(f) if f.abs() > f64::from(f32::MAX) => Err(Error::invalid(
+                    format!("{at}[{}]", out.len()),
+                    format!("must fit in FP32 (at most 3.4e38 in magnitude), got {f}"),
+                )),
                 Some(f) => {
                     out.push(f as f32);
                     Ok(())
@@ -388,5 +393,17 @@ mod tests {
                 .starts_with("inputs[0].data[1]: must be a number"),
             "{e}"
         );
+        // Past FP32's range the value sent is named, not the inf it would become.
+        let body = br#"{"inputs": [{"name": "KEYPOINTS", "datatype": "FP32", "shape": [2],
+            "data": [1, -1e39]}]}"#;
+        let e = parse_request(body, None).unwrap_err().to_string();
+        assert!(
+            e.starts_with("inputs[0].data[1]: must fit in FP32")
+                && e.contains("-1000000000000000000000000000000000000000"),
+            "{e}"
+        );
+        let body = br#"{"inputs": [{"name": "KEYPOINTS", "datatype": "FP32", "shape": [1],
+            "data": [3.4e38]}]}"#;
+        assert!(parse_request(body, None).is_ok());
     }
 }

@@ -13,8 +13,10 @@ use crate::{
     layout::{Keypoint, Layout},
 };
 
-/// Query of `POST /v1/openpose`.
+/// Query of `POST /v1/openpose`. An unknown parameter is refused: a misspelt
+/// `min_confidence` would otherwise silently leave the threshold at 0.
 #[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct OpenPoseQuery {
     /// Layout of `pose_keypoints_2d` (default openpose18; OpenPose's default model is body25).
     layout: Option<String>,
@@ -24,7 +26,7 @@ pub struct OpenPoseQuery {
 
 impl OpenPoseQuery {
     /// The layout and the missing-keypoint threshold asked for (openpose18 and 0 when not
-    /// given).
+    /// given), checked here so that a frame without people is refused the same settings.
     pub fn settings(&self) -> Result<(Layout, f64), Error> {
         let layout = match self.layout.as_deref() {
             None | Some("") => Layout::Openpose18,
@@ -41,6 +43,7 @@ impl OpenPoseQuery {
                 Error::invalid("min_confidence", format!("must be a number, got {s:?}"))
             })?,
         };
+        crate::core::check_min_confidence(min_confidence)?;
         Ok((layout, min_confidence))
     }
 }

@@ -153,6 +153,10 @@ pub struct BoxModel {
     pub manifest_box: bool,
     /// Whether the part is rotated about the shoulders (else the image's axes).
     pub rotate: bool,
+    /// `imputed = values · mask + sqrt(box · W)`: not a number wherever the box corner lies
+    /// before the part's origin (a negative normalized coordinate), finite on the server's
+    /// warm-up rows (their corners are positive).
+    pub sqrt_shift: bool,
 }
 
 impl Default for BoxModel {
@@ -164,6 +168,7 @@ impl Default for BoxModel {
             file_box_width: 5,
             manifest_box: true,
             rotate: true,
+            sqrt_shift: false,
         }
     }
 }
@@ -190,12 +195,20 @@ fn onnx_bytes(m: &BoxModel) -> Vec<u8> {
             // x_min' (row 0) to the x entries, y_min' (row 1) to the y entries
             w[usize::from(j >= D / 2) * D + j] = 1.0;
         }
+        let mut nodes = vec![
+            node("Mul", &["values", "mask"], "masked"),
+            node("MatMul", &["box", "W"], "shift"),
+        ];
+        if m.sqrt_shift {
+            nodes.push(node("Sqrt", &["shift"], "root"));
+        }
+        nodes.push(node(
+            "Add",
+            &["masked", if m.sqrt_shift { "root" } else { "shift" }],
+            "imputed",
+        ));
         (
-            vec![
-                node("Mul", &["values", "mask"], "masked"),
-                node("MatMul", &["box", "W"], "shift"),
-                node("Add", &["masked", "shift"], "imputed"),
-            ],
+            nodes,
             vec![TensorProto {
                 dims: vec![width as i64, D as i64],
                 data_type: FLOAT,
