@@ -787,18 +787,7 @@ impl Core {
         // Admission before preprocessing: under overload, a request that cannot be admitted
         // is refused before its transforms are computed (the reservation itself is made at
         // submission, below, for the poses that need the model).
-        // A pose with every keypoint observed never needs the model, so it counts for nothing
-        // here; the rest are an upper bound of the poses submitted below.
-        let may_need_model = req
-            .poses
-            .iter()
-            .filter(|p| {
-                !p.keypoints
-                    .iter()
-                    .all(|k| layout::is_observed(k, req.min_confidence))
-            })
-            .count();
-        loaded.batcher().check_room(may_need_model)?;
+        loaded.batcher().check_room(may_need_model(req))?;
         let prepared = Self::preprocess_on(loaded, req);
         self.inner
             .metrics
@@ -1009,6 +998,24 @@ pub const PROBE_POSE: [[f64; 3]; OP18_LEN] = [
 /// draws it): the box of the self-check's probe.
 pub const PROBE_BOX: [f64; 4] = [105.0, 325.0, 200.0, 625.0];
 
+/// How many poses of a request may need the model: an upper bound of what it submits, known
+/// before preprocessing (the admission check). A pose whose modelled keypoints (the layout's
+/// OpenPose-18 ones; BODY_25's mid-hip and feet only pass through) are all observed never
+/// does.
+fn may_need_model(req: &CompleteRequest) -> usize {
+    let source = req.layout.source();
+    req.poses
+        .iter()
+        .filter(|p| {
+            !source.iter().flatten().all(|&s| {
+                p.keypoints
+                    .get(s)
+                    .is_some_and(|k| layout::is_observed(k, req.min_confidence))
+            })
+        })
+        .count()
+}
+
 /// The missing-keypoint threshold's rule: a finite number in [0, 1e6].
 pub fn check_min_confidence(mc: f64) -> Result<(), Error> {
     if mc.is_finite() && (0.0..=MAX_COORDINATE).contains(&mc) {
@@ -1123,6 +1130,43 @@ mod tests {
             .map(|i| format!("[{}, {}, 0.9]", 10 + i, 20 + i))
             .collect();
         format!("{{\"keypoints\": [{}]}}", kps.join(","))
+    }
+
+    #[test]
+    fn only_poses_missing_a_modelled_keypoint_count_for_admission() {
+        let full = |n: usize| -> Vec<Keypoint> {
+            (0..n).map(|i| Some([10.0 + i as f64, 20.0, 0.9])).collect()
+        };
+        let req = |layout, poses: Vec<Vec<Keypoint>>| CompleteRequest {
+            layout,
+            min_confidence: 0.1,
+            poses: poses
+                .into_iter()
+                .map(|keypoints| Pose {
+                    keypoints,
+                    bbox: None,
+                })
+                .collect(),
+        };
+        // BODY_25: mid-hip (8) and the feet (19-24) pass through; r_knee (10) is modelled.
+        let mut feet = full(25);
+        for k in [8, 19, 20, 21, 22, 23, 24] {
+            feet[k] = None;
+        }
+        let mut knee = full(25);
+        knee[10] = Some([1.0, 2.0, 0.1]); // at the threshold: missing
+        let r = req(Layout::Body25, vec![full(25), feet.clone(), knee, feet]);
+        assert_eq!(may_need_model(&r), 1);
+        // COCO-17 has no neck to miss; any missing keypoint counts.
+        let mut ear = full(17);
+        ear[3] = None;
+        assert_eq!(may_need_model(&req(Layout::Coco17, vec![full(17), ear])), 1);
+        let mut nose = full(18);
+        nose[0] = None;
+        assert_eq!(
+            may_need_model(&req(Layout::Openpose18, vec![nose, full(18)])),
+            1
+        );
     }
 
     #[test]

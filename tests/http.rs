@@ -376,6 +376,21 @@ async fn openpose_documents_are_completed_in_place() {
         msg.starts_with("query:") && msg.contains("min_confidance"),
         "{msg}"
     );
+    // A document that names `people` twice is refused, not completed for the last alone.
+    let twice = format!(r#"{{"people": [], "people": {}}}"#, doc["people"]);
+    let (status, v) = post_raw(
+        &server.url("/v1/openpose"),
+        Some("application/json"),
+        twice.into_bytes(),
+    )
+    .await;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{v}");
+    assert!(
+        error_of(&v)
+            .1
+            .contains(r#"the key "people" is given more than once"#),
+        "{v}"
+    );
     // The settings are checked whether or not the frame has people.
     for q in ["min_confidence=-5", "min_confidence=nan", "layout=coco18"] {
         let (status, v) = post(&server.url(&format!("/v1/openpose?{q}")), &empty).await;

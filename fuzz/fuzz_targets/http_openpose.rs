@@ -1,4 +1,5 @@
-//! `POST /v1/openpose`: raw body bytes → `json::parse_json` (a JSON value) →
+//! `POST /v1/openpose`: raw body bytes → `json::parse_json` (a `json::Document`: a JSON value, each
+//! key of an object once) →
 //! `http::openpose::openpose_request` for each layout → `core::validate` → the core's
 //! pipeline with a stand-in model → `http::openpose::merge_openpose`.
 //!
@@ -12,7 +13,7 @@ use sdr_gain::{
     core,
     error::Error,
     http::openpose::{merge_openpose, openpose_request},
-    json::parse_json,
+    json::{Document, parse_json},
     layout::Layout,
 };
 use sdr_gain_fuzz::{FakeModel, MAX_POSES, check_pipeline, response, shipped_specs};
@@ -27,7 +28,7 @@ fn rejected(e: &Error) {
 
 fuzz_target!(|data: &[u8]| {
     let doc: Value = match parse_json(data) {
-        Ok(doc) => doc,
+        Ok(Document(doc)) => doc,
         Err(e) => return rejected(&e),
     };
     for layout in Layout::ALL {

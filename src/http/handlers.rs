@@ -19,7 +19,11 @@ use super::{
     AppState, Outcome, fail, fail_for, json, openapi,
     openpose::{OpenPoseQuery, complete_openpose},
 };
-use crate::{core::CompleteRequest, error::Error, json::parse_json};
+use crate::{
+    core::CompleteRequest,
+    error::Error,
+    json::{Document, parse_json},
+};
 
 /// Accepts `application/json` (or `application/*+json`), with charset utf-8 if any.
 fn check_json_content_type(headers: &HeaderMap) -> Result<(), Error> {
@@ -86,7 +90,7 @@ pub(super) async fn openpose(
         let (layout, min_confidence) = q.settings()?;
         check_json_content_type(&headers)?;
         let bytes = body(raw, state.max_body_bytes)?;
-        let mut doc: Value = parse_json(&bytes)?;
+        let Document(mut doc) = parse_json(&bytes)?;
         complete_openpose(&state.core, &mut doc, layout, min_confidence).await?;
         Ok::<Value, Error>(doc)
     }

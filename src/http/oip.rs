@@ -18,7 +18,7 @@ use serde_json::{Map, Value, json};
 use super::{AppState, Outcome, fail_oip, handlers::body, json};
 use crate::{
     error::Error,
-    json::parse_json,
+    json::{parse_json, unique_keys},
     oip::{
         self, InferAnswer, InferRequest, Param,
         tensor::{InputData, InputTensor, OutputData},
@@ -101,8 +101,8 @@ struct RestRequest {
     /// Echoed in the answer.
     #[serde(default)]
     id: String,
-    /// Request parameters.
-    #[serde(default)]
+    /// Request parameters (each named once: the last of two `layout`s is not silently it).
+    #[serde(default, deserialize_with = "unique_keys")]
     parameters: Map<String, Value>,
     /// Input tensors.
     inputs: Vec<RestInput>,
