@@ -6,8 +6,8 @@
 
 use std::{
     sync::{
-        Arc, RwLock,
-        atomic::{AtomicBool, AtomicUsize, Ordering},
+        Arc, OnceLock, RwLock,
+        atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering},
     },
     time::{Duration, Instant},
 };
@@ -613,7 +613,7 @@ impl Core {
                 Some(Admitted::Done(reply)) => Self::unwrap_reply(Ok(reply))?,
                 Some(Admitted::Queued(rx)) => Self::unwrap_reply(rx.blocking_recv())?,
             };
-            self.postprocess(&req, &prepared, &outputs)
+            Self::answer(&req, &prepared, &outputs).map(|(answer, _)| answer)
         })()
         .map_err(|e| refuse(e.to_string()))?;
         for (pose, (sent, m)) in answer.poses.iter().zip(req.poses.iter().zip(&missing)) {
@@ -622,6 +622,12 @@ impl Core {
                     (Some(s), Some(g)) if s == g => {}
                     (None, Some(g)) if g.iter().all(|v| v.is_finite()) => {}
                     (None, None) if !m.contains(&k) => {}
+                    (None, None) => {
+                        return Err(refuse(format!(
+                            "no usable output (not finite, or a negative radius) for keypoint \
+                             {k} of the probe missing {m:?}"
+                        )));
+                    }
                     _ => {
                         return Err(refuse(format!(
                             "keypoint {k} of the probe missing {m:?}: sent {sent:?}, got {got:?}"
@@ -879,7 +885,7 @@ impl Core {
 
     /// Postprocessing stage: the inverse transforms of the model outputs (per part, manifest
     /// order, in the rows of `prepared`), the merge with the observed keypoints and the layout
-    /// conversion back.
+    /// conversion back; recorded in the metrics.
     pub fn postprocess(
         &self,
         req: &CompleteRequest,
@@ -887,6 +893,25 @@ impl Core {
         outputs: &[Vec<f32>],
     ) -> Result<CompleteResponse, Error> {
         let started = Instant::now();
+        let (response, tally) = Self::answer(req, prepared, outputs)?;
+        let unusable: u64 = tally.parts.iter().map(|p| p.unusable).sum();
+        if unusable > 0 {
+            warn_unusable(&response.model, unusable);
+        }
+        self.inner.metrics.tally(&tally);
+        self.inner
+            .metrics
+            .stage(Stage::Postprocess, started.elapsed());
+        Ok(response)
+    }
+
+    /// [`Core::postprocess`]'s answer and its tally, recorded nowhere (the reload self-check's
+    /// probe is not served work).
+    fn answer(
+        req: &CompleteRequest,
+        prepared: &Prepared,
+        outputs: &[Vec<f32>],
+    ) -> Result<(CompleteResponse, Tally), Error> {
         let loaded = &prepared.loaded;
         let specs = &loaded.specs;
         let np = specs.len();
@@ -921,18 +946,10 @@ impl Core {
                         imputed: &mut imputed,
                         radii: &mut radii,
                     };
+                    // CONTRACT 6: keypoints without a usable output stay missing; the rest of
+                    // the request is answered.
                     left = transforms::inverse_into(c, spec, frame, point, radius, merged);
                     filled = (imputed.iter().filter(|f| **f).count() - before) as u64;
-                    if left > 0 {
-                        // CONTRACT 6: those keypoints stay missing; the rest of the request
-                        // is answered. A model that does this is defective: say so loudly.
-                        tracing::warn!(
-                            part = spec.name,
-                            pose = i,
-                            keypoints = left,
-                            "the model gave a non-finite output; those keypoints stay missing"
-                        );
-                    }
                 }
                 parts.push((spec.name, frame.status));
                 statuses.push((frame.status, filled, left));
@@ -958,16 +975,37 @@ impl Core {
                 radius,
             });
         }
-        self.inner.metrics.tally(&tally);
-        self.inner
-            .metrics
-            .stage(Stage::Postprocess, started.elapsed());
-        Ok(CompleteResponse {
+        let response = CompleteResponse {
             model: loaded.model_id.clone(),
             layout: req.layout,
             radius_levels: loaded.radius_levels.clone(),
             poses,
-        })
+        };
+        Ok((response, tally))
+    }
+}
+
+/// Says that a model gave unusable outputs (a defective model), at most once every 10 s: one
+/// that does it for every pose would otherwise log a line per pose at full rate. The metric
+/// counts every keypoint.
+fn warn_unusable(model: &str, keypoints: u64) {
+    static START: OnceLock<Instant> = OnceLock::new();
+    /// When it last warned, in ms since `START`; `u64::MAX`: never.
+    static LAST_MS: AtomicU64 = AtomicU64::new(u64::MAX);
+    let now = START.get_or_init(Instant::now).elapsed().as_millis() as u64;
+    let last = LAST_MS.load(Ordering::Relaxed);
+    if (last == u64::MAX || now.saturating_sub(last) >= 10_000)
+        && LAST_MS
+            .compare_exchange(last, now, Ordering::Relaxed, Ordering::Relaxed)
+            .is_ok()
+    {
+        tracing::warn!(
+            model,
+            keypoints,
+            "the model gave unusable outputs (not finite, or a negative radius) for keypoints of \
+             this request: they stay missing (sdr_gain_model_outputs_unusable_total counts \
+             every one; this warning comes at most every 10 s)"
+        );
     }
 }
 

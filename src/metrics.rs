@@ -64,8 +64,9 @@ pub struct Metrics {
     parts: IntCounterVec,
     /// Keypoints imputed, by part.
     keypoints_imputed: IntCounterVec,
-    /// Missing keypoints left missing because the model's answer was not finite, by part.
-    keypoints_not_finite: IntCounterVec,
+    /// Missing keypoints left missing because the model's output for them was unusable, by
+    /// part.
+    model_outputs_unusable: IntCounterVec,
     /// Jobs dropped because their caller went away before inference.
     pub cancelled: IntCounter,
     /// Jobs run on the receiving thread (nothing else admitted) instead of an inference thread.
@@ -173,7 +174,7 @@ impl Metrics {
                 "poses_total",
                 "Poses answered, by outcome: imputed (at least one keypoint filled, every part \
                  completed), unchanged (nothing missing), incomplete (a part could not be \
-                 completed, or a keypoint's model output was not finite).",
+                 completed, or a keypoint's model output was unusable).",
                 &["outcome"],
             ),
         );
@@ -193,12 +194,13 @@ impl Metrics {
                 &["part"],
             ),
         );
-        let keypoints_not_finite = reg(
+        let model_outputs_unusable = reg(
             &registry,
             counter(
-                "keypoints_not_finite_total",
-                "Missing keypoints left missing because the model's output for them (position \
-                 or radius) was not finite, by part: a defective model.",
+                "model_outputs_unusable_total",
+                "Missing keypoints left missing because the model's output for them was \
+                 unusable (a position or radius not finite, or a radius negative), by part: a \
+                 defective model.",
                 &["part"],
             ),
         );
@@ -282,7 +284,7 @@ impl Metrics {
             poses,
             parts,
             keypoints_imputed,
-            keypoints_not_finite,
+            model_outputs_unusable,
             cancelled,
             inline_jobs,
             keep_warm_runs,
@@ -312,6 +314,7 @@ impl Metrics {
         for part in parts {
             self.batch_size.with_label_values(&[part]);
             self.keypoints_imputed.with_label_values(&[part]);
+            self.model_outputs_unusable.with_label_values(&[part]);
             for status in Status::ALL {
                 self.parts.with_label_values(&[part, status.as_str()]);
             }
@@ -375,10 +378,10 @@ impl Metrics {
                     .with_label_values(&[part.name])
                     .inc_by(part.imputed);
             }
-            if part.not_finite > 0 {
-                self.keypoints_not_finite
+            if part.unusable > 0 {
+                self.model_outputs_unusable
                     .with_label_values(&[part.name])
-                    .inc_by(part.not_finite);
+                    .inc_by(part.unusable);
             }
         }
         for (outcome, n) in ["imputed", "unchanged", "incomplete"]
@@ -425,8 +428,8 @@ pub struct PartTally {
     pub statuses: [u64; 4],
     /// Keypoints imputed.
     pub imputed: u64,
-    /// Missing keypoints left missing because the model's output was not finite.
-    pub not_finite: u64,
+    /// Missing keypoints left missing because the model's output for them was unusable.
+    pub unusable: u64,
 }
 
 impl Tally {
@@ -439,7 +442,7 @@ impl Tally {
                     name,
                     statuses: [0; 4],
                     imputed: 0,
-                    not_finite: 0,
+                    unusable: 0,
                 })
                 .collect(),
             poses: [0; 3],
@@ -447,18 +450,18 @@ impl Tally {
     }
 
     /// Adds one pose: per part (status, keypoints imputed, keypoints left missing because
-    /// the model's output was not finite).
+    /// the model's output for them was unusable).
     pub fn add_pose(&mut self, parts: impl Iterator<Item = (Status, u64, u64)>) {
         let mut any_imputed = false;
         let mut incomplete = false;
-        for (tally, (status, imputed, not_finite)) in self.parts.iter_mut().zip(parts) {
+        for (tally, (status, imputed, unusable)) in self.parts.iter_mut().zip(parts) {
             let i = Status::ALL.iter().position(|s| *s == status).unwrap_or(0);
             tally.statuses[i] += 1;
             tally.imputed += imputed;
-            tally.not_finite += not_finite;
+            tally.unusable += unusable;
             any_imputed |= imputed > 0;
             incomplete |=
-                matches!(status, Status::TooFewObserved | Status::Degenerate) || not_finite > 0;
+                matches!(status, Status::TooFewObserved | Status::Degenerate) || unusable > 0;
         }
         let outcome = if incomplete {
             2
@@ -531,7 +534,7 @@ mod tests {
             "sdr_gain_requests_total{outcome=\"ok\",route=\"/v1/complete\",transport=\"http\"} 1",
             "sdr_gain_stage_duration_seconds_count{stage=\"inference\"} 1",
             "sdr_gain_keypoints_imputed_total{part=\"head\"} 3",
-            "sdr_gain_keypoints_not_finite_total{part=\"head\"} 1",
+            "sdr_gain_model_outputs_unusable_total{part=\"head\"} 1",
             "sdr_gain_poses_total{outcome=\"imputed\"} 1",
             "sdr_gain_poses_total{outcome=\"incomplete\"} 1",
             "sdr_gain_build_info{model=\"m\",model_version=\"1\",provider=\"cpu\"",

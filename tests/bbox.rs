@@ -228,9 +228,16 @@ fn a_keypoint_without_a_finite_model_output_stays_missing_and_the_rest_is_answer
             "keypoint {j}"
         );
     }
+    // The reload self-check's probe with its box meets the same NaN: the model is refused,
+    // naming why, and the probe counts in no served metric.
+    let e = core
+        .reload(load_model_from(dir.clone()))
+        .expect_err("refused by the self-check")
+        .to_string();
+    assert!(e.contains("no usable output"), "{e}");
     let text = metrics.render();
     for needle in [
-        "sdr_gain_keypoints_not_finite_total{part=\"pose\"} 4",
+        "sdr_gain_model_outputs_unusable_total{part=\"pose\"} 4",
         "sdr_gain_keypoints_imputed_total{part=\"pose\"} 8",
         "sdr_gain_poses_total{outcome=\"incomplete\"} 1",
         "sdr_gain_poses_total{outcome=\"imputed\"} 2",

@@ -101,7 +101,8 @@ struct RestRequest {
     /// Echoed in the answer.
     #[serde(default)]
     id: String,
-    /// Request parameters (each named once: the last of two `layout`s is not silently it).
+    /// Request parameters. Every parameters map names each key once: of two `layout`s (or an
+    /// input's two `binary_data_size`s) the last is not silently the one.
     #[serde(default, deserialize_with = "unique_keys")]
     parameters: Map<String, Value>,
     /// Input tensors.
@@ -117,7 +118,7 @@ struct RestInput {
     name: String,
     datatype: String,
     shape: Vec<i64>,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "unique_keys")]
     parameters: Map<String, Value>,
     /// Flat or nested, row-major; absent when the tensor is binary.
     #[serde(default)]
@@ -128,7 +129,7 @@ struct RestInput {
 #[derive(Debug, Deserialize)]
 struct RestOutput {
     name: String,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "unique_keys")]
     parameters: Map<String, Value>,
 }
 
@@ -157,10 +158,10 @@ fn fp32_data(data: &Value, at: &str) -> Result<Vec<f32>, Error> {
         match v {
             Value::Array(items) => items.iter().try_for_each(|i| walk(i, out, at)),
             Value::Number(n) => match n.as_f64() {
-                // Past f32::MAX the FP32 tensor would hold inf: name the value sent instead.
-                Some(f) if f.abs() > f64::from(f32::MAX) => Err(Error::invalid(
+                // Where the FP32 tensor would hold inf: name the value sent instead.
+                Some(f) if (f as f32).is_infinite() => Err(Error::invalid(
                     format!("{at}[{}]", out.len()),
-                    format!("must fit in FP32 (at most 3.4e38 in magnitude), got {f}"),
+                    format!("must fit in FP32 (at most 3.4e38 in magnitude), got {f:e}"),
                 )),
                 Some(f) => {
                     out.push(f as f32);
@@ -353,6 +354,46 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_parameter_named_twice_is_refused() {
+        let input = |params: &str| {
+            format!(
+                r#"{{"name": "KEYPOINTS", "datatype": "FP32", "shape": [1, 1, 3], "data": [1, 2, 3]{params}}}"#
+            )
+        };
+        for (body, at) in [
+            (
+                format!(
+                    r#"{{"parameters": {{"layout": "coco17", "layout": "body25"}}, "inputs": [{}]}}"#,
+                    input("")
+                ),
+                "parameters",
+            ),
+            (
+                format!(
+                    r#"{{"inputs": [{}]}}"#,
+                    input(r#", "parameters": {"binary_data_size": 12, "binary_data_size": 4}"#)
+                ),
+                "inputs[0].parameters",
+            ),
+            (
+                format!(
+                    r#"{{"inputs": [{}], "outputs": [{{"name": "IMPUTED", "parameters": {{"binary_data": true, "binary_data": false}}}}]}}"#,
+                    input("")
+                ),
+                "outputs[0].parameters",
+            ),
+        ] {
+            let e = parse_request(body.as_bytes(), None)
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.starts_with(&format!("{at}: the key")) && e.contains("more than once"),
+                "{e}"
+            );
+        }
+    }
+
+    #[test]
     fn json_and_binary_requests() {
         let body = br#"{"id": "7", "parameters": {"layout": "coco17", "min_confidence": 0.5},
             "inputs": [{"name": "KEYPOINTS", "datatype": "FP32", "shape": [1, 1, 3],
@@ -398,12 +439,12 @@ mod tests {
             "data": [1, -1e39]}]}"#;
         let e = parse_request(body, None).unwrap_err().to_string();
         assert!(
-            e.starts_with("inputs[0].data[1]: must fit in FP32")
-                && e.contains("-1000000000000000000000000000000000000000"),
+            e.starts_with("inputs[0].data[1]: must fit in FP32") && e.ends_with("got -1e39"),
             "{e}"
         );
-        let body = br#"{"inputs": [{"name": "KEYPOINTS", "datatype": "FP32", "shape": [1],
-            "data": [3.4e38]}]}"#;
+        // f32::MAX as printed rounds to f32::MAX, not inf
+        let body = br#"{"inputs": [{"name": "KEYPOINTS", "datatype": "FP32", "shape": [2],
+            "data": [3.4e38, 3.4028235e38]}]}"#;
         assert!(parse_request(body, None).is_ok());
     }
 }
