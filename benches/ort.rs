@@ -90,34 +90,34 @@ fn bound(r: Run) -> Run {
 }
 
 fn plan() -> Vec<Cell> {
-    let part = |f, w, rows| run(f, &[("values", w, rows), ("mask", w, rows)]);
-    // the default model takes the person box too (zeros: no box, CONTRACT section 5)
-    let pose = |f, rows| {
+    // CONTRACT section 5: one `features` input, values·mask and mask (2d), then the box
+    let part = |f, d: usize, rows| run(f, &[("features", 2 * d, rows)]);
+    let pose = |f, rows| run(f, &[("features", 2 * 36 + 5, rows)]);
+    // the same graph with the inputs and outputs of manifest schema 2 (scripts/ort_variants.py)
+    let apart = |rows| {
         run(
-            f,
+            "pose-apart.onnx",
             &[("values", 36, rows), ("mask", 36, rows), ("box", 5, rows)],
         )
     };
     let one_graph = |head, body| {
         run(
             "paper-one-graph.onnx",
-            &[
-                ("head.values", 10, head),
-                ("head.mask", 10, head),
-                ("body.values", 26, body),
-                ("body.mask", 26, body),
-            ],
+            &[("head.features", 20, head), ("body.features", 52, body)],
         )
     };
     let cell = |label, runs| Cell { label, runs };
     vec![
         cell(
             "floor: one Mul node, 1 row",
-            vec![part("floor.onnx", 10, 1)],
+            vec![run("floor.onnx", &[("values", 10, 1), ("mask", 10, 1)])],
         ),
         cell(
             "floor, inputs and outputs pre-bound",
-            vec![bound(part("floor.onnx", 10, 1))],
+            vec![bound(run(
+                "floor.onnx",
+                &[("values", 10, 1), ("mask", 10, 1)],
+            ))],
         ),
         cell("paper head alone, 1 row", vec![part("head.onnx", 10, 1)]),
         cell(
@@ -144,6 +144,11 @@ fn plan() -> Vec<Cell> {
             "default pose.onnx, pre-bound",
             vec![bound(pose("pose.onnx", 1))],
         ),
+        cell("default, inputs apart (schema 2), 1 row", vec![apart(1)]),
+        cell(
+            "default, inputs apart (schema 2), pre-bound",
+            vec![bound(apart(1))],
+        ),
         cell(
             "default pose-int8.onnx, 1 row",
             vec![pose("pose-int8.onnx", 1)],
@@ -154,6 +159,10 @@ fn plan() -> Vec<Cell> {
             vec![bound(pose("pose.onnx", 8))],
         ),
         cell("default pose.onnx, 512 rows", vec![pose("pose.onnx", 512)]),
+        cell(
+            "default, inputs apart (schema 2), 512 rows",
+            vec![apart(512)],
+        ),
         cell(
             "default pose-int8.onnx, 512 rows",
             vec![pose("pose-int8.onnx", 512)],
@@ -269,11 +278,21 @@ fn load(env: &ort::environment::Environment, dir: &Path, cell: Cell) -> Loaded {
                 .inputs
                 .into_iter()
                 .map(|i| {
-                    // alternate observed and hidden entries, as real inputs do; no box
+                    // alternate observed and hidden entries, as real inputs do; no box. A
+                    // `features` row is values·mask, mask (d each), then the box (width odd)
+                    let d = (i.width - if i.width.is_multiple_of(2) { 0 } else { 5 }) / 2;
+                    let observed = |e: usize| e.is_multiple_of(3) as u8 as f32;
                     let data = (0..i.rows * i.width)
                         .map(|k| {
-                            if i.name.ends_with("mask") {
-                                (k % 3 == 0) as u8 as f32
+                            let e = k % i.width;
+                            if i.name.ends_with("features") {
+                                match e {
+                                    e if e < d => 0.5 * observed(e),
+                                    e if e < 2 * d => observed(e - d),
+                                    _ => 0.0,
+                                }
+                            } else if i.name.ends_with("mask") {
+                                observed(k)
                             } else if i.name == "box" {
                                 0.0
                             } else {

@@ -353,16 +353,8 @@ fn main() {
                 .zip(outputs.iter_mut())
             {
                 out.clear();
-                s.run_chunked(
-                    &rows.values,
-                    &rows.mask,
-                    &rows.boxes,
-                    rows.rows,
-                    defaults.max_batch,
-                    out,
-                    |_| {},
-                )
-                .expect("inference");
+                s.run_chunked(&rows.features, rows.rows, defaults.max_batch, out, |_| {})
+                    .expect("inference");
             }
         });
         cell("postprocess", &mut || {

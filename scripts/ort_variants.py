@@ -6,8 +6,12 @@ the trainer's package); scripts/bench-ort calls both commands.
     .venv/bin/python scripts/ort_variants.py accuracy DIR   # int8 against float32, validation persons
 
 `write` puts in DIR: the shipped files (head.onnx, body.onnx, pose.onnx, copied), floor.onnx
-(one Mul node: the cost of any run), paper-one-graph.onnx (the paper model's head and body as one
-graph, tensors prefixed `head.` / `body.`, each part its own batch axis), pose-int8.onnx (the
+(one Mul node: the cost of any run), pose-apart.onnx (the default model's graph in the form of
+manifest schema 2, which the server read until 2026-12-24: inputs values, mask and box apart,
+multiplied and concatenated in the graph, outputs imputed and radius from two output layers and
+an exp; the same weights, checked to compute the same), paper-one-graph.onnx (the paper
+model's head and body as one graph, tensors prefixed `head.` / `body.`, each part its own batch
+axis), pose-int8.onnx (the
 default model's weights quantized to int8 per output channel, activations quantized at run time:
 onnxruntime.quantization.quantize_dynamic) with its manifest.json (the shipped one, digest
 updated), so that the trainer can score it as a model directory.
@@ -54,6 +58,9 @@ def write(out: Path) -> None:
     onnx.checker.check_model(floor)
     onnx.save(floor, out / "floor.onnx")
 
+    onnx.save(apart(onnx.load(DEFAULT / "pose.onnx")), out / "pose-apart.onnx")
+    check_apart(out)
+
     parts = []
     for name in ("head", "body"):
         m = compose.add_prefix(onnx.load(PAPER / f"{name}.onnx"), f"{name}.")
@@ -76,6 +83,65 @@ def write(out: Path) -> None:
     print(f"wrote {', '.join(sorted(p.name for p in out.glob('*.onnx')))} and int8/ in {out}")
 
 
+def apart(packed):
+    """The schema-2 form of a packed whole-pose graph (CONTRACT.md section 5): the same nodes
+    between a Mul and Concat of the three inputs and the output layer split in two, the radius
+    through an Exp."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    g = packed.graph
+    init = {t.name: t for t in g.initializer}
+    last = g.node[-1]
+    assert last.op_type == "Gemm" and last.output[0] == "estimate", last
+    w = numpy_helper.to_array(init[last.input[1]])
+    b = numpy_helper.to_array(init[last.input[2]])
+    d = (g.input[0].type.tensor_type.shape.dim[1].dim_value - 5) // 2  # [values·mask, mask, box]
+    inits = [t for t in g.initializer if t.name not in (last.input[1], last.input[2])]
+    for name, arr in (("pred.w", w[:d]), ("pred.b", b[:d]), ("radius.w", w[d:]), ("radius.b", b[d:])):
+        inits.append(numpy_helper.from_array(arr, name))
+    h = last.input[0]
+    nodes = [
+        helper.make_node("Mul", ["values", "mask"], ["masked"]),
+        helper.make_node("Concat", ["masked", "mask", "box"], ["features"], axis=1),
+        *g.node[:-1],
+        helper.make_node("Gemm", [h, "pred.w", "pred.b"], ["imputed"], transB=1),
+        helper.make_node("Gemm", [h, "radius.w", "radius.b"], ["log_radius"], transB=1),
+        helper.make_node("Exp", ["log_radius"], ["radius"]),
+    ]
+
+    def tensor(name, width):
+        return helper.make_tensor_value_info(name, TensorProto.FLOAT, ["N", width])
+
+    graph = helper.make_graph(
+        nodes,
+        "apart",
+        [tensor("values", d), tensor("mask", d), tensor("box", 5)],
+        [tensor("imputed", d), tensor("radius", w.shape[0] - d)],
+        inits,
+    )
+    model = helper.make_model(graph, opset_imports=list(packed.opset_import))
+    model.ir_version = packed.ir_version
+    return model
+
+
+def check_apart(out: Path) -> None:
+    """pose-apart.onnx computes what pose.onnx computes."""
+    import numpy as np
+    import onnxruntime as ort
+
+    rng = np.random.default_rng(0)
+    values = rng.random((8, 36), dtype=np.float32)
+    mask = (rng.random((8, 36)) < 0.6).astype(np.float32)
+    box = np.zeros((8, 5), np.float32)
+    box[::2] = [0.1, 0.2, 0.8, 0.9, 1.0]
+    packed = ort.InferenceSession(str(out / "pose.onnx"), providers=["CPUExecutionProvider"])
+    est = packed.run(None, {"features": np.concatenate([values * mask, mask, box], 1)})[0]
+    sess = ort.InferenceSession(str(out / "pose-apart.onnx"), providers=["CPUExecutionProvider"])
+    imputed, radius = sess.run(None, {"values": values, "mask": mask, "box": box})
+    if not (np.allclose(imputed, est[:, :36], atol=1e-6) and np.allclose(radius, np.exp(est[:, 36:]), rtol=1e-5)):
+        sys.exit("pose-apart.onnx differs from pose.onnx")
+
+
 def check_one_graph(out: Path) -> None:
     """The merged graph computes what the two files compute (else the timing compares unlike
     work)."""
@@ -90,9 +156,10 @@ def check_one_graph(out: Path) -> None:
     for name, width in (("head", 10), ("body", 26)):
         values = rng.random((4, width), dtype=np.float32)
         mask = (rng.random((4, width)) < 0.6).astype(np.float32)
-        feeds.update({f"{name}.values": values, f"{name}.mask": mask})
-        expected[name] = session(out / f"{name}.onnx").run(["imputed"], {"values": values, "mask": mask})[0]
-    got = session(out / "paper-one-graph.onnx").run(["head.imputed", "body.imputed"], feeds)
+        features = np.concatenate([values * mask, mask], 1)
+        feeds[f"{name}.features"] = features
+        expected[name] = session(out / f"{name}.onnx").run(["estimate"], {"features": features})[0]
+    got = session(out / "paper-one-graph.onnx").run(["head.estimate", "body.estimate"], feeds)
     for (name, want), have in zip(expected.items(), got, strict=True):
         if not np.allclose(want, have, atol=1e-6):
             sys.exit(f"paper-one-graph.onnx: part {name} differs from {name}.onnx")
@@ -109,11 +176,11 @@ def batch_dependence(out: Path) -> None:
     values = rng.random((64, 36), dtype=np.float32)
     values[1:] *= 3.0
     mask = (rng.random((64, 36)) < 0.7).astype(np.float32)
-    box = np.zeros((64, 5), np.float32)
+    features = np.concatenate([values * mask, mask, np.zeros((64, 5), np.float32)], 1)
     for name, path in (("float32", DEFAULT / "pose.onnx"), ("int8", out / "int8" / "pose.onnx")):
         sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-        alone = sess.run(["imputed"], {"values": values[:1], "mask": mask[:1], "box": box[:1]})[0][0]
-        batched = sess.run(["imputed"], {"values": values, "mask": mask, "box": box})[0][0]
+        alone = sess.run(["estimate"], {"features": features[:1]})[0][0, :36]
+        batched = sess.run(["estimate"], {"features": features})[0][0, :36]
         print(
             f"{name}: one pose alone against in a batch of 64, largest difference "
             f"{float(np.abs(alone - batched).max()):.2e} (normalized units)"

@@ -75,22 +75,19 @@ impl Default for BatcherConfig {
     }
 }
 
-/// One part's rows of a job: `rows × d` values and mask, and for a part with the `box` input
-/// `rows × BOX_WIDTH` box values, row-major, float32.
+/// One part's rows of a job: the model's `features` input (CONTRACT section 5), `rows ×`
+/// [`crate::transforms::PartSpec::in_width`] values, row-major, float32.
 #[derive(Debug, Default, Clone)]
 pub struct PartRows {
-    /// Normalized values (missing entries 0).
-    pub values: Vec<f32>,
-    /// 1 observed, 0 missing.
-    pub mask: Vec<f32>,
-    /// The `box` input's rows ([`crate::transforms::box_row`]); empty for a part without it.
-    pub boxes: Vec<f32>,
+    /// Each row values·mask, mask and, for a part that reads it, the box row.
+    pub features: Vec<f32>,
     /// Number of rows.
     pub rows: usize,
 }
 
-/// The model outputs of one job: per part `rows × out_width` values (each row its `imputed`
-/// then its `radius` values, [`crate::transforms::PartSpec::out_width`]), in the job's row order.
+/// The model outputs of one job: per part `rows × out_width` values (each row its point
+/// estimate then its log radii, [`crate::transforms::PartSpec::out_width`]), in the job's row
+/// order.
 #[derive(Debug, Default)]
 pub struct JobOutput {
     /// Per part, manifest order.
@@ -619,14 +616,9 @@ struct Runner {
 impl Runner {
     /// One made-up row per part, for the keeper's runs.
     fn synthetic(&self) -> Vec<PartRows> {
-        let rows = |s: &crate::model::PartSession| {
-            let (values, mask, boxes) = s.synthetic_rows(1);
-            PartRows {
-                values,
-                mask,
-                boxes,
-                rows: 1,
-            }
+        let rows = |s: &crate::model::PartSession| PartRows {
+            features: s.synthetic_rows(1),
+            rows: 1,
         };
         self.sessions.parts.iter().map(rows).collect()
     }
@@ -641,7 +633,7 @@ impl Runner {
         for (p, r) in rows.iter().enumerate() {
             let out = &mut self.buffers.outputs[p];
             out.clear();
-            self.sessions.parts[p].run(&r.values, &r.mask, &r.boxes, 1, out)?;
+            self.sessions.parts[p].run(&r.features, 1, out)?;
         }
         Ok(true)
     }
@@ -698,35 +690,25 @@ impl Runner {
     /// output buffer.
     fn run_part(&mut self, p: usize, input: Input<'_>) -> Result<(), String> {
         let buf = &mut self.buffers;
-        let (values, mask, boxes, total): (&[f32], &[f32], &[f32], usize) = match input {
-            Input::Own(r) => (&r.values, &r.mask, &r.boxes, r.rows),
+        let (features, total): (&[f32], usize) = match input {
+            Input::Own(r) => (&r.features, r.rows),
             Input::Packed(batch) => {
-                buf.values.clear();
-                buf.mask.clear();
-                buf.boxes.clear();
+                buf.features.clear();
                 let mut total = 0;
                 for job in batch.iter() {
                     let r = &job.parts[p];
-                    buf.values.extend_from_slice(&r.values);
-                    buf.mask.extend_from_slice(&r.mask);
-                    buf.boxes.extend_from_slice(&r.boxes);
+                    buf.features.extend_from_slice(&r.features);
                     total += r.rows;
                 }
-                (&buf.values, &buf.mask, &buf.boxes, total)
+                (&buf.features, total)
             }
         };
         let out = &mut buf.outputs[p];
         out.clear();
         let (metrics, name) = (&self.metrics, self.names[p]);
-        self.sessions.parts[p].run_chunked(
-            values,
-            mask,
-            boxes,
-            total,
-            self.max_batch,
-            out,
-            |rows| metrics.batch(name, rows),
-        )
+        self.sessions.parts[p].run_chunked(features, total, self.max_batch, out, |rows| {
+            metrics.batch(name, rows)
+        })
     }
 }
 
@@ -779,12 +761,8 @@ enum Input<'a> {
 
 /// Reused buffers of a runner.
 struct Buffers {
-    /// Packed values of a multi-job batch.
-    values: Vec<f32>,
-    /// Packed mask of a multi-job batch.
-    mask: Vec<f32>,
-    /// Packed box rows of a multi-job batch.
-    boxes: Vec<f32>,
+    /// The features of a multi-job batch, one job's rows after another's.
+    features: Vec<f32>,
     /// Outputs per part.
     outputs: Vec<Vec<f32>>,
 }
@@ -792,9 +770,7 @@ struct Buffers {
 impl Buffers {
     fn new(parts: usize) -> Buffers {
         Buffers {
-            values: Vec::new(),
-            mask: Vec::new(),
-            boxes: Vec::new(),
+            features: Vec::new(),
             outputs: vec![Vec::new(); parts],
         }
     }

@@ -52,8 +52,8 @@ pub struct Pose {
     #[serde(deserialize_with = "deserialize_keypoints")]
     pub keypoints: Vec<Keypoint>,
     /// The person box `[x_min, y_min, x_max, y_max]` (pixels, the keypoints' image
-    /// coordinates) from the detector; absent or null: none. Read by a model with the `box`
-    /// input (CONTRACT section 5), validated and otherwise unused.
+    /// coordinates) from the detector; absent or null: none. Read by a model whose `features`
+    /// end with the box row (CONTRACT section 5), validated and otherwise unused.
     #[serde(default, deserialize_with = "deserialize_bbox")]
     pub bbox: Option<[f64; 4]>,
 }
@@ -279,7 +279,7 @@ pub struct PartInfo {
     pub min_extent_px: f64,
     /// Probabilities of the part's uncertainty radii (empty without radii).
     pub radius_levels: Vec<f64>,
-    /// Whether the part's model reads the poses' `bbox` (its `box` input).
+    /// Whether the part's model reads the poses' `bbox` (the box row of its `features`).
     pub uses_bbox: bool,
 }
 
@@ -849,18 +849,17 @@ impl Core {
             for (spec, part) in specs.iter().zip(parts.iter_mut()) {
                 let f = transforms::forward(&c, spec);
                 if f.frame.status == Status::Imputed {
-                    if part.values.capacity() == 0 {
-                        part.values.reserve(n * f.d);
-                        part.mask.reserve(n * f.d);
-                        if spec.box_input {
-                            part.boxes.reserve(n * transforms::BOX_WIDTH);
-                        }
+                    if part.features.capacity() == 0 {
+                        part.features.reserve(n * spec.in_width());
                     }
-                    part.values.extend(f.normalized().iter().map(|&v| v as f32));
-                    part.mask.extend(f.mask().iter().map(|&v| v as f32));
+                    // the model's `features` row (CONTRACT section 5)
+                    let (values, mask) = (f.normalized(), f.mask());
+                    let masked = values.iter().zip(mask).map(|(&v, &m)| (v * m) as f32);
+                    part.features.extend(masked);
+                    part.features.extend(mask.iter().map(|&m| m as f32));
                     if spec.box_input {
                         let row = transforms::box_row(pose.bbox, &f.frame);
-                        part.boxes.extend(row.iter().map(|&v| v as f32));
+                        part.features.extend(row.iter().map(|&v| v as f32));
                     }
                     rows.push(part.rows as u32);
                     part.rows += 1;

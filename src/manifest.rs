@@ -12,11 +12,11 @@ use crate::{
     transforms::{BOX_WIDTH, MAX_LEVELS, PartSpec, intern},
 };
 
-/// The manifest schema this server writes about (2: parts declared by the manifest, optional
-/// radius output); 1, the earlier form without radii, reads the same way.
-pub const SCHEMA_VERSION: u64 = 2;
-/// Every schema version this server reads.
-pub const SCHEMA_VERSIONS: [u64; 2] = [1, 2];
+/// The manifest schema this server reads (3: each part's graph has one `features` input and
+/// one `estimate` output, CONTRACT section 5). The graphs of schemas 1 and 2 took values, mask
+/// and box as separate inputs and gave the radius as a second output; `python -m sdrgain
+/// reexport --model DIR` rewrites such a model with the same weights.
+pub const SCHEMA_VERSION: u64 = 3;
 
 /// Largest accepted normalization span. The observed keypoints land in a box 1/span wide at
 /// the float32 model input, so a much larger span leaves them no resolution; and a huge one
@@ -95,7 +95,8 @@ pub struct RawPart {
     pub inputs: Vec<TensorDecl>,
     /// Declared output tensors.
     pub outputs: Vec<TensorDecl>,
-    /// Probabilities of the `radius` output's levels (present with that output only).
+    /// Probabilities of the radius levels (the log radius columns of `estimate`, one block of
+    /// n per level).
     #[serde(default)]
     pub radius_levels: Vec<f64>,
 }
@@ -226,9 +227,15 @@ impl Manifest {
 /// The manifest's own fields: schema version, layout, keypoint names, normalization mode and
 /// model identity.
 fn check_header(raw: &RawManifest) -> Result<(), String> {
-    if !SCHEMA_VERSIONS.contains(&raw.schema_version) {
+    if raw.schema_version != SCHEMA_VERSION {
+        let hint = if matches!(raw.schema_version, 1 | 2) {
+            "; its graphs take values and mask (and box) as separate inputs: `cd trainer && \
+             python -m sdrgain reexport --model DIR` rewrites them with the same weights"
+        } else {
+            ""
+        };
         return Err(format!(
-            "schema_version {} is not supported (this server reads {SCHEMA_VERSIONS:?})",
+            "schema_version {} is not supported (this server reads {SCHEMA_VERSION}){hint}",
             raw.schema_version
         ));
     }
@@ -358,10 +365,11 @@ fn check_file(rp: &RawPart) -> Result<(), String> {
     Ok(())
 }
 
-/// The declared tensors are the contract's (CONTRACT section 5): inputs values and mask, each
-/// float32 [null, d], optionally followed by box, float32 [null, 5]; output imputed, float32
-/// [null, d]; and, with `radius_levels`, a second output radius float32 [null, levels × n]
-/// (levels strictly increasing in (0, 1)). Returns whether the part has the `box` input.
+/// The declared tensors are the contract's (CONTRACT section 5): one input `features`, float32
+/// [null, 2d] (values·mask, mask) or [null, 2d + 5] (then the box row); one output `estimate`,
+/// float32 [null, d + levels × n] (the point estimate, then with `radius_levels` the log
+/// radius per level; levels strictly increasing in (0, 1)). Returns whether the part has the
+/// box in its input.
 fn check_tensors(rp: &RawPart) -> Result<bool, String> {
     let n = rp.indices.len();
     let d = 2 * n;
@@ -370,16 +378,16 @@ fn check_tensors(rp: &RawPart) -> Result<bool, String> {
         dtype: "float32".into(),
         shape: vec![None, Some(width as i64)],
     };
-    let plain = [tensor("values", d), tensor("mask", d)];
-    let with_box = [plain[0].clone(), plain[1].clone(), tensor("box", BOX_WIDTH)];
-    let box_input = if rp.inputs == plain {
+    let box_input = if rp.inputs == [tensor("features", 2 * d)] {
         false
-    } else if rp.inputs == with_box {
+    } else if rp.inputs == [tensor("features", 2 * d + BOX_WIDTH)] {
         true
     } else {
         return Err(format!(
-            "inputs must be values and mask, float32 [null, {d}], optionally followed by box, \
-             float32 [null, {BOX_WIDTH}] (CONTRACT section 5), got {:?}",
+            "inputs must be one tensor features, float32 [null, {}] (values·mask, mask) or \
+             [null, {}] (then the box) (CONTRACT section 5), got {:?}",
+            2 * d,
+            2 * d + BOX_WIDTH,
             rp.inputs
         ));
     };
@@ -392,18 +400,22 @@ fn check_tensors(rp: &RawPart) -> Result<bool, String> {
             "radius_levels must be at most {MAX_LEVELS} probabilities in (0, 1), strictly increasing, got {levels:?}"
         ));
     }
-    let want: Vec<TensorDecl> = if levels.is_empty() {
-        vec![tensor("imputed", d)]
-    } else {
-        vec![tensor("imputed", d), tensor("radius", levels.len() * n)]
-    };
-    if rp.outputs != want {
+    let width = d + levels.len() * n;
+    if rp.outputs != [tensor("estimate", width)] {
+        let wider = rp
+            .outputs
+            .iter()
+            .any(|t| t.shape.get(1) > Some(&Some(d as i64)));
         return Err(format!(
-            "outputs must be imputed, float32 [null, {d}]{} (CONTRACT section 5), got {:?}",
-            if levels.is_empty() {
-                " (a radius output needs radius_levels)".to_string()
-            } else {
-                format!(", then radius, float32 [null, {}]", levels.len() * n)
+            "outputs must be one tensor estimate, float32 [null, {width}] (the point estimate{}) \
+             (CONTRACT section 5), got {:?}",
+            match levels.len() {
+                0 if wider => " only: radius columns need radius_levels".to_string(),
+                0 => String::new(),
+                l => format!(
+                    ", then the log radius of {l} level{}",
+                    if l == 1 { "" } else { "s" }
+                ),
             },
             rp.outputs
         ));
@@ -441,14 +453,13 @@ mod tests {
                 "name": name, "indices": idx, "anchors": anchors, "span": 6.0,
                 "min_observed": 2, "min_extent_px": 1.0, "file": format!("{name}.onnx"),
                 "sha256": "ab".repeat(32),
-                "inputs": [{"name": "values", "dtype": "float32", "shape": [null, d]},
-                           {"name": "mask", "dtype": "float32", "shape": [null, d]}],
-                "outputs": [{"name": "imputed", "dtype": "float32", "shape": [null, d]}],
+                "inputs": [{"name": "features", "dtype": "float32", "shape": [null, 2 * d]}],
+                "outputs": [{"name": "estimate", "dtype": "float32", "shape": [null, d]}],
                 "network": {"hidden": 64}
             })
         };
         serde_json::json!({
-            "schema_version": 1,
+            "schema_version": 3,
             "model": {"name": "m", "version": "1.0.0", "created": "now"},
             "layout": "openpose18",
             "keypoints": OPENPOSE18,
@@ -464,17 +475,14 @@ mod tests {
         Manifest::validate(raw, Path::new("/m"), Path::new("/m/manifest.json"))
     }
 
-    /// The default model's form: one whole-pose part with a radius output.
+    /// The default model's form: one whole-pose part with radii.
     fn whole_json() -> serde_json::Value {
         let mut v = manifest_json();
-        v["schema_version"] = 2.into();
         v["parts"] = serde_json::json!([{
             "name": "pose", "indices": (0..18).collect::<Vec<_>>(), "anchors": [2, 5], "rotate": false,
             "span": 1.0, "min_observed": 3, "min_extent_px": 1.0, "file": "pose.onnx", "sha256": "cd".repeat(32),
-            "inputs": [{"name": "values", "dtype": "float32", "shape": [null, 36]},
-                       {"name": "mask", "dtype": "float32", "shape": [null, 36]}],
-            "outputs": [{"name": "imputed", "dtype": "float32", "shape": [null, 36]},
-                        {"name": "radius", "dtype": "float32", "shape": [null, 36]}],
+            "inputs": [{"name": "features", "dtype": "float32", "shape": [null, 72]}],
+            "outputs": [{"name": "estimate", "dtype": "float32", "shape": [null, 72]}],
             "radius_levels": [0.5, 0.9]
         }]);
         v
@@ -512,9 +520,8 @@ mod tests {
         v["parts"] = serde_json::json!([{
             "name": "legs", "indices": [8, 9, 10, 11, 12, 13], "anchors": [8, 11], "span": 2.0,
             "min_observed": 2, "min_extent_px": 1.0, "file": "legs.onnx", "sha256": "ef".repeat(32),
-            "inputs": [{"name": "values", "dtype": "float32", "shape": [null, 12]},
-                       {"name": "mask", "dtype": "float32", "shape": [null, 12]}],
-            "outputs": [{"name": "imputed", "dtype": "float32", "shape": [null, 12]}]
+            "inputs": [{"name": "features", "dtype": "float32", "shape": [null, 24]}],
+            "outputs": [{"name": "estimate", "dtype": "float32", "shape": [null, 12]}]
         }]);
         let m = check(v).unwrap();
         assert_eq!(
@@ -523,18 +530,15 @@ mod tests {
         );
     }
 
-    /// The default model's form with the person box as a third input.
+    /// The default model's form with the person box at the end of its features.
     fn with_box_json() -> serde_json::Value {
         let mut v = whole_json();
-        v["parts"][0]["inputs"]
-            .as_array_mut()
-            .unwrap()
-            .push(serde_json::json!({"name": "box", "dtype": "float32", "shape": [null, 5]}));
+        v["parts"][0]["inputs"][0]["shape"][1] = 77.into();
         v
     }
 
     #[test]
-    fn a_box_input_is_declared_after_values_and_mask() {
+    fn the_features_width_says_whether_the_box_is_read() {
         let m = check(with_box_json()).unwrap();
         assert!(m.parts[0].spec.box_input);
         let plain = check(whole_json()).unwrap();
@@ -542,10 +546,7 @@ mod tests {
         assert!(!check(manifest_json()).unwrap().parts[1].spec.box_input);
         // one part with the box, one without
         let mut v = manifest_json();
-        v["parts"][1]["inputs"]
-            .as_array_mut()
-            .unwrap()
-            .push(serde_json::json!({"name": "box", "dtype": "float32", "shape": [null, 5]}));
+        v["parts"][1]["inputs"][0]["shape"][1] = (52 + 5).into();
         let m = check(v).unwrap();
         assert_eq!(
             m.parts.iter().map(|p| p.spec.box_input).collect::<Vec<_>>(),
@@ -554,42 +555,74 @@ mod tests {
     }
 
     #[test]
-    fn a_box_input_of_another_form_is_refused() {
-        let needle = "optionally followed by box, float32 [null, 5]";
+    fn inputs_of_another_form_are_refused() {
+        let needle = "inputs must be one tensor features, float32 [null, 72] (values·mask, mask) \
+                      or [null, 77] (then the box)";
+        let features =
+            serde_json::json!({"name": "features", "dtype": "float32", "shape": [null, 77]});
         for bad in [
-            serde_json::json!({"name": "box", "dtype": "float32", "shape": [null, 4]}),
-            serde_json::json!({"name": "box", "dtype": "float32", "shape": [null, 36]}),
-            serde_json::json!({"name": "box", "dtype": "float32", "shape": [1, 5]}),
-            serde_json::json!({"name": "box", "dtype": "float64", "shape": [null, 5]}),
-            serde_json::json!({"name": "bbox", "dtype": "float32", "shape": [null, 5]}),
+            serde_json::json!({"name": "features", "dtype": "float32", "shape": [null, 76]}),
+            serde_json::json!({"name": "features", "dtype": "float32", "shape": [null, 36]}),
+            serde_json::json!({"name": "features", "dtype": "float32", "shape": [1, 77]}),
+            serde_json::json!({"name": "features", "dtype": "float64", "shape": [null, 77]}),
+            serde_json::json!({"name": "values", "dtype": "float32", "shape": [null, 77]}),
         ] {
             rejects_from(
                 with_box_json(),
-                |v| v["parts"][0]["inputs"][2] = bad.clone(),
+                |v| v["parts"][0]["inputs"][0] = bad.clone(),
                 needle,
             );
         }
-        // box first, or twice, or a fourth input
+        // the schema-2 form (values, mask and box apart), or a second input
         rejects_from(
             with_box_json(),
-            |v| v["parts"][0]["inputs"].as_array_mut().unwrap().swap(0, 2),
+            |v| {
+                v["parts"][0]["inputs"] = serde_json::json!([
+                    {"name": "values", "dtype": "float32", "shape": [null, 36]},
+                    {"name": "mask", "dtype": "float32", "shape": [null, 36]},
+                    {"name": "box", "dtype": "float32", "shape": [null, 5]}])
+            },
             needle,
         );
         rejects_from(
             with_box_json(),
             |v| {
-                let inputs = v["parts"][0]["inputs"].as_array_mut().unwrap();
-                inputs.push(inputs[2].clone());
+                v["parts"][0]["inputs"]
+                    .as_array_mut()
+                    .unwrap()
+                    .push(features.clone())
             },
             needle,
         );
-        // box alone with values
+    }
+
+    #[test]
+    fn outputs_of_another_form_are_refused() {
+        let needle = "outputs must be one tensor estimate, float32 [null, 72] (the point \
+                      estimate, then the log radius of 2 levels)";
+        for bad in [
+            serde_json::json!([{"name": "estimate", "dtype": "float32", "shape": [null, 36]}]),
+            serde_json::json!([{"name": "imputed", "dtype": "float32", "shape": [null, 72]}]),
+            serde_json::json!([{"name": "imputed", "dtype": "float32", "shape": [null, 36]},
+                               {"name": "radius", "dtype": "float32", "shape": [null, 36]}]),
+        ] {
+            rejects_from(
+                whole_json(),
+                |v| v["parts"][0]["outputs"] = bad.clone(),
+                needle,
+            );
+        }
+        // radius columns without radius levels
         rejects_from(
-            with_box_json(),
+            whole_json(),
             |v| {
-                v["parts"][0]["inputs"].as_array_mut().unwrap().remove(1);
+                v["parts"][0]
+                    .as_object_mut()
+                    .unwrap()
+                    .remove("radius_levels");
             },
-            needle,
+            "outputs must be one tensor estimate, float32 [null, 36] (the point estimate only: radius \
+             columns need radius_levels)",
         );
     }
 
@@ -609,7 +642,14 @@ mod tests {
 
     #[test]
     fn invalid_manifests() {
-        rejects(|v| v["schema_version"] = 3.into(), "schema_version 3");
+        rejects(
+            |v| v["schema_version"] = 4.into(),
+            "schema_version 4 is not supported",
+        );
+        rejects(
+            |v| v["schema_version"] = 2.into(),
+            "sdrgain reexport --model DIR",
+        );
         rejects(|v| v["layout"] = "coco17".into(), "layout");
         rejects(|v| v["normalization"]["mode"] = "paper".into(), "observed");
         rejects(
@@ -663,12 +703,12 @@ mod tests {
         );
         rejects(|v| v["parts"][0]["span"] = f64::MAX.into(), "span");
         rejects(|v| v["parts"] = serde_json::json!([]), "at least one part");
-        // radius output and levels must agree
+        // the radius columns and the levels must agree
         let whole = whole_json;
         rejects_from(
             whole(),
             |v| v["parts"][0]["radius_levels"] = serde_json::json!([]),
-            "needs radius_levels",
+            "estimate, float32 [null, 36] (the point estimate only: radius columns need radius_levels)",
         );
         rejects_from(
             whole(),
@@ -683,11 +723,11 @@ mod tests {
         rejects_from(
             whole(),
             |v| v["parts"][0]["radius_levels"] = serde_json::json!([0.5, 0.8, 0.9]),
-            "radius, float32 [null, 54]",
+            "estimate, float32 [null, 90] (the point estimate, then the log radius of 3 levels)",
         );
         rejects(
             |v| v["parts"][0]["radius_levels"] = serde_json::json!([0.5]),
-            "then radius, float32 [null, 5]",
+            "estimate, float32 [null, 15] (the point estimate, then the log radius of 1 level)",
         );
     }
 

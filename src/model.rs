@@ -366,166 +366,83 @@ fn check_provider(provider: Provider) -> Result<(), StartupError> {
     }
 }
 
-/// The inputs of a part's model (CONTRACT section 5), in the order [`PartSession`] keeps
-/// their tensors before it puts them in the session's order.
-const INPUT_NAMES: [&str; 3] = ["values", "mask", "box"];
-
-/// The session's inputs `names` as indices into [`INPUT_NAMES`], in the session's order, when
-/// they are exactly the first `wanted` of them (in any order).
-fn input_order(names: &[&str], wanted: usize) -> Option<[usize; 3]> {
-    let mut order = [0, 1, 2];
-    let mut seen = [false; 3];
-    if names.len() != wanted {
-        return None;
-    }
-    for (name, slot) in names.iter().zip(order.iter_mut()) {
-        let at = INPUT_NAMES[..wanted].iter().position(|n| n == name)?;
-        if std::mem::replace(&mut seen[at], true) {
-            return None;
-        }
-        *slot = at;
-    }
-    Some(order)
-}
-
-/// One part's session, with its input and output order resolved.
+/// One part's session (CONTRACT section 5: one `features` input, one `estimate` output).
 pub struct PartSession {
     /// The ONNX Runtime session.
     session: Session,
     /// Vector length d.
     d: usize,
-    /// Width of the `radius` output per row (0: the model has none).
-    radius_width: usize,
-    /// Whether the model has the `box` input (then 3 inputs, else 2).
-    box_input: bool,
-    /// The session's inputs in its order, as indices into [`INPUT_NAMES`] (the first 2 only
-    /// without a box input).
-    input_order: [usize; 3],
-    /// Position of `imputed` among the session's outputs (and of `radius`, the other one).
-    imputed_at: usize,
+    /// Values per row of `features`.
+    in_width: usize,
+    /// Values per row of `estimate`: d, then the radius columns.
+    out_width: usize,
     /// The one-row run's tensors, bound to the session once (CPU sessions only).
     one_row: Option<OneRow>,
 }
 
-/// A one-row run's inputs and outputs, bound to the session once (ONNX Runtime's I/O
-/// binding), so that a single pose's run neither wraps its buffers nor allocates its outputs:
+/// A one-row run's input and output, bound to the session once (ONNX Runtime's I/O
+/// binding), so that a single pose's run neither wraps its buffer nor allocates its output:
 /// 2–7 µs of a one-pose run of the default model on the AMD EPYC VM (docs/BENCHMARKS.md,
 /// "Inside one session run"). Only on the CPU provider: a CUDA session would copy host tensors
 /// on its own terms, untested here.
 struct OneRow {
-    /// The session's binding of `inputs` and of the two [1, width] outputs.
+    /// The session's binding of `features` and of the [1, out_width] `estimate`.
     binding: IoBinding,
-    /// `values`, `mask` and (with the box input) `box`, [1, width] each, in [`INPUT_NAMES`]
-    /// order: the bound tensors, rewritten before every run.
-    inputs: Vec<Tensor<f32>>,
+    /// The bound `features` tensor, [1, in_width], rewritten before every run.
+    features: Tensor<f32>,
 }
 
 impl OneRow {
-    fn new(
-        session: &Session,
-        d: usize,
-        radius_width: usize,
-        box_input: bool,
-    ) -> ort::Result<OneRow> {
-        let widths = [d, d, BOX_WIDTH];
-        let inputs = widths[..if box_input { 3 } else { 2 }]
-            .iter()
-            .map(|&w| Tensor::from_array(([1usize, w], vec![0f32; w])))
-            .collect::<ort::Result<Vec<_>>>()?;
+    fn new(session: &Session, in_width: usize, out_width: usize) -> ort::Result<OneRow> {
+        let features = Tensor::from_array(([1usize, in_width], vec![0f32; in_width]))?;
         let mut binding = session.create_binding()?;
-        for (name, tensor) in INPUT_NAMES.iter().zip(&inputs) {
-            binding.bind_input(*name, tensor)?;
-        }
-        let allocator = Allocator::default();
-        binding.bind_output("imputed", Tensor::<f32>::new(&allocator, [1usize, d])?)?;
-        if radius_width > 0 {
-            let radius = Tensor::<f32>::new(&allocator, [1usize, radius_width])?;
-            binding.bind_output("radius", radius)?;
-        }
-        Ok(OneRow { binding, inputs })
+        binding.bind_input(INPUT, &features)?;
+        let estimate = Tensor::<f32>::new(&Allocator::default(), [1usize, out_width])?;
+        binding.bind_output(OUTPUT, estimate)?;
+        Ok(OneRow { binding, features })
     }
 }
 
+/// The model's input and output (CONTRACT section 5).
+const INPUT: &str = "features";
+const OUTPUT: &str = "estimate";
+
 impl PartSession {
-    /// Checks the session's tensors against the contract (names, float32, [N, width] with
-    /// dynamic N): inputs values, mask and, when the manifest declares it, box (by name, in
-    /// any order); outputs imputed and, when the manifest declares radius levels, radius.
+    /// Checks the session's tensors against the contract: exactly one input `features` and one
+    /// output `estimate`, float32 [N, width] with dynamic N, of the manifest part's widths.
     /// With `bind_one_row`, one-row runs go through tensors bound once ([`OneRow`]).
     fn new(session: Session, spec: &PartSpec, bind_one_row: bool) -> Result<PartSession, String> {
-        let d = spec.d();
-        let radius_width = spec.radius_width();
-        let describe = |ty: &ValueType| format!("{ty:?}");
-        let check = |what: &str, width: usize, ty: &ValueType| -> Result<(), String> {
-            match ty {
+        let (in_width, out_width) = (spec.in_width(), spec.out_width());
+        let check = |what: &str, io: &[ort::value::Outlet], name: &str, width: usize| {
+            let found: Vec<&str> = io.iter().map(|o| o.name()).collect();
+            if found != [name] {
+                return Err(format!(
+                    "{what} must be exactly `{name}` (CONTRACT section 5), the file has {found:?}"
+                ));
+            }
+            match io[0].dtype() {
                 ValueType::Tensor {
                     ty: TensorElementType::Float32,
                     shape,
                     ..
                 } if shape.len() == 2 && shape[0] < 0 && shape[1] == width as i64 => Ok(()),
                 other => Err(format!(
-                    "tensor {what} must be float32 [N, {width}] with a dynamic batch axis \
-                     (CONTRACT section 5), the file has {}",
-                    describe(other)
+                    "tensor {name} must be float32 [N, {width}] with a dynamic batch axis, as the \
+                     manifest declares it (CONTRACT section 5), the file has {other:?}"
                 )),
             }
         };
-        let inputs: Vec<&str> = session.inputs().iter().map(|o| o.name()).collect();
-        let Some(order) = input_order(&inputs, if spec.box_input { 3 } else { 2 }) else {
-            let expected = if spec.box_input {
-                "`values`, `mask` and `box`"
-            } else {
-                "`values` and `mask`"
-            };
-            let why = match (spec.box_input, inputs.contains(&"box")) {
-                (false, true) => "the file has a `box` input but the manifest declares none; ",
-                (true, false) => "the manifest declares a `box` input but the file has none; ",
-                _ => "",
-            };
-            return Err(format!(
-                "{why}inputs must be {expected} (CONTRACT section 5), the file has {inputs:?}"
-            ));
-        };
-        for (o, &at) in session.inputs().iter().zip(&order) {
-            let width = if at == 2 { BOX_WIDTH } else { d };
-            check(o.name(), width, o.dtype())?;
-        }
-        let outputs: Vec<&str> = session.outputs().iter().map(|o| o.name()).collect();
-        let imputed_at = match (outputs.as_slice(), radius_width) {
-            (["imputed"], 0) => 0,
-            (["imputed", "radius"], w) if w > 0 => 0,
-            (["radius", "imputed"], w) if w > 0 => 1,
-            (other, 0) => {
-                return Err(format!(
-                    "outputs must be exactly `imputed` (CONTRACT section 5; the manifest declares \
-                     no radius levels), the file has {other:?}"
-                ));
-            }
-            (other, _) => {
-                return Err(format!(
-                    "outputs must be `imputed` and `radius` (CONTRACT section 5; the manifest \
-                     declares radius levels), the file has {other:?}"
-                ));
-            }
-        };
-        check("imputed", d, session.outputs()[imputed_at].dtype())?;
-        if radius_width > 0 {
-            check(
-                "radius",
-                radius_width,
-                session.outputs()[1 - imputed_at].dtype(),
-            )?;
-        }
+        check("inputs", session.inputs(), INPUT, in_width)?;
+        check("outputs", session.outputs(), OUTPUT, out_width)?;
         let one_row = bind_one_row
-            .then(|| OneRow::new(&session, d, radius_width, spec.box_input))
+            .then(|| OneRow::new(&session, in_width, out_width))
             .transpose()
             .map_err(|e| format!("cannot bind a one-row run's tensors: {e}"))?;
         Ok(PartSession {
             session,
-            d,
-            radius_width,
-            box_input: spec.box_input,
-            input_order: order,
-            imputed_at,
+            d: spec.d(),
+            in_width,
+            out_width,
             one_row,
         })
     }
@@ -535,183 +452,114 @@ impl PartSession {
         self.d
     }
 
-    /// Whether the model has the `box` input ([`BOX_WIDTH`] values per row).
-    pub fn box_input(&self) -> bool {
-        self.box_input
+    /// Values per row of the `features` input.
+    pub fn in_width(&self) -> usize {
+        self.in_width
     }
 
-    /// Values of the `box` input per row: [`BOX_WIDTH`] with the input, else 0.
-    pub fn box_width(&self) -> usize {
-        if self.box_input { BOX_WIDTH } else { 0 }
-    }
-
-    /// Output values per row: `imputed` (d) then `radius` (0 without radii).
+    /// Output values per row: the point estimate (d) then the log radii (none without radii).
     pub fn out_width(&self) -> usize {
-        self.d + self.radius_width
+        self.out_width
     }
 
-    /// Runs `rows` rows (`values`, `mask`: `rows × d`, row-major; `boxes`: `rows ×`
-    /// [`BOX_WIDTH`] for a model with the `box` input, empty otherwise) and appends the
-    /// `rows × out_width` outputs to `out`, each row its `imputed` then its `radius` values.
+    /// Runs `rows` rows of `features` (`rows × in_width`, row-major) and appends the `rows ×
+    /// out_width` values of `estimate` to `out`, each row its point estimate then its log radii
+    /// (CONTRACT section 5; [`crate::transforms::inverse_into`] takes the exp of those it uses).
     /// One row goes through the bound tensors where the session has them ([`OneRow`]).
-    pub fn run(
-        &mut self,
-        values: &[f32],
-        mask: &[f32],
-        boxes: &[f32],
-        rows: usize,
-        out: &mut Vec<f32>,
-    ) -> Result<(), String> {
-        let n = rows * self.d;
-        let (d, radius_width, imputed_at) = (self.d, self.radius_width, self.imputed_at);
-        if values.len() != n || mask.len() != n {
+    pub fn run(&mut self, features: &[f32], rows: usize, out: &mut Vec<f32>) -> Result<(), String> {
+        let out_width = self.out_width;
+        if features.len() != rows * self.in_width {
             return Err(format!(
-                "batch of {rows} rows needs {n} values, got {} values and {} mask entries",
-                values.len(),
-                mask.len()
-            ));
-        }
-        if boxes.len() != rows * self.box_width() {
-            return Err(format!(
-                "batch of {rows} rows needs {} box values (the model {} a box input), got {}",
-                rows * self.box_width(),
-                if self.box_input { "has" } else { "has no" },
-                boxes.len()
+                "batch of {rows} rows needs {} feature values, got {}",
+                rows * self.in_width,
+                features.len()
             ));
         }
         if rows == 1
             && let Some(one) = &mut self.one_row
         {
-            for (tensor, data) in one.inputs.iter_mut().zip([values, mask, boxes]) {
-                tensor.extract_tensor_mut().1.copy_from_slice(data);
-            }
+            one.features
+                .extract_tensor_mut()
+                .1
+                .copy_from_slice(features);
             let outputs = self
                 .session
                 .run_binding(&one.binding)
                 .map_err(|e| e.to_string())?;
-            for (name, width) in [("imputed", d), ("radius", radius_width)] {
-                if width > 0 {
-                    let (_, data) = outputs
-                        .get(name)
-                        .ok_or_else(|| format!("bound output `{name}` missing (this is a bug)"))?
-                        .try_extract_tensor::<f32>()
-                        .map_err(|e| e.to_string())?;
-                    out.extend_from_slice(data);
-                }
-            }
-            return Ok(());
-        }
-        let shape = [rows, self.d];
-        let v = TensorRef::from_array_view((shape, values)).map_err(|e| e.to_string())?;
-        let m = TensorRef::from_array_view((shape, mask)).map_err(|e| e.to_string())?;
-        let b = if self.box_input {
-            let shape = [rows, BOX_WIDTH];
-            Some(TensorRef::from_array_view((shape, boxes)).map_err(|e| e.to_string())?)
-        } else {
-            None
-        };
-        // the tensors in the session's input order (CONTRACT section 5 names them)
-        let mut by_name: [Option<SessionInputValue<'_>>; 3] =
-            [Some(v.into()), Some(m.into()), b.map(Into::into)];
-        let order = self.input_order;
-        let mut take = |i: usize| {
-            by_name[order[i]]
-                .take()
-                .ok_or_else(|| "an input missing or given twice (this is a bug)".to_string())
-        };
-        let outputs = if self.box_input {
-            self.session.run([take(0)?, take(1)?, take(2)?])
-        } else {
-            self.session.run([take(0)?, take(1)?])
-        }
-        .map_err(|e| e.to_string())?;
-        let extract = |at: usize, width: usize| -> Result<&[f32], String> {
-            let (shape, data) = outputs[at]
+            let (_, data) = outputs
+                .get(OUTPUT)
+                .ok_or_else(|| format!("bound output `{OUTPUT}` missing (this is a bug)"))?
                 .try_extract_tensor::<f32>()
                 .map_err(|e| e.to_string())?;
-            if shape.len() != 2 || data.len() != rows * width {
+            out.extend_from_slice(data);
+        } else {
+            let input = TensorRef::from_array_view(([rows, self.in_width], features))
+                .map_err(|e| e.to_string())?;
+            let outputs = self
+                .session
+                .run([SessionInputValue::from(input)])
+                .map_err(|e| e.to_string())?;
+            let (shape, data) = outputs[0]
+                .try_extract_tensor::<f32>()
+                .map_err(|e| e.to_string())?;
+            if shape.len() != 2 || data.len() != rows * out_width {
                 return Err(format!(
-                    "model returned shape {:?} for a batch of {rows} × {width}",
+                    "model returned shape {:?} for a batch of {rows} × {out_width}",
                     &shape[..]
                 ));
             }
-            Ok(data)
-        };
-        let imputed = extract(imputed_at, d)?;
-        if radius_width == 0 {
-            out.extend_from_slice(imputed);
-            return Ok(());
-        }
-        let radius = extract(1 - imputed_at, radius_width)?;
-        out.reserve(rows * (d + radius_width));
-        for (i, r) in imputed
-            .chunks_exact(d)
-            .zip(radius.chunks_exact(radius_width))
-        {
-            out.extend_from_slice(i);
-            out.extend_from_slice(r);
+            out.extend_from_slice(data);
         }
         Ok(())
     }
 }
 
 impl PartSession {
-    /// `rows` made-up input rows (values, mask, box rows) for runs whose answer nobody reads:
-    /// the warm-up, and the batcher's keep-warm runs.
-    pub fn synthetic_rows(&self, rows: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-        let n = rows * self.d();
-        let values = vec![0.5f32; n];
-        // Alternate observed / missing entries, as real inputs do.
-        let mask: Vec<f32> = (0..n).map(|i| (i % 3 == 0) as u8 as f32).collect();
-        // Every other row with a box around the observed ones, the rest without.
+    /// `rows` made-up `features` rows for runs whose answer nobody reads: the warm-up, and the
+    /// batcher's keep-warm runs. Alternate observed and missing entries, as real inputs do;
+    /// with the box input, every other row with a box around the observed ones.
+    pub fn synthetic_rows(&self, rows: usize) -> Vec<f32> {
+        let d = self.d;
         let with_box = [0.25f32, 0.2, 0.75, 0.8, 1.0];
-        let boxes: Vec<f32> = (0..rows * self.box_width())
-            .map(|i| match (i / BOX_WIDTH) % 2 {
-                0 => with_box[i % BOX_WIDTH],
-                _ => 0.0,
-            })
-            .collect();
-        (values, mask, boxes)
+        let mut features = Vec::with_capacity(rows * self.in_width);
+        for row in 0..rows {
+            let mask = (0..d).map(|i| (i % 3 == 0) as u8 as f32);
+            features.extend(mask.clone().map(|m| 0.5 * m));
+            features.extend(mask);
+            if self.in_width > 2 * d {
+                let b = if row % 2 == 0 {
+                    with_box
+                } else {
+                    [0.0; BOX_WIDTH]
+                };
+                features.extend_from_slice(&b);
+            }
+        }
+        features
     }
 
     /// Runs `rows` rows in session runs of at most `max_batch` rows, appending the outputs to
-    /// `out`; `ran` is told the rows of each run. `boxes` as in [`PartSession::run`].
-    #[allow(clippy::too_many_arguments)]
+    /// `out`; `ran` is told the rows of each run.
     pub fn run_chunked(
         &mut self,
-        values: &[f32],
-        mask: &[f32],
-        boxes: &[f32],
+        features: &[f32],
         rows: usize,
         max_batch: usize,
         out: &mut Vec<f32>,
         mut ran: impl FnMut(usize),
     ) -> Result<(), String> {
-        let (d, bw) = (self.d, self.box_width());
-        let max_batch = max_batch.max(1);
-        if boxes.len() != rows * bw {
+        let w = self.in_width;
+        if features.len() != rows * w {
             return Err(format!(
-                "batch of {rows} rows needs {} box values, got {}",
-                rows * bw,
-                boxes.len()
+                "batch of {rows} rows needs {} feature values, got {}",
+                rows * w,
+                features.len()
             ));
         }
-        let mut start = 0;
-        while start < rows {
-            let n = max_batch.min(rows - start);
-            let range = start * d..(start + n) * d;
-            let (Some(v), Some(m)) = (values.get(range.clone()), mask.get(range)) else {
-                return Err(format!(
-                    "batch of {rows} rows needs {} values, got {} values and {} mask entries",
-                    rows * d,
-                    values.len(),
-                    mask.len()
-                ));
-            };
-            let b = &boxes[start * bw..(start + n) * bw];
-            self.run(v, m, b, n, out)?;
+        for chunk in features.chunks(max_batch.max(1) * w) {
+            let n = chunk.len() / w;
+            self.run(chunk, n, out)?;
             ran(n);
-            start += n;
         }
         Ok(())
     }
@@ -725,16 +573,22 @@ pub struct Sessions {
 
 impl Sessions {
     /// Runs every part at batch 1 and at `max_batch` (allocates ORT's buffers up front) and
-    /// checks that the outputs are finite. A part with the `box` input gets rows with and
-    /// without a box.
+    /// checks that the outputs are finite, the radii too (the exp of the log radii, as
+    /// [`crate::transforms::inverse_into`] takes it). A part that reads the box gets rows with
+    /// and without one.
     pub fn warm_up(&mut self, max_batch: usize) -> Result<(), String> {
         for part in &mut self.parts {
+            let (d, w) = (part.d(), part.out_width());
             for rows in [1, max_batch.max(1)] {
-                let (values, mask, boxes) = part.synthetic_rows(rows);
-                let mut out = Vec::with_capacity(rows * part.out_width());
-                part.run(&values, &mask, &boxes, rows, &mut out)?;
-                if let Some(bad) = out.iter().find(|v| !v.is_finite()) {
-                    return Err(format!("warm-up produced a non-finite output {bad}"));
+                let features = part.synthetic_rows(rows);
+                let mut out = Vec::with_capacity(rows * w);
+                part.run(&features, rows, &mut out)?;
+                let usable = |(e, v): (usize, &f32)| {
+                    v.is_finite() && (e % w < d || f64::from(*v).exp().is_finite())
+                };
+                if let Some((e, bad)) = out.iter().enumerate().find(|&x| !usable(x)) {
+                    let what = if e % w < d { "output" } else { "log radius" };
+                    return Err(format!("warm-up produced a non-finite {what} {bad}"));
                 }
             }
         }
@@ -745,18 +599,6 @@ impl Sessions {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn inputs_are_found_by_name() {
-        assert_eq!(input_order(&["values", "mask"], 2), Some([0, 1, 2]));
-        assert_eq!(input_order(&["mask", "values"], 2), Some([1, 0, 2]));
-        assert_eq!(input_order(&["box", "values", "mask"], 3), Some([2, 0, 1]));
-        assert_eq!(input_order(&["values", "mask", "box"], 2), None);
-        assert_eq!(input_order(&["values", "mask"], 3), None);
-        assert_eq!(input_order(&["values", "values"], 2), None);
-        assert_eq!(input_order(&["values", "box"], 2), None);
-        assert_eq!(input_order(&["values", "mask", "mask"], 3), None);
-    }
 
     #[test]
     fn library_names() {

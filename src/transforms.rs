@@ -30,10 +30,10 @@ pub struct PartSpec {
     /// Observed extent (rotated pixels) below this: the part is not completed.
     pub min_extent_px: f64,
     /// Probabilities of the model's uncertainty radii (CONTRACT section 5), increasing; empty
-    /// when the model has no `radius` output.
+    /// when its output has no radius columns.
     pub radius_levels: Vec<f64>,
-    /// Whether the model reads the person box (its optional `box` input, CONTRACT section 5):
-    /// one row of [`BOX_WIDTH`] values per pose, [`box_row`].
+    /// Whether the model reads the person box (at the end of its `features`, CONTRACT section
+    /// 5): one row of [`BOX_WIDTH`] values per pose, [`box_row`].
     pub box_input: bool,
 }
 
@@ -48,22 +48,29 @@ impl PartSpec {
         2 * self.indices.len()
     }
 
-    /// Length of the `radius` output per row (levels × n; 0 without radii).
+    /// Radius values per row (levels × n; 0 without radii).
     pub fn radius_width(&self) -> usize {
         self.radius_levels.len() * self.indices.len()
     }
 
-    /// Model output values per row: `imputed` (d), then `radius` (levels × n) when present.
+    /// Values per row of the model's `features` input (CONTRACT section 5): values·mask (d),
+    /// mask (d), then the box row ([`BOX_WIDTH`]) for a model that reads it.
+    pub fn in_width(&self) -> usize {
+        2 * self.d() + if self.box_input { BOX_WIDTH } else { 0 }
+    }
+
+    /// Values per row of the model's `estimate` output: the point estimate (d), then the
+    /// radii (levels × n) when present.
     pub fn out_width(&self) -> usize {
         self.d() + self.radius_width()
     }
 }
 
-/// Values per row of a part's optional `box` input (CONTRACT section 5): the two corners
-/// in the part's normalized space and the presence flag.
+/// Values of the box row that ends a part's `features` when its model reads the box (CONTRACT
+/// section 5): the two corners in the part's normalized space and the presence flag.
 pub const BOX_WIDTH: usize = 5;
 
-/// The `box` input row of one pose for one part (CONTRACT section 5): the person box
+/// The box row of one pose for one part (CONTRACT section 5): the person box
 /// `[x_min, y_min, x_max, y_max]` (image pixels) has its two corners (x_min, y_min) and
 /// (x_max, y_max) go through exactly the keypoints' forward transform of the part (rotation
 /// about the frame's centre, then `(r − origin) / k`), giving
@@ -307,22 +314,23 @@ pub struct Merged<'a> {
     pub completed: &'a mut [[f64; 2]; OP18_LEN],
     /// True where the model filled the keypoint.
     pub imputed: &'a mut [bool; OP18_LEN],
-    /// The radii of every filled keypoint, for a part with a `radius` output.
+    /// The radii of every filled keypoint, for a part with radius levels.
     pub radii: &'a mut [Option<Radii>; OP18_LEN],
 }
 
 /// Inverse and merge (CONTRACT 6) for a part with status `Imputed`: every missing keypoint of
-/// the part gets the model's position and, for a part with a `radius` output
-/// (`model_radius`, L·n entries), its radii in pixels, `radius[l·n + j] · k`. A keypoint whose
-/// position or any radius is not a finite number (or whose radius is negative) stays missing:
-/// the model cannot stand behind it. Returns how many did. Observed keypoints are not touched
-/// (the caller copies them from the request).
+/// the part gets the model's position and, for a part with radii (`log_radius`, the L·n
+/// columns of `estimate` after the point estimate), its radii in pixels,
+/// `exp(log_radius[l·n + j]) · k`: the exp of only the radii an answer uses. A keypoint whose
+/// position or any radius is not a finite number stays missing: the model cannot stand behind
+/// it. Returns how many did. Observed keypoints are not touched (the caller copies them from
+/// the request).
 pub fn inverse_into(
     pose: &CanonicalPose,
     spec: &PartSpec,
     frame: &Frame,
     model_output: &[f32],
-    model_radius: &[f32],
+    log_radius: &[f32],
     out: Merged<'_>,
 ) -> u64 {
     if frame.status != Status::Imputed {
@@ -345,10 +353,10 @@ pub fn inverse_into(
         let mut r = [0.0; MAX_LEVELS];
         for (l, slot) in r.iter_mut().enumerate().take(levels) {
             // A radius the output lacks is as unusable as a non-finite one.
-            let v = model_radius
+            let v = log_radius
                 .get(l * n + j)
-                .map_or(f64::NAN, |&r| f64::from(r) * k);
-            if !(v.is_finite() && v >= 0.0) {
+                .map_or(f64::NAN, |&r| f64::from(r).exp() * k);
+            if !v.is_finite() {
                 left += 1;
                 continue 'keypoints;
             }
@@ -560,11 +568,11 @@ mod tests {
             (left, completed, imputed, radii)
         };
         let mut point = vec![0.5f32; d];
-        let mut radius = vec![0.1f32; 2 * n];
+        let mut radius = vec![0.1f32.ln(); 2 * n]; // log radii, as the model gives them
         point[n] = f32::NAN; // nose: y not finite
         point[3] = f32::INFINITY; // r_elbow: x not finite
         radius[n + 4] = f32::NAN; // r_wrist: its 90 % radius not finite
-        radius[6] = -0.1; // l_elbow: a negative 50 % radius
+        radius[6] = 800.0; // l_elbow: a 50 % radius whose exp is not finite
         let (left, completed, imputed, radii) = merge(&point, &radius);
         assert_eq!(left, 4);
         for k in 0..OP18_LEN {
@@ -576,7 +584,8 @@ mod tests {
             }
         }
         let r = radii[7].expect("l_wrist answered");
-        assert!(r[0] == f64::from(0.1f32) * f.frame.scale && r[0] == r[1]);
+        assert!(r[0] == f64::from(0.1f32.ln()).exp() * f.frame.scale && r[0] == r[1]);
+        assert!((r[0] / f.frame.scale - 0.1).abs() < 1e-7);
         // Too few radii for the declared levels: nothing is answered.
         let (left, _, imputed, _) = merge(&point, &[]);
         assert_eq!(left, p.observed.iter().filter(|o| !**o).count() as u64);

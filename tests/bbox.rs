@@ -1,4 +1,4 @@
-//! The person box (`bbox` of a pose, a model's optional `box` input, CONTRACT section 5) with
+//! The person box (`bbox` of a pose, the box row of a model's `features`, CONTRACT section 5) with
 //! real ONNX Runtime on a model written by the test (`common::onnx`): which files a manifest
 //! may pair with, the box row reaching the model alone and packed with other jobs, the
 //! reload self-check, and a model without the input ignoring the box.
@@ -81,23 +81,11 @@ fn all_at(p: &CompletedPose, at: [f64; 2], what: &str) {
 }
 
 #[test]
-fn a_box_input_is_found_by_name_and_must_match_the_manifest() {
+fn the_files_tensors_must_be_the_manifests() {
     common::load_model(); // ONNX Runtime found from the repository root, as the server does
     let ok = write_box_model("box-ok", &BoxModel::default());
     let model = load(ok.clone()).expect("box model loads");
     assert!(model.specs()[0].box_input);
-    // any order of the three inputs
-    for order in [["values", "mask", "box"], ["mask", "box", "values"]] {
-        let dir = write_box_model(
-            &format!("box-{}", order.join("-")),
-            &BoxModel {
-                file_inputs: order.to_vec(),
-                ..BoxModel::default()
-            },
-        );
-        load(dir.clone()).unwrap_or_else(|e| panic!("{order:?}: {e}"));
-        std::fs::remove_dir_all(dir).ok();
-    }
     let refused = |name: &str, m: BoxModel, needle: &str| {
         let dir = write_box_model(name, &m);
         let e = load(dir.clone())
@@ -116,15 +104,15 @@ fn a_box_input_is_found_by_name_and_must_match_the_manifest() {
             manifest_box: false,
             ..BoxModel::default()
         },
-        "the file has a `box` input but the manifest declares none",
+        "tensor features must be float32 [N, 72]",
     );
     refused(
         "box-missing",
         BoxModel {
-            file_inputs: vec!["values", "mask"],
+            file_box_width: 0,
             ..BoxModel::default()
         },
-        "the manifest declares a `box` input but the file has none",
+        "tensor features must be float32 [N, 77]",
     );
     refused(
         "box-narrow",
@@ -132,7 +120,23 @@ fn a_box_input_is_found_by_name_and_must_match_the_manifest() {
             file_box_width: 4,
             ..BoxModel::default()
         },
-        "tensor box must be float32 [N, 5]",
+        "tensor features must be float32 [N, 77]",
+    );
+    refused(
+        "box-input-name",
+        BoxModel {
+            file_input: "values",
+            ..BoxModel::default()
+        },
+        "inputs must be exactly `features` (CONTRACT section 5), the file has [\"values\"]",
+    );
+    refused(
+        "box-output-name",
+        BoxModel {
+            file_output: "imputed",
+            ..BoxModel::default()
+        },
+        "outputs must be exactly `estimate` (CONTRACT section 5), the file has [\"imputed\"]",
     );
     std::fs::remove_dir_all(ok).ok();
 }

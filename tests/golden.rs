@@ -60,8 +60,8 @@ struct PartCase {
     model_output: Option<Vec<f64>>,
     #[serde(default)]
     model_radius: Option<Vec<f64>>,
-    /// The part's `box` input row as the trainer computed it (float64; CONTRACT section 5);
-    /// absent for a model without that input.
+    /// The part's box row as the trainer computed it (float64; CONTRACT section 5); absent
+    /// for a model that does not read the box.
     #[serde(default, rename = "box")]
     box_row: Option<Vec<f64>>,
 }
@@ -161,16 +161,16 @@ fn load_model(dir: &Path) -> sdr_gain::Model {
     .unwrap_or_else(|e| panic!("model {}: {e}", dir.display()))
 }
 
-/// One pose's model inputs in float32, as the server feeds them: its normalized values, its
-/// mask and, for a model with the box input, its box row (else none).
-fn model_inputs(
-    f: &transforms::Forward,
-    box_row: &[f64],
-    box_input: bool,
-) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-    let f32s = |xs: &[f64]| xs.iter().map(|&v| v as f32).collect::<Vec<f32>>();
-    let boxes = if box_input { f32s(box_row) } else { Vec::new() };
-    (f32s(f.normalized()), f32s(f.mask()), boxes)
+/// One pose's `features` row in float32 (CONTRACT section 5), built from the fixture's own
+/// normalized values, mask and box row: values·mask, mask and, for a model with the box in its
+/// input, the box row.
+fn model_inputs(normalized: &[f64], mask: &[f64], box_row: Option<&[f64]>) -> Vec<f32> {
+    let masked = normalized.iter().zip(mask).map(|(v, m)| v * m);
+    masked
+        .chain(mask.iter().copied())
+        .chain(box_row.into_iter().flatten().copied())
+        .map(|v| v as f32)
+        .collect()
 }
 
 fn close(a: f64, b: f64, tol: f64) -> bool {
@@ -279,23 +279,28 @@ fn intermediates_of(name: &str, golden: &Golden, model_dir: &Path) {
                     ctx(spec.name, "model_output")
                 ),
                 Some(expected) => {
-                    let (values, mask, boxes) = model_inputs(&f, &box_row, spec.box_input);
+                    // the trainer's inputs, so that the model's parity does not rest on the
+                    // server's preprocessing (checked above)
+                    let boxed = want.box_row.as_deref().filter(|_| spec.box_input);
+                    let features = model_inputs(&want.normalized, &want.mask, boxed);
                     let mut out = Vec::new();
                     sessions.parts[p]
-                        .run(&values, &mask, &boxes, 1, &mut out)
+                        .run(&features, 1, &mut out)
                         .expect("ORT run");
                     let got: Vec<f64> = out.iter().map(|&v| f64::from(v)).collect();
-                    let (point, radius) = got.split_at(spec.d());
+                    let (point, log_radius) = got.split_at(spec.d());
+                    // the graph gives log radii; the fixture has the radii (CONTRACT section 5)
+                    let radius: Vec<f64> = log_radius.iter().map(|r| r.exp()).collect();
                     assert_vec(&ctx(spec.name, "model_output"), point, expected, tol);
                     checked_outputs += 1;
                     match &want.model_radius {
                         Some(r) => {
-                            assert_vec(&ctx(spec.name, "model_radius"), radius, r, tol);
+                            assert_vec(&ctx(spec.name, "model_radius"), &radius, r, tol);
                             checked_radii += 1;
                         }
                         None => assert!(
                             radius.is_empty(),
-                            "{}: the trainer's model has no radius output",
+                            "{}: the trainer's model has no radii",
                             ctx(spec.name, "model_radius")
                         ),
                     }
@@ -333,7 +338,7 @@ fn one_row_runs_match_one_batched_run() {
         let model = load_model(&f.model_dir);
         let mut sessions = model.sessions().expect("sessions");
         for (p, spec) in model.specs().iter().enumerate() {
-            let (mut values, mut mask, mut boxes) = (Vec::new(), Vec::new(), Vec::new());
+            let mut features = Vec::new();
             for case in &f.golden.cases {
                 let pose = layout::to_openpose18(case.layout, &case.keypoints, case.min_confidence);
                 let fwd = transforms::forward(&pose, spec);
@@ -341,29 +346,21 @@ fn one_row_runs_match_one_batched_run() {
                     continue;
                 }
                 let box_row = transforms::box_row(case.bbox, &fwd.frame);
-                let (v, m, b) = model_inputs(&fwd, &box_row, spec.box_input);
-                values.extend(v);
-                mask.extend(m);
-                boxes.extend(b);
+                let boxed = spec.box_input.then_some(&box_row[..]);
+                features.extend(model_inputs(fwd.normalized(), fwd.mask(), boxed));
             }
             let part = &mut sessions.parts[p];
-            let (d, bw) = (part.d(), part.box_width());
-            let rows = values.len() / d;
+            let w = part.in_width();
+            let rows = features.len() / w;
             assert!(rows > 1, "{}: {} rows to run", f.name, rows);
             let mut batched = Vec::new();
-            part.run(&values, &mask, &boxes, rows, &mut batched)
+            part.run(&features, rows, &mut batched)
                 .expect("batched run");
             let width = batched.len() / rows;
             for r in 0..rows {
                 let mut alone = Vec::new();
-                part.run(
-                    &values[r * d..(r + 1) * d],
-                    &mask[r * d..(r + 1) * d],
-                    &boxes[r * bw..(r + 1) * bw],
-                    1,
-                    &mut alone,
-                )
-                .expect("one-row run");
+                part.run(&features[r * w..(r + 1) * w], 1, &mut alone)
+                    .expect("one-row run");
                 assert_eq!(alone.len(), width, "{} row {r}: output width", f.name);
                 let want = &batched[r * width..(r + 1) * width];
                 for (i, (a, b)) in alone.iter().zip(want).enumerate() {

@@ -321,7 +321,7 @@ pub fn check_pipeline(
 
             if status == Status::Imputed {
                 let out: Vec<f32> = (0..spec.out_width()).map(|e| model(p, e)).collect();
-                let (out, radius) = out.split_at(f.d);
+                let (out, log_radius) = out.split_at(f.d);
                 let levels = spec.radius_levels.len();
                 let (before_xy, before_flags) = (completed, imputed);
                 let mut radii = [None; OP18_LEN];
@@ -330,7 +330,7 @@ pub fn check_pipeline(
                     imputed: &mut imputed,
                     radii: &mut radii,
                 };
-                let left = transforms::inverse_into(&c, spec, &f.frame, out, radius, merged);
+                let left = transforms::inverse_into(&c, spec, &f.frame, out, log_radius, merged);
                 let mut unanswerable = 0;
                 for i in 0..OP18_LEN {
                     let target = spec.indices.contains(&i) && !c.observed[i];
@@ -348,14 +348,15 @@ pub fn check_pipeline(
                     if c.observed[kp] {
                         continue;
                     }
-                    // CONTRACT 6: filled iff its position and every radius are finite (a
-                    // radius also not negative); the rest stay missing and are counted.
+                    // CONTRACT 6: filled iff its position and every radius (the exp of the
+                    // model's log radius, in pixels) are finite; the rest stay missing and are
+                    // counted.
                     let k = f.frame.scale;
                     let finite = out[j].is_finite()
                         && out[n + j].is_finite()
                         && (0..levels).all(|l| {
-                            let r = f64::from(radius[l * n + j]) * k;
-                            r.is_finite() && r >= 0.0
+                            let r = f64::from(log_radius[l * n + j]).exp() * k;
+                            r.is_finite()
                         });
                     unanswerable += u64::from(!finite);
                     assert_eq!(imputed[kp], finite, "{} filled iff finite", OPENPOSE18[kp]);

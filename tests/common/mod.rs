@@ -3,7 +3,7 @@
 //! (test poses, JSON and protobuf), [`clients`] (HTTP and gRPC), [`raw_grpc`] (a bare HTTP/2
 //! gRPC client for malformed messages and server-side deadlines), [`metrics`] (reading the
 //! server's Prometheus metrics), [`openapi`] (answers checked against `docs/openapi.json`),
-//! [`onnx`] (small ONNX models written by the tests, such as one with the `box` input).
+//! [`onnx`] (small ONNX models written by the tests, such as one that reads the box row).
 //! Each test file uses part of them.
 #![allow(dead_code, unused_imports)]
 

@@ -1,12 +1,12 @@
 //! Small ONNX models written by the tests themselves (the protobuf messages of `onnx.proto`
 //! that a graph needs, encoded with prost), in a model directory with its manifest: a
-//! whole-pose part whose model reads the person box (CONTRACT section 5's `box` input), and
-//! the forms a server must refuse.
+//! whole-pose part whose model reads the person box (CONTRACT section 5: the box row at the
+//! end of its `features`), and the forms a server must refuse.
 //!
-//! The box model's `imputed` is `values · mask + box · W`, W [5, 36] with 1 from `x_min'` to
-//! every x entry and from `y_min'` to every y entry: every missing keypoint comes out at the
-//! box's first corner (x_min, y_min), in pixels, after the inverse transform; without a box
-//! (a row of zeros) at the part's origin.
+//! The box model's `estimate` is `features · P + features · Q`: P [77, 36] passes values·mask
+//! through, Q has 1 from `x_min'` to every x entry and from `y_min'` to every y entry. Every
+//! missing keypoint comes out at the box's first corner (x_min, y_min), in pixels, after the
+//! inverse transform; without a box (a row of zeros) at the part's origin.
 
 use std::path::{Path, PathBuf};
 
@@ -145,26 +145,28 @@ fn node(op: &str, inputs: &[&str], output: &str) -> NodeProto {
 /// What the test model's file and manifest hold.
 #[derive(Clone, Debug)]
 pub struct BoxModel {
-    /// The file's inputs, in its order, among `values`, `mask` and `box`.
-    pub file_inputs: Vec<&'static str>,
-    /// Width of the file's `box` input (the contract's is 5).
+    /// The name of the file's one input (the contract's is `features`).
+    pub file_input: &'static str,
+    /// The name of the file's one output (the contract's is `estimate`).
+    pub file_output: &'static str,
+    /// Box columns at the end of the file's input (the contract's is 5; 0: none).
     pub file_box_width: i64,
-    /// Whether the manifest declares the `box` input.
+    /// Whether the manifest declares the box in the part's features (width 2d + 5).
     pub manifest_box: bool,
     /// Whether the part is rotated about the shoulders (else the image's axes).
     pub rotate: bool,
-    /// `imputed = values · mask + sqrt(box · W)`: not a number wherever the box corner lies
+    /// `estimate = values · mask + sqrt(box · W)`: not a number wherever the box corner lies
     /// before the part's origin (a negative normalized coordinate), finite on the server's
     /// warm-up rows (their corners are positive).
     pub sqrt_shift: bool,
 }
 
 impl Default for BoxModel {
-    /// The contract's box model: inputs box, values, mask (the file's order need not be the
-    /// manifest's), rotated.
+    /// The contract's box model, rotated.
     fn default() -> Self {
         BoxModel {
-            file_inputs: vec!["box", "values", "mask"],
+            file_input: "features",
+            file_output: "estimate",
             file_box_width: 5,
             manifest_box: true,
             rotate: true,
@@ -179,25 +181,29 @@ const D: usize = 36;
 /// The ONNX file of `m`.
 fn onnx_bytes(m: &BoxModel) -> Vec<u8> {
     use prost::Message;
-    let has_box = m.file_inputs.contains(&"box");
-    let input = m
-        .file_inputs
-        .iter()
-        .map(|&name| match name {
-            "box" => batch_of(name, m.file_box_width),
-            _ => batch_of(name, D as i64),
-        })
-        .collect();
-    let (node, initializer) = if has_box {
-        let width = m.file_box_width as usize;
-        let mut w = vec![0.0f32; width * D];
+    let bw = m.file_box_width as usize;
+    let width = 2 * D + bw;
+    let matrix = |name: &str, w: Vec<f32>| TensorProto {
+        dims: vec![width as i64, D as i64],
+        data_type: FLOAT,
+        float_data: w,
+        name: name.into(),
+    };
+    // P: values·mask (the first D columns) through
+    let mut p = vec![0.0f32; width * D];
+    for j in 0..D {
+        p[j * D + j] = 1.0;
+    }
+    let out = m.file_output;
+    let (node, initializer) = if bw > 0 {
+        // Q: x_min' (the first box column) to the x entries, y_min' to the y entries
+        let mut q = vec![0.0f32; width * D];
         for j in 0..D {
-            // x_min' (row 0) to the x entries, y_min' (row 1) to the y entries
-            w[usize::from(j >= D / 2) * D + j] = 1.0;
+            q[(2 * D + usize::from(j >= D / 2)) * D + j] = 1.0;
         }
         let mut nodes = vec![
-            node("Mul", &["values", "mask"], "masked"),
-            node("MatMul", &["box", "W"], "shift"),
+            node("MatMul", &[m.file_input, "P"], "masked"),
+            node("MatMul", &[m.file_input, "Q"], "shift"),
         ];
         if m.sqrt_shift {
             nodes.push(node("Sqrt", &["shift"], "root"));
@@ -205,21 +211,13 @@ fn onnx_bytes(m: &BoxModel) -> Vec<u8> {
         nodes.push(node(
             "Add",
             &["masked", if m.sqrt_shift { "root" } else { "shift" }],
-            "imputed",
+            out,
         ));
-        (
-            nodes,
-            vec![TensorProto {
-                dims: vec![width as i64, D as i64],
-                data_type: FLOAT,
-                float_data: w,
-                name: "W".into(),
-            }],
-        )
+        (nodes, vec![matrix("P", p), matrix("Q", q)])
     } else {
         (
-            vec![node("Mul", &["values", "mask"], "imputed")],
-            Vec::new(),
+            vec![node("MatMul", &[m.file_input, "P"], out)],
+            vec![matrix("P", p)],
         )
     };
     ModelProto {
@@ -229,8 +227,8 @@ fn onnx_bytes(m: &BoxModel) -> Vec<u8> {
             node,
             name: "box-test".into(),
             initializer,
-            input,
-            output: vec![batch_of("imputed", D as i64)],
+            input: vec![batch_of(m.file_input, width as i64)],
+            output: vec![batch_of(out, D as i64)],
         }),
         opset_import: vec![OperatorSetIdProto {
             domain: String::new(),
@@ -254,12 +252,9 @@ pub fn write_box_model_in(dir: &Path, m: &BoxModel) {
     let bytes = onnx_bytes(m);
     std::fs::write(dir.join("pose.onnx"), &bytes).expect("write pose.onnx");
     let tensor = |name: &str, width: usize| serde_json::json!({"name": name, "dtype": "float32", "shape": [null, width]});
-    let mut inputs = vec![tensor("values", D), tensor("mask", D)];
-    if m.manifest_box {
-        inputs.push(tensor("box", 5));
-    }
+    let features = 2 * D + if m.manifest_box { 5 } else { 0 };
     let manifest = serde_json::json!({
-        "schema_version": 2,
+        "schema_version": 3,
         "model": {"name": "box-test", "version": "0.0.1", "created": "test"},
         "layout": "openpose18",
         "normalization": {"mode": "observed"},
@@ -267,8 +262,8 @@ pub fn write_box_model_in(dir: &Path, m: &BoxModel) {
             "name": "pose", "indices": (0..18).collect::<Vec<_>>(), "anchors": [2, 5],
             "rotate": m.rotate, "span": 1.0, "min_observed": 3, "min_extent_px": 1.0,
             "file": "pose.onnx", "sha256": hex::encode(Sha256::digest(&bytes)),
-            "inputs": inputs,
-            "outputs": [tensor("imputed", D)]
+            "inputs": [tensor("features", features)],
+            "outputs": [tensor("estimate", D)]
         }]
     });
     std::fs::write(

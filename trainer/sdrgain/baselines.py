@@ -396,7 +396,7 @@ class FrameKNN:
     With `boxes` (the donors' person boxes [P, 4]) and `box_weight` > 0, a query that comes with
     its box is compared on the box too: the squared distance gains `box_weight` times that of
     the two box corners, each box normalized in its pose's frame as the keypoints are (the
-    served model's `box` input, transforms.box_rows)."""
+    served model's box row, transforms.box_rows)."""
 
     def __init__(self, xy: np.ndarray, labelled: np.ndarray, k: int = 10, weights: str = "distance",
                  mirrored: bool = False, part=None, boxes: np.ndarray | None = None, box_weight: float = 0.0):

@@ -449,7 +449,7 @@ def parse(argv=None) -> argparse.Namespace:
     f.add_argument("--model", type=Path, default=DEFAULT_MODEL)
     f.set_defaults(func=cmd_fixtures)
 
-    r = sub.add_parser("reexport", help="rewrite a model's unfolded ONNX files in the folded form (same weights)")
+    r = sub.add_parser("reexport", help="rewrite a model's ONNX files in the served form of CONTRACT.md section 5 (same weights)")
     r.add_argument("--model", type=Path, default=DEFAULT_MODEL)
     r.set_defaults(func=cmd_reexport)
 

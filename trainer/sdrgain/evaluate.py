@@ -608,7 +608,7 @@ def main(args) -> int:
     poses, tr, te, fit, val = fit_split(args)
     train_set, test_set = poses.subset(tr), poses.subset(te)
     manifest = json.loads((model_dir / "manifest.json").read_text())
-    box = any(i["name"] == E.BOX for p in manifest["parts"] for i in p.get("inputs", []))
+    box = any(E.takes_box(p) for p in manifest["parts"])
     ours = scored_label(model_dir, manifest)
     benches = benches_of_test_split(test_set, S, box)
     val_benches = _cap(BM.build(val, seed=args.val_seed + 1, box=box), S.val_max, S.seed)

@@ -1,6 +1,6 @@
 """Golden fixtures for the Rust server: real test poses, their masks, every intermediate vector,
-the ONNX model's raw outputs, the completed pose and (for a model with the radius output) the
-uncertainty radii in pixels, all through `pipeline.complete` (the code path that training and
+the ONNX model's point estimate and (for a model with radii) the exp of its log radii, the
+completed pose and the uncertainty radii in pixels, all through `pipeline.complete` (the code path that training and
 evaluation use) with onnxruntime as the runner."""
 
 from __future__ import annotations
@@ -79,7 +79,7 @@ def build_cases(xy: np.ndarray, labelled: np.ndarray, patterns: np.ndarray, n: i
 def write(model_dir: Path, out: Path, xy: np.ndarray, labelled: np.ndarray, patterns: np.ndarray,
           n: int = 300, seed: int = 0, box: np.ndarray | None = None) -> int:
     """For a model that takes a box (and `box`, the persons' boxes [P, 4]), two cases in three
-    carry their person's box (`bbox`) and every part its `box` input row."""
+    carry their person's box (`bbox`) and every part its box row."""
     manifest_path = model_dir / "manifest.json"
     manifest = json.loads(manifest_path.read_text())
     parts = load_parts(manifest)

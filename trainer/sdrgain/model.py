@@ -103,8 +103,25 @@ class Folded(nn.Module):
         self.register_buffer("lo", lo.clone())
         self.register_buffer("width", width.clone())
 
-    def forward(self, values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        h = torch.relu(self.first(torch.cat([values * mask, mask], dim=1)))
+    @staticmethod
+    def from_state(state: dict, residual: bool) -> "Folded":
+        """A `Folded` module with the weights of an exported folded graph (its initializers are
+        this module's state dict), for `reexport`."""
+        f = Folded.__new__(Folded)
+        nn.Module.__init__(f)
+        linear = lambda k: nn.Linear(state[f"{k}.weight"].shape[1], state[f"{k}.weight"].shape[0])  # noqa: E731
+        f.first = linear("first")
+        f.rest = nn.ModuleList(linear(f"rest.{i}") for i in range(sum(k.startswith("rest.") for k in state) // 2))
+        f.out = linear("out")
+        f.residual = residual
+        f.register_buffer("lo", state["lo"].clone())
+        f.register_buffer("width", state["width"].clone())
+        f.load_state_dict(state)
+        return f
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        """`features` = [values·mask, mask] (export.pack): the exported graph's one input."""
+        h = torch.relu(self.first(features))
         fourth = None
         for i, lin in enumerate(self.rest, start=1):
             h = torch.relu(lin(h))

@@ -4,7 +4,7 @@ A *runner* maps (values float32 [N, d], mask float32 [N, d]) -> float32 [N, d], 
 (imputed [N, d], radius [N, L·n]) for a model with an uncertainty output (L radius levels, in
 normalized units); it is a PyTorch module in evaluation and an onnxruntime session for the
 fixtures, so both go through the same code. A runner whose `takes_box` attribute is true is
-also given the part's `box` input (float32 [N, 5], transforms.box_rows) as a third argument.
+also given the part's box rows (float32 [N, 5], transforms.box_rows) as a third argument.
 """
 
 from __future__ import annotations
@@ -26,8 +26,8 @@ class PartResult:
     mask: np.ndarray  # [N, d]
     normalized: np.ndarray  # [N, d]
     output: np.ndarray | None  # [N, d] model output (float32), rows where status != OK are NaN
-    radius: np.ndarray | None = None  # [N, L·n] model radius output (float32), the same rows
-    box: np.ndarray | None = None  # [N, 5] the `box` input (float64), for a runner that takes it
+    radius: np.ndarray | None = None  # [N, L·n] the model's radii (float32, normalized units), the same rows
+    box: np.ndarray | None = None  # [N, 5] the box rows (float64), for a runner that takes it
 
 
 @dataclass

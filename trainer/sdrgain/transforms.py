@@ -184,12 +184,13 @@ def normalize_with(xy: np.ndarray, frame: Frame) -> np.ndarray:
     return reduce((rxy - frame.origin[:, None, :]) / frame.scale[:, None, :])
 
 
-BOX_WIDTH = 5  # a model's optional `box` input per row (CONTRACT.md section 5)
+BOX_WIDTH = 5  # the box row that ends a model's `features` when it reads the box (CONTRACT.md section 5)
 
 
 def box_rows(box: np.ndarray | None, frame: Frame) -> np.ndarray:
-    """The `box` input [N, 5] of a part: the person box [x_min, y_min, x_max, y_max] (pixels;
-    a row of NaN, or `box` None: no box) with its two corners through the keypoints' own
+    """The box rows [N, 5] of a part (the end of its `features`, export.pack): the person box
+    [x_min, y_min, x_max, y_max] (pixels; a row of NaN, or `box` None: no box) with its two
+    corners through the keypoints' own
     rotation and normalization (`frame`), as [x_min', y_min', x_max', y_max', 1]; zeros where
     there is no box."""
     n = len(frame.theta)

@@ -79,7 +79,7 @@ class WholeConfig:
     distill: float = 0.0  # > 0: weight of the teacher's targets (every missing keypoint)
     bf16: bool = field(default_factory=native_bf16)  # bfloat16 autocast of the matrix products
     rotate: bool = True  # rotation about the shoulders (the paper's); False: the image's own axes
-    box: bool = False  # the person's box as an input (the ONNX `box` input, CONTRACT section 5)
+    box: bool = False  # the person's box as an input (the box row of the ONNX `features`, CONTRACT section 5)
     box_share: float = 0.5  # with `box`: share of the real-occlusion rows given their box (the rest: none)
     # with `box` and box_steps > 0 (the shipped recipe): `steps` without the box rows, then
     # `box_steps` more with them from that network (its box columns starting at zero), at peak
@@ -139,7 +139,7 @@ class Sampler:
     the weight k / diagonal turns a normalized distance into the evaluation's pixel metric.
     With `cfg.box`, a `box_share` of the real-occlusion rows (`occluded` rows of persons with
     v = 1 keypoints) get their person box ([N, 4] `box`, jittered like the keypoints) as the
-    `box` input; every other row gets the zeros of "no box".
+    box row; every other row gets the zeros of "no box".
     """
 
     def __init__(self, xy, labelled, visible, cfg: WholeConfig, part: T.PartParams = WHOLE, chunk: int = 65536,
@@ -271,7 +271,7 @@ class PoseNet(nn.Module):
     """[values·mask, mask (, box)] (2d, + 5) -> hidden ReLU layers -> (imputed [N, d], log scale [N, n]).
 
     Linear output in the contract's normalized space; the log scale is that of the distance
-    error of each keypoint (the uncertainty head). With `box`, the part's `box` input row
+    error of each keypoint (the uncertainty head). With `box`, the part's box row
     (transforms.box_rows; zeros: no box) is part of the input."""
 
     def __init__(self, hidden: int = 256, layers: int = 3, residual: bool = False, d: int = 36, box: bool = False):
@@ -286,7 +286,11 @@ class PoseNet(nn.Module):
         x = [values * mask, mask]
         if self.box:
             x.append(box if box is not None else torch.zeros(len(values), T.BOX_WIDTH, dtype=values.dtype))
-        h = torch.relu(self.inp(torch.cat(x, dim=1)))
+        return self.hidden(torch.cat(x, dim=1))
+
+    def hidden(self, x: torch.Tensor):
+        """`features` on the packed input [values·mask, mask (, box)]."""
+        h = torch.relu(self.inp(x))
         for lin in self.hid:
             h = h + torch.relu(lin(h)) if self.residual else torch.relu(lin(h))
         return h
@@ -328,11 +332,15 @@ def onnx_state(model_dir: str | Path) -> dict:
     graph = onnx.load(str(Path(model_dir) / "pose.onnx")).graph
     init = {i.name: torch.from_numpy(numpy_helper.to_array(i).copy()) for i in graph.initializer}
     state = {k[len("net."):]: v for k, v in init.items() if k.startswith("net.")}
-    if "out.weight" not in state and FOLDED[0] in init:
+    if "out.weight" not in state and (FOLDED[0] in init or FOLDED_OUT[0] in init):
         manifest = json.loads((Path(model_dir) / "manifest.json").read_text())
         first = manifest["parts"][0]["calibration"]["factors"][0]  # its rows hold each log scale once
-        pw, pb, rw, rb = (init[k] for k in FOLDED)
         n = len(first)
+        if FOLDED[0] in init:
+            pw, pb, rw, rb = (init[k] for k in FOLDED)
+        else:  # the point estimate's 2n rows, then the log scale's once per level
+            w, b = (init[k] for k in FOLDED_OUT)
+            pw, pb, rw, rb = w[: 2 * n], b[: 2 * n], w[2 * n:], b[2 * n:]
         state["out.weight"] = torch.cat([pw, rw[:n]])
         state["out.bias"] = torch.cat([pb, rb[:n] - torch.log(torch.tensor(first, dtype=torch.float32))])
     return state
@@ -444,7 +452,7 @@ def train(sampler: Sampler, cfg: WholeConfig, teacher: PoseNet | None = None, lo
 
 def predict(net: PoseNet, values: np.ndarray, mask: np.ndarray, batch: int = 8192, box: np.ndarray | None = None):
     """(imputed [N, d], scale b [N, n]) in normalized units, float64, without autocast (box:
-    the `box` input rows, None: no box)."""
+    the box rows, None: no box)."""
     outs, scales = [], []
 
     def t(a, i):
@@ -463,6 +471,8 @@ def predict(net: PoseNet, values: np.ndarray, mask: np.ndarray, batch: int = 819
 
 # initializers of the folded output layer in an exported graph (Exported, onnx_state)
 FOLDED = ("fold_pred_weight", "fold_pred_bias", "fold_radius_weight", "fold_radius_bias")
+# ... and of the one output layer of a packed graph (Packed): the rows of both side by side
+FOLDED_OUT = ("fold_out_weight", "fold_out_bias")
 
 
 class Exported(nn.Module):
@@ -523,6 +533,34 @@ class Exported(nn.Module):
         h = self.net.features(values, mask, box)
         pred = nn.functional.linear(h, self.fold_pred_weight, self.fold_pred_bias)
         return pred, torch.exp(nn.functional.linear(h, self.fold_radius_weight, self.fold_radius_bias))
+
+
+class Packed(nn.Module):
+    """The exported graph of an `Exported` module (CONTRACT.md section 5): features [N, 2d
+    (+ 5)] = [values·mask, mask (, box)] -> estimate [N, d + L·n] = the point estimate, then
+    the log radius per level. One input, one output and one output layer (the folded rows
+    side by side) instead of three inputs, two outputs, two output layers and an exp: four
+    graph nodes fewer, so a one-pose run pays ONNX Runtime's fixed cost fewer times; the
+    server takes the exp (docs/BENCHMARKS.md, "One input, one output")."""
+
+    def __init__(self, exported: Exported):
+        super().__init__()
+        self.net = exported.net
+        self.mirror = exported if exported.mirror_average else None
+        with torch.no_grad():
+            w = torch.cat([exported.fold_pred_weight, exported.fold_radius_weight])
+            b = torch.cat([exported.fold_pred_bias, exported.fold_radius_bias])
+        self.register_buffer(FOLDED_OUT[0], w.clone())
+        self.register_buffer(FOLDED_OUT[1], b.clone())
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        if self.mirror is not None:
+            d = self.net.d
+            box = features[:, 2 * d:] if self.net.box else None
+            pred, radius = self.mirror(features[:, :d], features[:, d:2 * d], box)
+            return torch.cat([pred, torch.log(radius)], dim=1)
+        h = self.net.hidden(features)
+        return nn.functional.linear(h, getattr(self, FOLDED_OUT[0]), getattr(self, FOLDED_OUT[1]))
 
 
 def exported_runner(module: Exported):

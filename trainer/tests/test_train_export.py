@@ -87,9 +87,11 @@ def test_export_parity_manifest_and_fixtures(real_poses, tmp_path):
         E.export_onnx(served, p.d, path)
         assert E.parity(served, path, p.d) <= 1e-5
         model = onnx.load(str(path))
-        assert [i.name for i in model.graph.input] == ["values", "mask"]
-        assert [o.name for o in model.graph.output] == ["imputed"]
+        assert [i.name for i in model.graph.input] == ["features"]
+        assert [o.name for o in model.graph.output] == ["estimate"]
         dim = model.graph.input[0].type.tensor_type.shape.dim
+        assert dim[0].dim_param == "N" and dim[1].dim_value == 2 * p.d
+        dim = model.graph.output[0].type.tensor_type.shape.dim
         assert dim[0].dim_param == "N" and dim[1].dim_value == p.d
         # the batch axis is dynamic: 1 and 7 rows both run
         for n in (1, 7):
@@ -149,26 +151,35 @@ def test_folded_export_is_the_same_function_with_fewer_nodes(real_poses, tmp_pat
         rng = np.random.default_rng(1)
         v = torch.from_numpy(rng.random((64, p.d)).astype(np.float32))
         m = torch.from_numpy((rng.random((64, p.d)) > 0.4).astype(np.float32))
+        features = torch.from_numpy(E.pack(v.numpy(), m.numpy()))
         with torch.no_grad():
-            np.testing.assert_allclose(Folded(served)(v, m).numpy(), served(v, m).numpy(), atol=1e-5)
-        # an unfolded file (as exported before folding) re-exports to the folded form
+            np.testing.assert_allclose(Folded(served)(features).numpy(), served(v, m).numpy(), atol=1e-5)
+        # an unfolded file with the inputs apart (as exported before schema 3) re-exports to the
+        # served form, and that form re-exports to itself
         unfolded = tmp_path / f"{name}.onnx"
         torch.onnx.export(served, (v[:2], m[:2]), str(unfolded), input_names=["values", "mask"],
                           output_names=["imputed"], opset_version=E.OPSET, dynamo=False,
                           dynamic_axes={n: {0: "N"} for n in ("values", "mask", "imputed")})
-        entry = {"name": name, "file": unfolded.name, "sha256": "",
+        old_tensors = {"inputs": [{"name": n, "dtype": "float32", "shape": [None, p.d]} for n in ("values", "mask")],
+                       "outputs": [{"name": "imputed", "dtype": "float32", "shape": [None, p.d]}]}
+        entry = {"name": name, "file": unfolded.name, "sha256": "", "indices": list(p.indices), **old_tensors,
                  "network": {"hidden": rec["config"]["hidden"], "layers": rec["config"]["layers"],
                              "residual": rec["config"]["residual"]},
                  "column_scale": rec["column_scale"]}
-        manifest = {"normalization": {"fill": served.fill}, "parts": [entry]}
+        manifest = {"schema_version": 2, "normalization": {"fill": served.fill}, "parts": [entry]}
         (tmp_path / "manifest.json").write_text(json.dumps(manifest))
         before = len(onnx.load(str(unfolded)).graph.node)
         diffs = E.reexport(tmp_path)
         assert diffs[name] <= 1e-5
-        assert len(onnx.load(str(unfolded)).graph.node) < before
-        assert json.loads((tmp_path / "manifest.json").read_text())["parts"][0]["sha256"] == E.sha256(unfolded)
-        with pytest.raises(ValueError, match="not an unfolded export"):
-            E.reexport(tmp_path)
+        graph = onnx.load(str(unfolded)).graph
+        assert len(graph.node) < before and [i.name for i in graph.input] == ["features"]
+        written = json.loads((tmp_path / "manifest.json").read_text())
+        assert written["schema_version"] == E.SCHEMA_VERSION == 3
+        assert written["parts"][0]["sha256"] == E.sha256(unfolded)
+        assert {k: written["parts"][0][k] for k in ("inputs", "outputs")} == E.tensor_spec(p.d)
+        first = unfolded.read_bytes()
+        assert E.reexport(tmp_path)[name] <= 1e-5
+        assert unfolded.read_bytes() == first  # the same weights, the same file
 
 
 def test_mirror_swaps_left_and_right_and_negates_x(real_poses):
@@ -251,10 +262,11 @@ def test_train_and_validate_the_whole_pose_model(coco_file, tmp_path, capsys):
                      "--fixture-cases", "12", *small]) == 0
     manifest = json.loads((out / "manifest.json").read_text())
     part = manifest["parts"][0]
-    assert manifest["schema_version"] == 2 and len(manifest["parts"]) == 1
+    assert manifest["schema_version"] == 3 and len(manifest["parts"]) == 1
     assert part["name"] == "pose" and part["indices"] == list(range(18)) and part["radius_levels"] == [0.5, 0.9]
-    assert [o["name"] for o in part["outputs"]] == ["imputed", "radius"]
-    assert [i["name"] for i in part["inputs"]] == ["values", "mask", "box"]  # the default takes the box
+    assert part["outputs"] == [{"name": "estimate", "dtype": "float32", "shape": [None, 72]}]
+    # the default takes the box: values·mask, mask, box
+    assert part["inputs"] == [{"name": "features", "dtype": "float32", "shape": [None, 77]}]
     assert part["sha256"] == E.sha256(out / "pose.onnx")
     assert manifest["training"]["student"]["config"]["hidden"] == 16
     assert manifest["data"]["split"]["by"] == "image" and manifest["training"]["onnx_parity_max_abs"] <= 1e-5

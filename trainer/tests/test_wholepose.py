@@ -169,9 +169,10 @@ def exported(net, tmp_path, stem):
 
 
 def test_the_exported_output_layer_is_folded_and_unfolds_back(tmp_path):
-    """The exported graph computes the radius as exp(one matrix product) with the factors in the
-    bias; it answers as the net's log scale times the factors, and a model directory gives the
-    net's weights back (onnx_state, for `--init` and `reexport`)."""
+    """The exported graph gives the log radius as one matrix product with the factors in the
+    bias, beside the point estimate in the same output layer; it answers as the net's log scale
+    times the factors, and a model directory gives the net's weights back (onnx_state, for
+    `--init` and `reexport`)."""
     import onnx
 
     torch.manual_seed(0)
@@ -190,8 +191,11 @@ def test_the_exported_output_layer_is_folded_and_unfolds_back(tmp_path):
     d = tmp_path / "m"
     d.mkdir()
     E.export_whole(module, 36, d / "pose.onnx")
-    ops = [n.op_type for n in onnx.load(str(d / "pose.onnx")).graph.node]
-    assert ops[-3:] == ["Gemm", "Gemm", "Exp"] and "Tile" not in ops and "Slice" not in ops, ops
+    graph = onnx.load(str(d / "pose.onnx")).graph
+    ops = [n.op_type for n in graph.node]
+    # one input, one output layer, one output: no concat, mask product, slice or exp in the graph
+    assert ops == ["Gemm", "Relu", "Gemm", "Relu", "Add", "Gemm"], ops
+    assert [i.name for i in graph.input] == ["features"] and [o.name for o in graph.output] == ["estimate"]
     (d / "manifest.json").write_text(json.dumps({"parts": [{"calibration": {"factors": factors.tolist()}}]}))
     state = W.onnx_state(d)
     for k, v in net.state_dict().items():
@@ -216,7 +220,8 @@ def test_export_has_both_outputs_and_matches_pytorch(real_poses, tmp_path):
         imputed, radius = run(np.zeros((3, 36), np.float32), np.ones((3, 36), np.float32))
         assert imputed.shape == (3, 36) and radius.shape == (3, 36) and (radius > 0).all()
     entry = E.part_entry(W.WHOLE, path, {"hidden": 32}, {"calibration": {}}, radius_levels=W.LEVELS)
-    assert entry["outputs"][1] == {"name": "radius", "dtype": "float32", "shape": [None, 36]}
+    assert entry["inputs"] == [{"name": "features", "dtype": "float32", "shape": [None, 72]}]
+    assert entry["outputs"] == [{"name": "estimate", "dtype": "float32", "shape": [None, 72]}]
     assert entry["radius_levels"] == [0.5, 0.9] and entry["anchors"] == [2, 5] and entry["rotate"] is True
     assert json.loads(json.dumps(entry)) == entry
     # a part in the image's axes says so, and reads back as such
@@ -331,7 +336,8 @@ def test_a_box_model_trains_exports_and_runs_with_and_without_a_box(real_poses, 
         assert not np.allclose(with_box.xy[with_box.imputed], without.xy[without.imputed])
         assert (with_box.parts["pose"].box[:, 4] == 1).all() and (without.parts["pose"].box == 0).all()
     entry = E.part_entry(part, path, {}, radius_levels=W.LEVELS, box=True)
-    assert entry["inputs"][2] == {"name": "box", "dtype": "float32", "shape": [None, 5]}
+    assert entry["inputs"] == [{"name": "features", "dtype": "float32", "shape": [None, 2 * 36 + 5]}]
+    assert E.takes_box(entry) and not E.takes_box(E.part_entry(part, path, {}, radius_levels=W.LEVELS))
     # the mirrored box in the graph is the box of the mirrored pose
     mod = W.Exported(net, np.ones((2, 18)), mirror_average=True)
     xy, obs, bx = b.xy[:50], b.observed[:50], b.box[:50]
