@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
+import math
 import warnings
 from pathlib import Path
 
@@ -88,6 +89,16 @@ def parity_whole(module, path: Path, d: int, n: int = 2048, seed: int = 0) -> fl
     return float(max(np.abs(g - w).max() for g, w in zip(got, want)))
 
 
+_EXP = np.frompyfunc(math.exp, 1, 1)
+
+
+def radii(log_radius: np.ndarray) -> np.ndarray:
+    """The radii of the graph's log radii (CONTRACT.md section 5), float64: the C library's
+    exp of each float32 value, which is what the server takes (Rust's f64::exp), so that the
+    trainer's pixels and the server's agree to the bit."""
+    return _EXP(np.asarray(log_radius, np.float64)).astype(np.float64)
+
+
 def session(path: Path) -> ort.InferenceSession:
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
@@ -114,7 +125,7 @@ def ort_runner(path: Path):
     if radius_width > 0:
         def run_both(values: np.ndarray, mask: np.ndarray, box: np.ndarray | None = None):
             out = estimate(values, mask, box)
-            return out[:, :d], np.exp(out[:, d:])
+            return out[:, :d], radii(out[:, d:])
 
         run_both.takes_box = box_input
         return run_both

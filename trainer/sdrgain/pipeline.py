@@ -26,7 +26,7 @@ class PartResult:
     mask: np.ndarray  # [N, d]
     normalized: np.ndarray  # [N, d]
     output: np.ndarray | None  # [N, d] model output (float32), rows where status != OK are NaN
-    radius: np.ndarray | None = None  # [N, L·n] the model's radii (float32, normalized units), the same rows
+    radius: np.ndarray | None = None  # [N, L·n] the model's radii (normalized units; the runner's dtype), the same rows
     box: np.ndarray | None = None  # [N, 5] the box rows (float64), for a runner that takes it
 
 
@@ -64,7 +64,7 @@ def complete(xy: np.ndarray, obs: np.ndarray, runners: dict[str, Runner],
             raw = run(normalized[rows].astype(np.float32), mask[rows].astype(np.float32), *extra)
             if isinstance(raw, tuple):
                 raw, rad = raw
-                part_radius = np.full((len(xy), rad.shape[1]), np.nan, dtype=np.float32)
+                part_radius = np.full((len(xy), rad.shape[1]), np.nan, dtype=rad.dtype)
                 part_radius[rows] = rad
             output = np.full(normalized.shape, np.nan, dtype=np.float32)
             output[rows] = raw
